@@ -1,0 +1,371 @@
+//! Model configuration: plain serde structs with named presets.
+//!
+//! Every number the paper gives (history 5, chunk 3, horizon 15) is a field whose default is the
+//! paper's value. Where the paper is silent (mid-layer tap, predictor and decoder sizes) the value is a
+//! documented choice; see README.md, "Model configuration".
+
+use serde::{Deserialize, Serialize};
+
+/// The frozen SurgMotion / V-JEPA 2 ViT.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderConfig {
+    /// Square input side in pixels (frames are resized to it).
+    pub image_size: usize,
+    pub patch_size: usize,
+    /// Frames per tubelet; the patch embedding is a (tubelet, patch, patch) Conv3d done as one matmul.
+    pub tubelet_size: usize,
+    pub in_channels: usize,
+    pub hidden_size: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub mlp_hidden_size: usize,
+    pub qkv_bias: bool,
+    pub layer_norm_eps: f64,
+    pub rope_theta: f64,
+    /// 0-based index of the block whose output is the mid-layer grid (passed through the final norm,
+    /// as the reference multilevel wrapper does). The paper does not say which layer it taps.
+    pub mid_layer: usize,
+    /// Per-channel normalisation applied to RGB in [0, 1] before the patch embedding.
+    pub image_mean: [f32; 3],
+    pub image_std: [f32; 3],
+}
+
+impl EncoderConfig {
+    pub fn grid_side(&self) -> usize {
+        self.image_size / self.patch_size
+    }
+    /// Tokens in one spatial grid (one temporal position).
+    pub fn tokens_per_grid(&self) -> usize {
+        self.grid_side() * self.grid_side()
+    }
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_heads
+    }
+    pub fn patch_dim(&self) -> usize {
+        self.in_channels * self.tubelet_size * self.patch_size * self.patch_size
+    }
+}
+
+/// How the grid of history step t is made from frames; see `encoder::causal_step_clips`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CausalRule {
+    /// Step t encodes the clip (frame t-1, frame t); step 1 duplicates frame 1. Needs tubelet 2.
+    PreviousAndCurrent,
+    /// Step t encodes frame t repeated `tubelet_size` times.
+    RepeatCurrent,
+}
+
+/// The joint predictor of equations (3)-(7).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PredictorConfig {
+    /// Shared hidden dimension that phi_mid, phi_final and phi_traj project into.
+    pub hidden_size: usize,
+    /// Stacked (temporal attention, spatial attention) block pairs.
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub mlp_hidden_size: usize,
+    /// Hidden width of the MLP phi_traj that embeds a 2-D point.
+    pub traj_embed_hidden: usize,
+    /// Spatial attention blocks applied to each step-specific representation before the visual head.
+    pub visual_head_layers: usize,
+    /// Hidden width of the trajectory head's MLP.
+    pub traj_head_hidden: usize,
+    pub layer_norm_eps: f64,
+    /// Standard deviation of the output layers of both heads at initialisation. Small, so training
+    /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
+    /// reach every layer from the first step.
+    pub head_init_std: f64,
+}
+
+/// The frozen decoder: latent grid to RGB at model resolution (an RAE-style ViT decoder).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DecoderConfig {
+    pub hidden_size: usize,
+    pub num_layers: usize,
+    pub num_heads: usize,
+    pub mlp_hidden_size: usize,
+    pub layer_norm_eps: f64,
+}
+
+/// The rollout protocol. Defaults are the paper's.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// K, the number of history steps.
+    pub history: usize,
+    /// c, the steps predicted per chunk.
+    pub chunk: usize,
+    /// H, the maximum forecast horizon.
+    pub horizon: usize,
+}
+
+impl Default for RolloutConfig {
+    fn default() -> Self {
+        Self {
+            history: 5,
+            chunk: 3,
+            horizon: 15,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelConfig {
+    pub preset: String,
+    pub encoder: EncoderConfig,
+    pub causal_rule: CausalRule,
+    pub predictor: PredictorConfig,
+    pub decoder: DecoderConfig,
+    #[serde(default)]
+    pub rollout: RolloutConfig,
+}
+
+pub const PRESETS: [&str; 2] = ["tiny", "surgmotion-vitl"];
+
+const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
+const IMAGENET_STD: [f32; 3] = [0.229, 0.224, 0.225];
+
+impl ModelConfig {
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        match name {
+            "tiny" => Ok(Self::tiny()),
+            "surgmotion-vitl" => Ok(Self::surgmotion_vitl()),
+            _ => anyhow::bail!("unknown preset '{name}'; known presets: {}", PRESETS.join(", ")),
+        }
+    }
+
+    /// CPU-sized model, trainable end to end on two cores. Head dim 64 as in ViT-L, so the RoPE
+    /// layout (3 x 20 rotated dims, 4 left alone) is the pretrained one.
+    pub fn tiny() -> Self {
+        Self {
+            preset: "tiny".into(),
+            encoder: EncoderConfig {
+                image_size: 128,
+                patch_size: 16,
+                tubelet_size: 2,
+                in_channels: 3,
+                hidden_size: 192,
+                num_layers: 4,
+                num_heads: 3,
+                mlp_hidden_size: 768,
+                qkv_bias: true,
+                layer_norm_eps: 1e-6,
+                rope_theta: 10_000.0,
+                mid_layer: 1,
+                image_mean: IMAGENET_MEAN,
+                image_std: IMAGENET_STD,
+            },
+            causal_rule: CausalRule::PreviousAndCurrent,
+            predictor: PredictorConfig {
+                hidden_size: 192,
+                num_layers: 2,
+                num_heads: 3,
+                mlp_hidden_size: 768,
+                traj_embed_hidden: 64,
+                visual_head_layers: 1,
+                traj_head_hidden: 256,
+                layer_norm_eps: 1e-6,
+                head_init_std: 2e-3,
+            },
+            decoder: DecoderConfig {
+                hidden_size: 192,
+                num_layers: 2,
+                num_heads: 3,
+                mlp_hidden_size: 768,
+                layer_norm_eps: 1e-6,
+            },
+            rollout: RolloutConfig::default(),
+        }
+    }
+
+    /// The paper's encoder: SurgMotion ViT-L/16, tubelet 2, 256 x 256.
+    pub fn surgmotion_vitl() -> Self {
+        Self {
+            preset: "surgmotion-vitl".into(),
+            encoder: EncoderConfig {
+                image_size: 256,
+                patch_size: 16,
+                tubelet_size: 2,
+                in_channels: 3,
+                hidden_size: 1024,
+                num_layers: 24,
+                num_heads: 16,
+                mlp_hidden_size: 4096,
+                qkv_bias: true,
+                layer_norm_eps: 1e-6,
+                rope_theta: 10_000.0,
+                // Middle of the 24 blocks (the 12th); vjepa2's probes also tap 5/11/17/23.
+                mid_layer: 11,
+                image_mean: IMAGENET_MEAN,
+                image_std: IMAGENET_STD,
+            },
+            causal_rule: CausalRule::PreviousAndCurrent,
+            predictor: PredictorConfig {
+                hidden_size: 512,
+                num_layers: 4,
+                num_heads: 8,
+                mlp_hidden_size: 2048,
+                traj_embed_hidden: 128,
+                visual_head_layers: 1,
+                traj_head_hidden: 512,
+                layer_norm_eps: 1e-6,
+                head_init_std: 2e-3,
+            },
+            decoder: DecoderConfig {
+                hidden_size: 512,
+                num_layers: 4,
+                num_heads: 8,
+                mlp_hidden_size: 2048,
+                layer_norm_eps: 1e-6,
+            },
+            rollout: RolloutConfig::default(),
+        }
+    }
+
+    /// A preset overridden by a TOML file, or a complete TOML model config.
+    pub fn from_toml_str(text: &str) -> anyhow::Result<Self> {
+        let cfg: Self = toml::from_str(text)?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn to_toml_string(&self) -> anyhow::Result<String> {
+        Ok(toml::to_string_pretty(self)?)
+    }
+
+    /// Channels of one latent token: the state is the mid-layer and final-layer grids side by side.
+    pub fn state_dim(&self) -> usize {
+        2 * self.encoder.hidden_size
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        let e = &self.encoder;
+        let p = &self.predictor;
+        let d = &self.decoder;
+        let r = &self.rollout;
+        let mut problems = Vec::new();
+        if e.patch_size == 0 || e.image_size % e.patch_size != 0 {
+            problems.push(format!(
+                "encoder.image_size {} is not a multiple of encoder.patch_size {}",
+                e.image_size, e.patch_size
+            ));
+        }
+        for (name, width, heads) in [
+            ("encoder", e.hidden_size, e.num_heads),
+            ("predictor", p.hidden_size, p.num_heads),
+            ("decoder", d.hidden_size, d.num_heads),
+        ] {
+            if heads == 0 || width % heads != 0 {
+                problems.push(format!(
+                    "{name}.hidden_size {width} is not a multiple of {name}.num_heads {heads}"
+                ));
+            }
+        }
+        if e.head_dim() % 2 != 0 {
+            problems.push(format!("encoder head dim {} must be even for RoPE", e.head_dim()));
+        }
+        if e.mid_layer >= e.num_layers {
+            problems.push(format!(
+                "encoder.mid_layer {} must be below encoder.num_layers {}",
+                e.mid_layer, e.num_layers
+            ));
+        }
+        if self.causal_rule == CausalRule::PreviousAndCurrent && e.tubelet_size != 2 {
+            problems.push("causal_rule previous_and_current needs encoder.tubelet_size 2".to_string());
+        }
+        if r.history < 2 {
+            problems.push("rollout.history must be at least 2 (the velocity needs two points)".into());
+        }
+        if r.chunk == 0 || r.chunk > r.history {
+            problems.push(format!(
+                "rollout.chunk {} must be in 1..=history ({})",
+                r.chunk, r.history
+            ));
+        }
+        if r.horizon == 0 || r.horizon % r.chunk != 0 {
+            problems.push(format!(
+                "rollout.horizon {} must be a positive multiple of rollout.chunk {}",
+                r.horizon, r.chunk
+            ));
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            anyhow::bail!("invalid model config:\n  - {}", problems.join("\n  - "))
+        }
+    }
+}
+
+/// Chunked rollout (the paper's main setting) or direct one-shot prediction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RolloutMode {
+    Chunked,
+    Oneshot,
+}
+
+impl RolloutMode {
+    /// Future-step embeddings (and predicted steps) per forward pass.
+    pub fn steps_per_forward(self, rollout: &RolloutConfig) -> usize {
+        match self {
+            RolloutMode::Chunked => rollout.chunk,
+            RolloutMode::Oneshot => rollout.horizon,
+        }
+    }
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            RolloutMode::Chunked => "chunked",
+            RolloutMode::Oneshot => "oneshot",
+        }
+    }
+}
+
+impl std::str::FromStr for RolloutMode {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        match s {
+            "chunked" => Ok(Self::Chunked),
+            "oneshot" | "one-shot" | "one_shot" => Ok(Self::Oneshot),
+            _ => anyhow::bail!("unknown mode '{s}': expected 'chunked' or 'oneshot'"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_are_valid_and_round_trip_through_toml() {
+        for name in PRESETS {
+            let cfg = ModelConfig::preset(name).unwrap();
+            cfg.validate().unwrap();
+            let back = ModelConfig::from_toml_str(&cfg.to_toml_string().unwrap()).unwrap();
+            assert_eq!(cfg, back);
+        }
+    }
+
+    #[test]
+    fn paper_rollout_defaults() {
+        let r = RolloutConfig::default();
+        assert_eq!((r.history, r.chunk, r.horizon), (5, 3, 15));
+        assert_eq!(RolloutMode::Chunked.steps_per_forward(&r), 3);
+        assert_eq!(RolloutMode::Oneshot.steps_per_forward(&r), 15);
+    }
+
+    #[test]
+    fn invalid_config_lists_every_problem() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.encoder.mid_layer = 9;
+        cfg.rollout.horizon = 14;
+        let err = cfg.validate().unwrap_err().to_string();
+        assert!(err.contains("mid_layer"), "{err}");
+        assert!(err.contains("horizon"), "{err}");
+    }
+}

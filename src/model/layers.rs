@@ -1,0 +1,242 @@
+//! Transformer building blocks shared by the encoder, predictor and decoder.
+//!
+//! candle's fused LayerNorm and softmax build no backward graph (see ../shared/notes/candle.md):
+//! parameters before them silently get no gradient. Each op here therefore takes the fused kernel only
+//! when nothing in its inputs is tracked for autograd, and the differentiable formulation otherwise.
+//! Inference stays fast and training stays correct without a mode flag.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+/// Standard deviation of weight initialisation for trainable layers (ViT convention).
+pub const INIT_STD: f64 = 0.02;
+
+fn tracked(ts: &[&Tensor]) -> bool {
+    ts.iter().any(|t| t.track_op())
+}
+
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if tracked(&[x]) {
+        candle_nn::ops::softmax(x, D::Minus1)
+    } else {
+        candle_nn::ops::softmax_last_dim(x)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(size: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints(size, "weight", Init::Const(1.0))?;
+        let bias = vb.get_with_hints(size, "bias", Init::Const(0.0))?;
+        Ok(Self { weight, bias, eps })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if tracked(&[x, &self.weight, &self.bias]) {
+            candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+        } else {
+            candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
+        }
+    }
+}
+
+/// A linear layer; weights are [out, in] like PyTorch's, so checkpoints load unchanged.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    weight: Tensor,
+    bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(in_dim: usize, out_dim: usize, bias: bool, vb: VarBuilder) -> Result<Self> {
+        Self::with_std(in_dim, out_dim, bias, INIT_STD, vb)
+    }
+
+    /// `std` only matters when the weights are freshly initialised (training from scratch).
+    pub fn with_std(in_dim: usize, out_dim: usize, bias: bool, std: f64, vb: VarBuilder) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: std })?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        // Flatten leading dims so the product is one large GEMM rather than a batched one.
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim;
+        let flat = x.reshape((rows, in_dim))?;
+        let mut out = flat.matmul(&self.weight.t()?)?;
+        if let Some(b) = &self.bias {
+            out = out.broadcast_add(b)?;
+        }
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().unwrap() = self.weight.dim(0)?;
+        out.reshape(out_dims)
+    }
+}
+
+/// fc1 -> exact (erf) GELU -> fc2, as PyTorch's nn.GELU default.
+#[derive(Debug, Clone)]
+pub struct Mlp {
+    fc1: Linear,
+    fc2: Linear,
+}
+
+impl Mlp {
+    pub fn new(dim: usize, hidden: usize, out: usize, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: Linear::new(dim, hidden, true, vb.pp("fc1"))?,
+            fc2: Linear::new(hidden, out, true, vb.pp("fc2"))?,
+        })
+    }
+
+    pub fn with_out_std(dim: usize, hidden: usize, out: usize, out_std: f64, vb: VarBuilder) -> Result<Self> {
+        Ok(Self {
+            fc1: Linear::new(dim, hidden, true, vb.pp("fc1"))?,
+            fc2: Linear::with_std(hidden, out, true, out_std, vb.pp("fc2"))?,
+        })
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+    }
+}
+
+/// Rotary tables expanded to the full head dim: out = x * cos + pair_swap(x) * sin.
+/// Unrotated dims carry cos 1 and sin 0. Built by `encoder::rope_3d_tables`.
+#[derive(Debug, Clone)]
+pub struct RopeTables {
+    /// [tokens, head_dim]
+    pub cos: Tensor,
+    /// [tokens, head_dim]
+    pub sin: Tensor,
+}
+
+impl RopeTables {
+    /// Applies the rotation to [batch, heads, tokens, head_dim]. Pairs (x0, x1) become (-x1, x0),
+    /// written with narrow/cat so that it is differentiable.
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, h, n, d) = x.dims4()?;
+        let pairs = x.reshape((b, h, n, d / 2, 2))?;
+        let x0 = pairs.narrow(4, 0, 1)?;
+        let x1 = pairs.narrow(4, 1, 1)?;
+        let swapped = Tensor::cat(&[&x1.neg()?, &x0], 4)?.reshape((b, h, n, d))?;
+        x.broadcast_mul(&self.cos)?.add(&swapped.broadcast_mul(&self.sin)?)
+    }
+}
+
+/// Multi-head self-attention with a fused qkv projection (`qkv`, `proj` as in the V-JEPA 2 keys).
+#[derive(Debug, Clone)]
+pub struct Attention {
+    qkv: Linear,
+    proj: Linear,
+    num_heads: usize,
+    scale: f64,
+}
+
+impl Attention {
+    pub fn new(dim: usize, num_heads: usize, qkv_bias: bool, vb: VarBuilder) -> Result<Self> {
+        let head_dim = dim / num_heads;
+        Ok(Self {
+            qkv: Linear::new(dim, 3 * dim, qkv_bias, vb.pp("qkv"))?,
+            proj: Linear::new(dim, dim, true, vb.pp("proj"))?,
+            num_heads,
+            scale: 1.0 / (head_dim as f64).sqrt(),
+        })
+    }
+
+    /// x: [batch, tokens, dim].
+    pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        let (b, n, c) = x.dims3()?;
+        let hd = c / self.num_heads;
+        let qkv = self
+            .qkv
+            .forward(x)?
+            .reshape((b, n, 3, self.num_heads, hd))?
+            .permute((2, 0, 3, 1, 4))?;
+        let mut q = qkv.get(0)?.contiguous()?;
+        let mut k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        if let Some(rope) = rope {
+            q = rope.apply(&q)?;
+            k = rope.apply(&k)?;
+        }
+        let attn = (q.matmul(&k.t()?)? * self.scale)?;
+        let attn = softmax_last_dim(&attn)?;
+        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
+        self.proj.forward(&out)
+    }
+}
+
+/// Pre-norm transformer block: x + attn(norm1(x)), then x + mlp(norm2(x)).
+#[derive(Debug, Clone)]
+pub struct Block {
+    norm1: LayerNorm,
+    attn: Attention,
+    norm2: LayerNorm,
+    mlp: Mlp,
+}
+
+impl Block {
+    pub fn new(
+        dim: usize,
+        num_heads: usize,
+        mlp_hidden: usize,
+        qkv_bias: bool,
+        eps: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        Ok(Self {
+            norm1: LayerNorm::new(dim, eps, vb.pp("norm1"))?,
+            attn: Attention::new(dim, num_heads, qkv_bias, vb.pp("attn"))?,
+            norm2: LayerNorm::new(dim, eps, vb.pp("norm2"))?,
+            mlp: Mlp::new(dim, mlp_hidden, dim, vb.pp("mlp"))?,
+        })
+    }
+
+    pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        let x = (x + self.attn.forward(&self.norm1.forward(x)?, rope)?)?;
+        &x + self.mlp.forward(&self.norm2.forward(&x)?)?
+    }
+}
+
+/// A learned tensor parameter (positional or step embeddings).
+pub fn embedding_param(shape: &[usize], name: &str, vb: &VarBuilder) -> Result<Tensor> {
+    vb.get_with_hints(
+        shape,
+        name,
+        Init::Randn {
+            mean: 0.0,
+            stdev: INIT_STD,
+        },
+    )
+}
+
+/// Mean squared error, differentiable.
+pub fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    a.sub(b)?.sqr()?.mean_all()
+}
+
+pub fn to_f32_vec(t: &Tensor) -> Result<Vec<f32>> {
+    t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}

@@ -1,0 +1,183 @@
+//! The joint visual-trajectory predictor, equations (3)-(7) of the paper.
+//!
+//! X_t = phi_mid(Z_t^mid) + phi_final(Z_t^final) + phi_traj(p_t)   (3), broadcast over the grid
+//! -> temporal-spatial encoder -> context C at the latest step -> C + future-step embeddings
+//! -> visual head: Z_hat_{K+j} = Z_K + dZ_{K+j}                       (4)
+//! -> trajectory head on the pooled context, p_K and v_K:
+//!    p_hat_{K+j} = p_K + j (p_K - p_{K-1}) + r_{K+j}                (5)-(7)
+
+use candle_core::{Result, Tensor, D};
+use candle_nn::{Module, VarBuilder};
+
+use super::config::{EncoderConfig, PredictorConfig, RolloutConfig, RolloutMode};
+use super::layers::{embedding_param, Block, LayerNorm, Linear, Mlp};
+use super::state::LatentState;
+
+/// One temporal-spatial layer: attention across the history steps at each grid location, then
+/// attention across the grid within each step (divided space-time attention).
+#[derive(Debug, Clone)]
+struct TemporalSpatialBlock {
+    temporal: Block,
+    spatial: Block,
+}
+
+impl TemporalSpatialBlock {
+    fn new(cfg: &PredictorConfig, vb: VarBuilder) -> Result<Self> {
+        let block = |vb| {
+            Block::new(
+                cfg.hidden_size,
+                cfg.num_heads,
+                cfg.mlp_hidden_size,
+                true,
+                cfg.layer_norm_eps,
+                vb,
+            )
+        };
+        Ok(Self {
+            temporal: block(vb.pp("temporal"))?,
+            spatial: block(vb.pp("spatial"))?,
+        })
+    }
+
+    /// x: [batch, steps, tokens, hidden]
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, k, n, d) = x.dims4()?;
+        let t = x.transpose(1, 2)?.reshape((b * n, k, d))?;
+        let t = self
+            .temporal
+            .forward(&t, None)?
+            .reshape((b, n, k, d))?
+            .transpose(1, 2)?;
+        let s = t.reshape((b * k, n, d))?;
+        self.spatial.forward(&s, None)?.reshape((b, k, n, d))
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Predictor {
+    phi_mid: Linear,
+    phi_final: Linear,
+    phi_traj: Mlp,
+    /// [history, hidden]: which history step a token belongs to.
+    time_embed: Tensor,
+    /// [tokens, hidden]: where on the grid a token sits.
+    space_embed: Tensor,
+    blocks: Vec<TemporalSpatialBlock>,
+    /// [steps per forward, hidden]: the learned future-step embeddings.
+    future_embed: Tensor,
+    visual_blocks: Vec<Block>,
+    visual_norm: LayerNorm,
+    visual_out: Linear,
+    traj_norm: LayerNorm,
+    traj_mlp: Mlp,
+    mode: RolloutMode,
+    history: usize,
+}
+
+impl Predictor {
+    pub fn new(
+        cfg: &PredictorConfig,
+        enc: &EncoderConfig,
+        rollout: &RolloutConfig,
+        mode: RolloutMode,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let d = cfg.hidden_size;
+        let de = enc.hidden_size;
+        let n = enc.tokens_per_grid();
+        let steps = mode.steps_per_forward(rollout);
+        let block = |vb| Block::new(d, cfg.num_heads, cfg.mlp_hidden_size, true, cfg.layer_norm_eps, vb);
+        let vh = vb.pp("visual_head");
+        let th = vb.pp("traj_head");
+        Ok(Self {
+            phi_mid: Linear::new(de, d, true, vb.pp("phi_mid"))?,
+            phi_final: Linear::new(de, d, true, vb.pp("phi_final"))?,
+            phi_traj: Mlp::new(2, cfg.traj_embed_hidden, d, vb.pp("phi_traj"))?,
+            time_embed: embedding_param(&[rollout.history, d], "time_embed", &vb)?,
+            space_embed: embedding_param(&[n, d], "space_embed", &vb)?,
+            blocks: (0..cfg.num_layers)
+                .map(|i| TemporalSpatialBlock::new(cfg, vb.pp("blocks").pp(i)))
+                .collect::<Result<_>>()?,
+            future_embed: embedding_param(&[steps, d], "future_embed", &vb)?,
+            visual_blocks: (0..cfg.visual_head_layers)
+                .map(|i| block(vh.pp("blocks").pp(i)))
+                .collect::<Result<_>>()?,
+            visual_norm: LayerNorm::new(d, cfg.layer_norm_eps, vh.pp("norm"))?,
+            visual_out: Linear::with_std(d, 2 * de, true, cfg.head_init_std, vh.pp("out"))?,
+            traj_norm: LayerNorm::new(d, cfg.layer_norm_eps, th.pp("norm"))?,
+            traj_mlp: Mlp::with_out_std(d + 4, cfg.traj_head_hidden, 2, cfg.head_init_std, th.pp("mlp"))?,
+            mode,
+            history: rollout.history,
+        })
+    }
+
+    pub fn mode(&self) -> RolloutMode {
+        self.mode
+    }
+
+    pub fn steps_per_forward(&self) -> Result<usize> {
+        self.future_embed.dim(0)
+    }
+
+    /// Predicts the next `steps_per_forward` states from a window of `history` states.
+    pub fn forward(&self, window: &LatentState) -> Result<LatentState> {
+        let (b, k, n, _) = window.mid.dims4()?;
+        if k != self.history {
+            candle_core::bail!("predictor expects a window of {} steps, got {k}", self.history);
+        }
+        let d = self.time_embed.dim(1)?;
+        let steps = self.steps_per_forward()?;
+
+        // (3): fuse the two visual streams and the broadcast point embedding.
+        let traj = self.phi_traj.forward(&window.points)?.unsqueeze(2)?; // [b, k, 1, d]
+        let x = self
+            .phi_mid
+            .forward(&window.mid)?
+            .add(&self.phi_final.forward(&window.last)?)?
+            .broadcast_add(&traj)?
+            .broadcast_add(&self.time_embed.unsqueeze(1)?)?
+            .broadcast_add(&self.space_embed)?;
+        let mut x = x;
+        for block in &self.blocks {
+            x = block.forward(&x)?;
+        }
+
+        // Context at the latest step, made step-specific by the future-step embeddings.
+        let context = x.narrow(1, k - 1, 1)?; // [b, 1, n, d]
+        let steps_repr = context.broadcast_add(&self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
+
+        // (4): residual on the latest latent.
+        let mut v = steps_repr.reshape((b * steps, n, d))?;
+        for block in &self.visual_blocks {
+            v = block.forward(&v, None)?;
+        }
+        let delta = self.visual_out.forward(&self.visual_norm.forward(&v)?)?;
+        let delta = delta.reshape((b, steps, n, delta.dim(D::Minus1)?))?;
+        let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
+        let grids = delta.broadcast_add(&latest)?;
+
+        // (5)-(7): residual on the constant-velocity estimate.
+        let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
+        let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
+        let pooled = self.traj_norm.forward(&steps_repr.mean(2)?)?; // [b, s, d]
+        let feats = Tensor::cat(
+            &[
+                &pooled,
+                &p_last.broadcast_as((b, steps, 2))?,
+                &velocity.broadcast_as((b, steps, 2))?,
+            ],
+            2,
+        )?;
+        let residual = self.traj_mlp.forward(&feats)?;
+        let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
+
+        LatentState::from_grids(&grids, points)
+    }
+}
+
+/// Equation (6): p_K + j (p_K - p_{K-1}) for j = 1..steps. p_last, velocity: [b, 1, 2] -> [b, steps, 2].
+pub fn constant_velocity(p_last: &Tensor, velocity: &Tensor, steps: usize) -> Result<Tensor> {
+    let j: Vec<f32> = (1..=steps).map(|j| j as f32).collect();
+    let j = Tensor::from_vec(j, (1, steps, 1), p_last.device())?.to_dtype(p_last.dtype())?;
+    p_last.broadcast_add(&velocity.broadcast_mul(&j)?)
+}

@@ -1,0 +1,100 @@
+//! The latent state that the rollout carries: per step, the mid-layer and final-layer token grids and
+//! the normalised instrument point. The predictor takes this as history and predicts the same thing,
+//! so the state is closed under the rollout.
+
+use candle_core::{Result, Tensor};
+
+#[derive(Debug, Clone)]
+pub struct LatentState {
+    /// [batch, steps, tokens, encoder hidden]
+    pub mid: Tensor,
+    /// [batch, steps, tokens, encoder hidden]
+    pub last: Tensor,
+    /// [batch, steps, 2], (x / width, y / height)
+    pub points: Tensor,
+}
+
+impl LatentState {
+    pub fn steps(&self) -> Result<usize> {
+        self.points.dim(1)
+    }
+
+    pub fn batch(&self) -> Result<usize> {
+        self.points.dim(0)
+    }
+
+    pub fn narrow_steps(&self, start: usize, len: usize) -> Result<Self> {
+        Ok(Self {
+            mid: self.mid.narrow(1, start, len)?,
+            last: self.last.narrow(1, start, len)?,
+            points: self.points.narrow(1, start, len)?,
+        })
+    }
+
+    pub fn cat_steps(parts: &[&LatentState]) -> Result<Self> {
+        let mids: Vec<&Tensor> = parts.iter().map(|p| &p.mid).collect();
+        let lasts: Vec<&Tensor> = parts.iter().map(|p| &p.last).collect();
+        let points: Vec<&Tensor> = parts.iter().map(|p| &p.points).collect();
+        Ok(Self {
+            mid: Tensor::cat(&mids, 1)?,
+            last: Tensor::cat(&lasts, 1)?,
+            points: Tensor::cat(&points, 1)?,
+        })
+    }
+
+    pub fn cat_batch(parts: &[&LatentState]) -> Result<Self> {
+        let mids: Vec<&Tensor> = parts.iter().map(|p| &p.mid).collect();
+        let lasts: Vec<&Tensor> = parts.iter().map(|p| &p.last).collect();
+        let points: Vec<&Tensor> = parts.iter().map(|p| &p.points).collect();
+        Ok(Self {
+            mid: Tensor::cat(&mids, 0)?,
+            last: Tensor::cat(&lasts, 0)?,
+            points: Tensor::cat(&points, 0)?,
+        })
+    }
+
+    pub fn narrow_batch(&self, start: usize, len: usize) -> Result<Self> {
+        Ok(Self {
+            mid: self.mid.narrow(0, start, len)?,
+            last: self.last.narrow(0, start, len)?,
+            points: self.points.narrow(0, start, len)?,
+        })
+    }
+
+    /// The two grids side by side on the channel dim, [batch, steps, tokens, 2 * hidden]: what the
+    /// decoder reads and what the visual head's residual applies to.
+    pub fn grids(&self) -> Result<Tensor> {
+        Tensor::cat(&[&self.mid, &self.last], 3)
+    }
+
+    /// Inverse of `grids`.
+    pub fn from_grids(grids: &Tensor, points: Tensor) -> Result<Self> {
+        let d = grids.dim(3)? / 2;
+        Ok(Self {
+            mid: grids.narrow(3, 0, d)?,
+            last: grids.narrow(3, d, d)?,
+            points,
+        })
+    }
+
+    /// Cuts the autograd graph: predictions fed back into the rollout keep no history alive.
+    pub fn detach(&self) -> Self {
+        Self {
+            mid: self.mid.detach(),
+            last: self.last.detach(),
+            points: self.points.detach(),
+        }
+    }
+}
+
+/// The chunked rollout's window rule: drop the oldest `new.steps()` states of the window and append
+/// the new ones, so the window keeps its length.
+pub fn slide_window(window: &LatentState, new: &LatentState) -> Result<LatentState> {
+    let k = window.steps()?;
+    let c = new.steps()?;
+    if c > k {
+        candle_core::bail!("cannot slide {c} new steps into a window of {k}");
+    }
+    let kept = window.narrow_steps(c, k - c)?;
+    LatentState::cat_steps(&[&kept, new])
+}

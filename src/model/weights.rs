@@ -1,0 +1,274 @@
+//! Reading weights: safetensors or PyTorch checkpoints, key canonicalisation, and shape checks that
+//! list every problem at once.
+//!
+//! The one documented key map (Hugging Face `transformers` V-JEPA 2 layout -> original layout):
+//!
+//! | Hugging Face                                          | original (what the modules use)   |
+//! |-------------------------------------------------------|-----------------------------------|
+//! | `encoder.embeddings.patch_embeddings.proj.*`          | `patch_embed.proj.*`              |
+//! | `encoder.layer.{i}.norm1.*` / `norm2.*`               | `blocks.{i}.norm1.*` / `norm2.*`  |
+//! | `encoder.layer.{i}.attention.{query,key,value}.*`     | `blocks.{i}.attn.qkv.*` (q;k;v)   |
+//! | `encoder.layer.{i}.attention.proj.*`                  | `blocks.{i}.attn.proj.*`          |
+//! | `encoder.layer.{i}.mlp.fc1.*` / `fc2.*`               | `blocks.{i}.mlp.fc1.*` / `fc2.*`  |
+//! | `encoder.layernorm.*`                                 | `norm.*`                          |
+//!
+//! Prefixes `module.`, `backbone.` and `vjepa2.` are stripped first. `pos_embed` is known and unused
+//! (V-JEPA 2 uses RoPE), and `predictor.*` belongs to V-JEPA 2's own predictor: both are skipped with a
+//! log line.
+
+use std::collections::{BTreeMap, HashMap};
+use std::path::Path;
+use std::sync::Mutex;
+
+use anyhow::{bail, Context};
+use candle_core::{DType, Device, Shape, Tensor};
+use candle_nn::var_builder::SimpleBackend;
+use candle_nn::{Init, VarBuilder};
+
+/// Reads every tensor of a safetensors file or a PyTorch (zip) checkpoint.
+///
+/// For a PyTorch checkpoint whose top level is a dict of state dicts (as SurgMotion's, with the
+/// encoder under `encoder`), `pth_key` selects one; without it, or if the key is absent, the top
+/// level is read as the state dict.
+pub fn read_tensors(path: &Path, pth_key: Option<&str>) -> anyhow::Result<HashMap<String, Tensor>> {
+    let mut magic = [0u8; 4];
+    {
+        use std::io::Read;
+        let mut f =
+            std::fs::File::open(path).with_context(|| format!("cannot open weights file {}", path.display()))?;
+        f.read_exact(&mut magic)
+            .with_context(|| format!("weights file {} is too short", path.display()))?;
+    }
+    if &magic == b"PK\x03\x04" {
+        let read = |key: Option<&str>| candle_core::pickle::read_all_with_key(path, key);
+        let tensors = match pth_key {
+            Some(key) => match read(Some(key)) {
+                Ok(t) if !t.is_empty() => t,
+                _ => read(None)?,
+            },
+            None => read(None)?,
+        };
+        if tensors.is_empty() {
+            bail!(
+                "PyTorch checkpoint {} holds no tensors (key {:?})",
+                path.display(),
+                pth_key
+            );
+        }
+        Ok(tensors.into_iter().collect())
+    } else {
+        candle_core::safetensors::load(path, &Device::Cpu).with_context(|| {
+            format!(
+                "{} is neither a readable safetensors file nor a PyTorch zip checkpoint",
+                path.display()
+            )
+        })
+    }
+}
+
+/// What to do with one checkpoint key of an encoder.
+enum EncoderKey {
+    Use(String),
+    /// q, k or v of the split Hugging Face attention: (block, slot 0/1/2, "weight" | "bias").
+    SplitQkv(usize, usize, String),
+    KnownUnused,
+    Unknown,
+}
+
+fn classify_encoder_key(raw: &str) -> EncoderKey {
+    let mut k = raw;
+    loop {
+        let before = k;
+        for prefix in ["module.", "backbone.", "vjepa2."] {
+            k = k.strip_prefix(prefix).unwrap_or(k);
+        }
+        if k == before {
+            break;
+        }
+    }
+    if k == "pos_embed" || k.starts_with("predictor.") || k.starts_with("mask_token") {
+        return EncoderKey::KnownUnused;
+    }
+    if let Some(rest) = k.strip_prefix("encoder.") {
+        if let Some(rest) = rest.strip_prefix("embeddings.patch_embeddings.") {
+            return EncoderKey::Use(format!("patch_embed.{rest}"));
+        }
+        if let Some(rest) = rest.strip_prefix("layernorm.") {
+            return EncoderKey::Use(format!("norm.{rest}"));
+        }
+        if let Some(rest) = rest.strip_prefix("layer.") {
+            let Some((idx, tail)) = rest.split_once('.') else {
+                return EncoderKey::Unknown;
+            };
+            let Ok(i) = idx.parse::<usize>() else {
+                return EncoderKey::Unknown;
+            };
+            if let Some(t) = tail.strip_prefix("attention.") {
+                for (slot, name) in ["query.", "key.", "value."].into_iter().enumerate() {
+                    if let Some(param) = t.strip_prefix(name) {
+                        return EncoderKey::SplitQkv(i, slot, param.to_string());
+                    }
+                }
+                if let Some(param) = t.strip_prefix("proj.") {
+                    return EncoderKey::Use(format!("blocks.{i}.attn.proj.{param}"));
+                }
+                return EncoderKey::Unknown;
+            }
+            return EncoderKey::Use(format!("blocks.{i}.{tail}"));
+        }
+        return EncoderKey::Unknown;
+    }
+    if k.starts_with("patch_embed.") || k.starts_with("blocks.") || k.starts_with("norm.") {
+        return EncoderKey::Use(k.to_string());
+    }
+    EncoderKey::Unknown
+}
+
+/// Maps an encoder checkpoint in either layout onto the original key layout. Returns the tensors
+/// and the keys that were skipped as known-unused or unknown.
+pub fn canonicalize_encoder(
+    tensors: HashMap<String, Tensor>,
+) -> anyhow::Result<(HashMap<String, Tensor>, Vec<String>, Vec<String>)> {
+    let mut out = HashMap::new();
+    let mut split: BTreeMap<(usize, String), [Option<Tensor>; 3]> = BTreeMap::new();
+    let (mut unused, mut unknown) = (Vec::new(), Vec::new());
+    for (name, t) in tensors {
+        match classify_encoder_key(&name) {
+            EncoderKey::Use(k) => {
+                out.insert(k, t);
+            }
+            EncoderKey::SplitQkv(i, slot, param) => {
+                split.entry((i, param)).or_default()[slot] = Some(t);
+            }
+            EncoderKey::KnownUnused => unused.push(name),
+            EncoderKey::Unknown => unknown.push(name),
+        }
+    }
+    for ((i, param), parts) in split {
+        let key = format!("blocks.{i}.attn.qkv.{param}");
+        match parts {
+            [Some(q), Some(k), Some(v)] => {
+                out.insert(key, Tensor::cat(&[&q, &k, &v], 0)?);
+            }
+            _ => bail!("checkpoint has only part of query/key/value for {key}"),
+        }
+    }
+    unused.sort();
+    unknown.sort();
+    Ok((out, unused, unknown))
+}
+
+/// A VarBuilder backend that records which tensors a module asks for, at no memory cost.
+#[derive(Default)]
+struct ShapeProbe {
+    seen: Mutex<Vec<(String, Vec<usize>)>>,
+}
+
+impl SimpleBackend for ShapeProbe {
+    fn get(&self, s: Shape, name: &str, _h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+        self.seen.lock().unwrap().push((name.to_string(), s.dims().to_vec()));
+        Tensor::zeros((), dtype, dev)?.broadcast_as(s)
+    }
+    fn get_unchecked(&self, name: &str, _dtype: DType, _dev: &Device) -> candle_core::Result<Tensor> {
+        candle_core::bail!("shape probe cannot serve unshaped tensor {name}")
+    }
+    fn contains_tensor(&self, _name: &str) -> bool {
+        true
+    }
+}
+
+/// The (name, shape) of every tensor that `build` requests, in request order.
+pub fn expected_shapes<T>(
+    build: impl FnOnce(VarBuilder) -> candle_core::Result<T>,
+) -> anyhow::Result<Vec<(String, Vec<usize>)>> {
+    let probe = std::sync::Arc::new(ShapeProbe::default());
+    struct Shared(std::sync::Arc<ShapeProbe>);
+    impl SimpleBackend for Shared {
+        fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+            self.0.get(s, name, h, dtype, dev)
+        }
+        fn get_unchecked(&self, name: &str, dtype: DType, dev: &Device) -> candle_core::Result<Tensor> {
+            self.0.get_unchecked(name, dtype, dev)
+        }
+        fn contains_tensor(&self, name: &str) -> bool {
+            self.0.contains_tensor(name)
+        }
+    }
+    let backend: Box<dyn SimpleBackend> = Box::new(Shared(probe.clone()));
+    let vb = VarBuilder::from_backend(backend, DType::F32, Device::Cpu);
+    build(vb)?;
+    let seen = probe.seen.lock().unwrap().clone();
+    Ok(seen)
+}
+
+/// Fails, listing every missing and every mis-shaped key, unless `tensors` holds all of `expected`.
+pub fn check_tensors(
+    component: &str,
+    source: &Path,
+    expected: &[(String, Vec<usize>)],
+    tensors: &HashMap<String, Tensor>,
+) -> anyhow::Result<()> {
+    let mut missing = Vec::new();
+    let mut misshaped = Vec::new();
+    for (name, shape) in expected {
+        match tensors.get(name) {
+            None => missing.push(name.clone()),
+            Some(t) if t.dims() != shape.as_slice() => {
+                misshaped.push(format!("{name}: file has {:?}, config expects {:?}", t.dims(), shape))
+            }
+            Some(_) => {}
+        }
+    }
+    if missing.is_empty() && misshaped.is_empty() {
+        return Ok(());
+    }
+    let mut msg = format!(
+        "{component} weights in {} do not match the model config",
+        source.display()
+    );
+    if !missing.is_empty() {
+        msg.push_str(&format!("\n  missing keys ({}): {}", missing.len(), missing.join(", ")));
+    }
+    if !misshaped.is_empty() {
+        msg.push_str(&format!(
+            "\n  mis-shaped keys ({}):\n    {}",
+            misshaped.len(),
+            misshaped.join("\n    ")
+        ));
+    }
+    bail!(msg)
+}
+
+/// Loads a component's tensors from `path`, checks them against what `build` requests, and builds it
+/// from plain (frozen) tensors. Keys that the module does not use are logged.
+pub fn load_component<T>(
+    component: &str,
+    path: &Path,
+    tensors: HashMap<String, Tensor>,
+    device: &Device,
+    build: impl Fn(VarBuilder) -> candle_core::Result<T>,
+) -> anyhow::Result<T> {
+    let expected = expected_shapes(&build)?;
+    check_tensors(component, path, &expected, &tensors)?;
+    let wanted: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
+    let mut extra: Vec<&String> = tensors.keys().filter(|k| !wanted.contains(k.as_str())).collect();
+    if !extra.is_empty() {
+        extra.sort();
+        tracing::warn!(component, file = %path.display(), "ignoring {} keys the model does not use: {:?}", extra.len(), extra);
+    }
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    Ok(build(vb).with_context(|| format!("building {component} from {}", path.display()))?)
+}
+
+/// Reads an encoder checkpoint in any supported layout and returns tensors in the original layout.
+pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tensor>> {
+    let raw = read_tensors(path, Some("encoder"))?;
+    let (tensors, unused, unknown) = canonicalize_encoder(raw)?;
+    if !unused.is_empty() {
+        tracing::info!(file = %path.display(), "skipping known unused encoder keys: {:?}", unused);
+    }
+    if !unknown.is_empty() {
+        tracing::warn!(file = %path.display(), "ignoring {} unrecognised encoder keys: {:?}", unknown.len(), unknown);
+    }
+    Ok(tensors)
+}

@@ -1,0 +1,118 @@
+//! `surgwam summary`: what a model config builds, its parameter counts, and optional timings.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+
+use crate::model::{param_count, Decoder, Encoder, ModelConfig, Predictor, RolloutMode};
+
+pub struct ParamCounts {
+    pub encoder: usize,
+    pub predictor_chunked: usize,
+    pub predictor_oneshot: usize,
+    pub decoder: usize,
+}
+
+pub fn param_counts(cfg: &ModelConfig) -> anyhow::Result<ParamCounts> {
+    let pred = |mode| param_count(|vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb));
+    Ok(ParamCounts {
+        encoder: param_count(|vb| Encoder::new(&cfg.encoder, vb))?,
+        predictor_chunked: pred(RolloutMode::Chunked)?,
+        predictor_oneshot: pred(RolloutMode::Oneshot)?,
+        decoder: param_count(|vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb))?,
+    })
+}
+
+pub fn describe(cfg: &ModelConfig) -> anyhow::Result<String> {
+    let c = param_counts(cfg)?;
+    let e = &cfg.encoder;
+    let r = &cfg.rollout;
+    let m = |n: usize| format!("{:.2}M", n as f64 / 1e6);
+    Ok(format!(
+        "preset {preset}\n\
+         input {s}x{s}, patch {p}, tubelet {t}, grid {g}x{g} = {n} tokens per step, causal rule {rule:?}\n\
+         encoder   ViT width {w}, {l} blocks, {h} heads, MLP {mlp}, mid-layer tap after block {mid} (0-based): {pe} params\n\
+         predictor width {pw}, {pl} temporal-spatial layers: chunked {pc}, one-shot {po} params\n\
+         decoder   width {dw}, {dl} blocks: {pd} params\n\
+         rollout   history {k}, chunk {c}, horizon {hz} ({chunks} chunks)",
+        preset = cfg.preset,
+        s = e.image_size,
+        p = e.patch_size,
+        t = e.tubelet_size,
+        g = e.grid_side(),
+        n = e.tokens_per_grid(),
+        rule = cfg.causal_rule,
+        w = e.hidden_size,
+        l = e.num_layers,
+        h = e.num_heads,
+        mlp = e.mlp_hidden_size,
+        mid = e.mid_layer,
+        pe = m(c.encoder),
+        pw = cfg.predictor.hidden_size,
+        pl = cfg.predictor.num_layers,
+        pc = m(c.predictor_chunked),
+        po = m(c.predictor_oneshot),
+        dw = cfg.decoder.hidden_size,
+        dl = cfg.decoder.num_layers,
+        pd = m(c.decoder),
+        k = r.history,
+        c = r.chunk,
+        hz = r.horizon,
+        chunks = r.horizon / r.chunk,
+    ))
+}
+
+fn median_secs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
+    f()?; // warm-up
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    times.sort_by(|a, b| a.total_cmp(b));
+    Ok(times[runs / 2])
+}
+
+/// Rough forward timings of a randomly initialised model (the benchmark harness is the real tool).
+pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
+    let dev = Device::Cpu;
+    let (model, _vars) = crate::model::WorldModel::random(cfg, &dev)?;
+    let e = &cfg.encoder;
+    let k = cfg.rollout.history;
+    let frames = Tensor::rand(0f32, 1f32, (1, k, 3, e.image_size, e.image_size), &dev)?;
+    let points = Tensor::rand(0f32, 1f32, (1, k, 2), &dev)?;
+    let clip = Tensor::randn(0f32, 1f32, (1, 3, e.tubelet_size, e.image_size, e.image_size), &dev)?;
+    let one_step = median_secs(runs, || Ok(model.encoder.forward(&clip).map(|_| ())?))?;
+    let history = median_secs(runs, || Ok(model.encode_history(&frames, &points).map(|_| ())?))?;
+    let state = model.encode_history(&frames, &points)?;
+    let chunk = median_secs(runs, || {
+        Ok(model.predictor(RolloutMode::Chunked)?.forward(&state).map(|_| ())?)
+    })?;
+    let decode = median_secs(runs, || {
+        Ok(model
+            .decoder
+            .forward(&state.narrow_steps(k - 1, 1)?.grids()?.squeeze(1)?)
+            .map(|_| ())?)
+    })?;
+    let total = median_secs(runs, || {
+        Ok(model
+            .forecast(&frames, &points, RolloutMode::Chunked, cfg.rollout.horizon, true)
+            .map(|_| ())?)
+    })?;
+    Ok(format!(
+        "median of {runs} runs, {} rayon threads, random weights:\n\
+         encoder, one history step (1 clip):     {:.4} s\n\
+         encoder, {k} history steps (one batch):  {:.4} s\n\
+         predictor, one chunk:                   {:.4} s\n\
+         decoder, one frame:                     {:.4} s\n\
+         forecast, {} steps chunked + decode:    {:.4} s",
+        candle_core::utils::get_num_threads(),
+        one_step,
+        history,
+        chunk,
+        decode,
+        cfg.rollout.horizon,
+        total
+    ))
+}
