@@ -37,6 +37,16 @@ enum Command {
         time: bool,
         #[arg(long, default_value_t = 5)]
         runs: usize,
+        /// Print the config as TOML (the format of a bundle's config.toml) instead of the summary.
+        #[arg(long)]
+        toml: bool,
+    },
+    /// Write a synthetic surgical benchmark in the SurgWMBench layout.
+    Synth(surgwam::data::cli::SynthArgs),
+    /// Dataset tools (check, ...).
+    Data {
+        #[command(subcommand)]
+        command: surgwam::data::cli::DataCommand,
     },
 }
 
@@ -74,17 +84,24 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             preset,
             config,
             time,
+            toml: print_toml,
             runs,
         } => {
             let cfg = match config {
                 Some(p) => ModelConfig::from_toml_str(&std::fs::read_to_string(&p)?)?,
                 None => ModelConfig::preset(&preset)?,
             };
+            if print_toml {
+                print!("{}", cfg.to_toml_string()?);
+                return Ok(());
+            }
             println!("{}", surgwam::summary::describe(&cfg)?);
             if time {
                 println!("{}", surgwam::summary::time_forward(&cfg, runs.max(1))?);
             }
             Ok(())
         }
+        Command::Synth(args) => surgwam::data::cli::run_synth(args),
+        Command::Data { command } => surgwam::data::cli::run_data(command),
     }
 }

@@ -1,0 +1,3 @@
+//! SurgWMBench-layout data: reader, checker, synthetic benchmark, latent cache.
+
+pub mod cli;

@@ -1,0 +1,318 @@
+//! Model-level behaviour: rollout window rule, residual priors, gradient flow, fused vs
+//! differentiable kernels, and the closed latent state.
+
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::VarMap;
+use surgwam::model::state::{slide_window, LatentState};
+use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
+
+fn set_zero(vars: &VarMap, name: &str) {
+    let data = vars.data().lock().unwrap();
+    let var: &Var = data.get(name).unwrap_or_else(|| panic!("no variable {name}"));
+    var.set(&var.zeros_like().unwrap()).unwrap();
+}
+
+fn history(cfg: &ModelConfig, batch: usize) -> (Tensor, Tensor) {
+    let dev = Device::Cpu;
+    let e = &cfg.encoder;
+    let k = cfg.rollout.history;
+    let frames = Tensor::rand(0f32, 1f32, (batch, k, 3, e.image_size, e.image_size), &dev).unwrap();
+    // A point moving with constant velocity (0.01, -0.02) per step, plus a kink at the last step.
+    let mut pts = Vec::new();
+    for _ in 0..batch {
+        for t in 0..k {
+            pts.push(0.3 + 0.01 * t as f32);
+            pts.push(0.6 - 0.02 * t as f32 + if t == k - 1 { 0.005 } else { 0.0 });
+        }
+    }
+    (frames, Tensor::from_vec(pts, (batch, k, 2), &dev).unwrap())
+}
+
+fn vec2(t: &Tensor) -> Vec<Vec<f32>> {
+    t.squeeze(0).unwrap().to_vec2::<f32>().unwrap()
+}
+
+#[test]
+fn window_rule_drops_oldest_and_appends_predictions() {
+    let dev = Device::Cpu;
+    let state = |vals: &[f32]| {
+        let s = vals.len();
+        let g = Tensor::from_vec(vals.to_vec(), (1, s, 1, 1), &dev).unwrap();
+        LatentState {
+            mid: g.clone(),
+            last: (g.clone() * 10.0).unwrap(),
+            points: g.reshape((1, s, 1)).unwrap().repeat((1, 1, 2)).unwrap(),
+        }
+    };
+    let window = state(&[1., 2., 3., 4., 5.]);
+    let pred = state(&[6., 7., 8.]);
+    let next = slide_window(&window, &pred).unwrap();
+    let mid: Vec<f32> = next.mid.flatten_all().unwrap().to_vec1().unwrap();
+    let last: Vec<f32> = next.last.flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(mid, vec![4., 5., 6., 7., 8.]);
+    assert_eq!(last, vec![40., 50., 60., 70., 80.]);
+    assert_eq!(next.points.dims(), &[1, 5, 2]);
+}
+
+#[test]
+fn zero_residuals_give_latest_latent_and_constant_velocity_over_the_whole_rollout() {
+    let cfg = ModelConfig::tiny();
+    let (model, vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+    for m in [&vars.chunked, &vars.oneshot] {
+        for name in [
+            "traj_head.mlp.fc2.weight",
+            "traj_head.mlp.fc2.bias",
+            "visual_head.out.weight",
+            "visual_head.out.bias",
+        ] {
+            set_zero(m, name);
+        }
+    }
+    let (frames, points) = history(&cfg, 1);
+    let latest = model
+        .encode_history(&frames, &points)
+        .unwrap()
+        .narrow_steps(4, 1)
+        .unwrap();
+    let p = vec2(&points);
+    let (p5, v) = (&p[4], [p[4][0] - p[3][0], p[4][1] - p[3][1]]);
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        let f = model.forecast(&frames, &points, mode, 15, false).unwrap();
+        let pred = vec2(f.points());
+        assert_eq!(pred.len(), 15);
+        for (j, q) in pred.iter().enumerate() {
+            let j1 = (j + 1) as f32;
+            assert!((q[0] - (p5[0] + j1 * v[0])).abs() < 1e-5, "{mode:?} step {j1}: {q:?}");
+            assert!((q[1] - (p5[1] + j1 * v[1])).abs() < 1e-5, "{mode:?} step {j1}: {q:?}");
+        }
+        for j in 0..15 {
+            let step = f.latents.narrow_steps(j, 1).unwrap();
+            let d = step
+                .grids()
+                .unwrap()
+                .sub(&latest.grids().unwrap())
+                .unwrap()
+                .abs()
+                .unwrap()
+                .max_all()
+                .unwrap();
+            assert!(d.to_scalar::<f32>().unwrap() < 1e-6, "{mode:?}: step {j} latent moved");
+        }
+    }
+}
+
+#[test]
+fn rollout_shapes_and_horizon_rule() {
+    let cfg = ModelConfig::tiny();
+    let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+    let (frames, points) = history(&cfg, 2);
+    let n = cfg.encoder.tokens_per_grid();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        for horizon in [3, 9, 15] {
+            let f = model.forecast(&frames, &points, mode, horizon, true).unwrap();
+            assert_eq!(f.latents.mid.dims(), &[2, horizon, n, cfg.encoder.hidden_size]);
+            assert_eq!(f.points().dims(), &[2, horizon, 2]);
+            let img = f.frames.unwrap();
+            assert_eq!(img.dims(), &[2, horizon, 3, 128, 128]);
+            let (lo, hi) = (
+                img.min_all().unwrap().to_scalar::<f32>().unwrap(),
+                img.max_all().unwrap().to_scalar::<f32>().unwrap(),
+            );
+            assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi));
+        }
+        for bad in [0, 4, 18] {
+            let err = model.forecast(&frames, &points, mode, bad, false).unwrap_err();
+            assert!(format!("{err:#}").contains("horizon"), "{err:#}");
+        }
+    }
+}
+
+#[test]
+fn chunked_rollout_feeds_predictions_back() {
+    // The second chunk must depend on the first chunk's predictions: perturbing the predictor's
+    // visual head changes chunk 2 through the fed-back latents, not just chunk 1.
+    let cfg = ModelConfig::tiny();
+    let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+    let (frames, points) = history(&cfg, 1);
+    let h = model.encode_history(&frames, &points).unwrap();
+    let p = model.predictor(RolloutMode::Chunked).unwrap();
+    let full = surgwam::model::rollout::rollout(p, &cfg.rollout, &h, 6).unwrap();
+    let first = p.forward(&h).unwrap();
+    let second = p.forward(&slide_window(&h, &first).unwrap()).unwrap();
+    let manual = LatentState::cat_steps(&[&first, &second]).unwrap();
+    let d = full
+        .grids()
+        .unwrap()
+        .sub(&manual.grids().unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+    let dp = full
+        .points
+        .sub(&manual.points)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert!(dp.to_scalar::<f32>().unwrap() < 1e-6);
+}
+
+fn assert_all_grads_nonzero(label: &str, vars: &VarMap, grads: &candle_core::backprop::GradStore) {
+    let data = vars.data().lock().unwrap();
+    assert!(!data.is_empty(), "{label}: no variables");
+    let mut bad = Vec::new();
+    for (name, var) in data.iter() {
+        match grads.get(var.as_tensor()) {
+            None => bad.push(format!("{name}: no gradient")),
+            Some(g) => {
+                let s = g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap();
+                if !(s > 0.0 && s.is_finite()) {
+                    bad.push(format!("{name}: gradient sum {s}"));
+                }
+            }
+        }
+    }
+    assert!(
+        bad.is_empty(),
+        "{label}: {} of {} variables get no gradient:\n{}",
+        bad.len(),
+        data.len(),
+        bad.join("\n")
+    );
+}
+
+#[test]
+fn every_predictor_and_decoder_variable_gets_a_gradient() {
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let (model, vars) = WorldModel::random(&cfg, &dev).unwrap();
+    let (frames, points) = history(&cfg, 1);
+    // Frozen encoder: its outputs are plain tensors.
+    let h = model.encode_history(&frames, &points).unwrap().detach();
+    for (mode, m) in [
+        (RolloutMode::Chunked, &vars.chunked),
+        (RolloutMode::Oneshot, &vars.oneshot),
+    ] {
+        let pred = model.predictor(mode).unwrap().forward(&h).unwrap();
+        let target = Tensor::randn(0f32, 1f32, pred.mid.dims(), &dev).unwrap();
+        let img = model.decoder.decode_steps(&pred.grids().unwrap()).unwrap();
+        let loss = (surgwam::model::layers::mse(&pred.mid, &target).unwrap()
+            + surgwam::model::layers::mse(&img, &img.ones_like().unwrap()).unwrap()
+            + pred.points.sqr().unwrap().mean_all().unwrap())
+        .unwrap();
+        let grads = loss.backward().unwrap();
+        assert_all_grads_nonzero(mode.as_str(), m, &grads);
+        assert_all_grads_nonzero("decoder", &vars.decoder, &grads);
+    }
+}
+
+#[test]
+fn every_encoder_variable_gets_a_gradient_in_autoencoder_training() {
+    let cfg = ModelConfig::tiny();
+    let (model, vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+    let (frames, points) = history(&cfg, 1);
+    let h = model.encode_history(&frames, &points).unwrap();
+    let recon = model.decoder.decode_steps(&h.grids().unwrap()).unwrap();
+    let loss = surgwam::model::layers::mse(&recon, &frames).unwrap();
+    let grads = loss.backward().unwrap();
+    assert_all_grads_nonzero("encoder", &vars.encoder, &grads);
+    assert_all_grads_nonzero("decoder", &vars.decoder, &grads);
+}
+
+#[test]
+fn fused_inference_kernels_agree_with_differentiable_ones() {
+    // The same weights, once as Vars (tracked: differentiable LayerNorm and softmax) and once as plain
+    // tensors (untracked: candle's fused kernels).
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let (tracked, vars) = WorldModel::random(&cfg, &dev).unwrap();
+    let plain = |m: &VarMap| {
+        let ts = m
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect();
+        candle_nn::VarBuilder::from_tensors(ts, DType::F32, &dev)
+    };
+    let frozen = WorldModel::build(
+        &cfg,
+        plain(&vars.encoder),
+        plain(&vars.decoder),
+        Some(plain(&vars.chunked)),
+        None,
+    )
+    .unwrap();
+    let (frames, points) = history(&cfg, 1);
+    let a = tracked
+        .forecast(&frames, &points, RolloutMode::Chunked, 6, true)
+        .unwrap();
+    let b = frozen
+        .forecast(&frames, &points, RolloutMode::Chunked, 6, true)
+        .unwrap();
+    assert!(a.latents.mid.track_op() && !b.latents.mid.track_op());
+    let d = a
+        .latents
+        .grids()
+        .unwrap()
+        .sub(&b.latents.grids().unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert!(d.to_scalar::<f32>().unwrap() < 1e-4, "latents differ by {d}");
+    let di = a
+        .frames
+        .unwrap()
+        .sub(&b.frames.unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap();
+    assert!(di.to_scalar::<f32>().unwrap() < 1e-4, "frames differ by {di}");
+}
+
+#[test]
+fn bundle_round_trip_and_missing_predictor() {
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let (model, vars) = WorldModel::random(&cfg, &dev).unwrap();
+    let dir = std::env::temp_dir().join(format!("surgwam-bundle-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("config.toml"), cfg.to_toml_string().unwrap()).unwrap();
+    vars.encoder.save(dir.join("encoder.safetensors")).unwrap();
+    vars.decoder.save(dir.join("decoder.safetensors")).unwrap();
+    vars.chunked.save(dir.join("predictor_chunked.safetensors")).unwrap();
+    let loaded = WorldModel::load(&dir, None, &dev).unwrap();
+    assert_eq!(loaded.weights_sha256.len(), 3);
+    let (frames, points) = history(&cfg, 1);
+    let a = model
+        .forecast(&frames, &points, RolloutMode::Chunked, 3, false)
+        .unwrap();
+    let b = loaded
+        .forecast(&frames, &points, RolloutMode::Chunked, 3, false)
+        .unwrap();
+    let d = a
+        .points()
+        .sub(b.points())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(d < 1e-5);
+    let err = loaded
+        .forecast(&frames, &points, RolloutMode::Oneshot, 3, false)
+        .unwrap_err();
+    assert!(format!("{err:#}").contains("no oneshot predictor"));
+    std::fs::remove_dir_all(&dir).ok();
+}
