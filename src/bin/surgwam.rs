@@ -4,6 +4,8 @@ use std::path::PathBuf;
 
 use clap::{Parser, Subcommand};
 use surgwam::model::ModelConfig;
+use surgwam::server::args::LogFormat;
+use surgwam::server::ServeArgs;
 
 #[derive(Parser)]
 #[command(
@@ -12,18 +14,17 @@ use surgwam::model::ModelConfig;
     about = "Surgical world-action model: joint visual and trajectory forecasting"
 )]
 struct Cli {
+    /// Log format: text for people, json for log collectors.
+    #[arg(long, global = true, env = "SURGWAM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    log_format: LogFormat,
     #[command(subcommand)]
     command: Command,
 }
 
 #[derive(Subcommand)]
 enum Command {
-    /// Serve the model over HTTP (the HTTP layer is not built yet: prints the model summary).
-    Serve {
-        /// Model bundle directory: config.toml plus safetensors weights.
-        #[arg(long, env = "SURGWAM_WEIGHTS", default_value = "weights")]
-        weights: PathBuf,
-    },
+    /// Serve the model over HTTP: POST /forecast, GET /health, /info, /metrics, /openapi.yaml.
+    Serve(ServeArgs),
     /// Print a model configuration, its parameter counts and, with --time, forward timings.
     Summary {
         /// Preset name (tiny, surgmotion-vitl).
@@ -51,10 +52,16 @@ enum Command {
 }
 
 fn main() {
-    tracing_subscriber::fmt()
-        .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
-        .init();
-    if let Err(err) = run(Cli::parse()) {
+    let cli = Cli::parse();
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
+    let logs = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match cli.log_format {
+        LogFormat::Text => logs.init(),
+        LogFormat::Json => logs.json().init(),
+    }
+    if let Err(err) = run(cli) {
         eprintln!("error: {err:#}");
         std::process::exit(1);
     }
@@ -62,24 +69,7 @@ fn main() {
 
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Serve { weights } => {
-            let cfg_path = weights.join(surgwam::model::bundle::CONFIG);
-            let cfg = ModelConfig::from_toml_str(
-                &std::fs::read_to_string(&cfg_path)
-                    .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", cfg_path.display()))?,
-            )?;
-            println!("{}", surgwam::summary::describe(&cfg)?);
-            match surgwam::model::WorldModel::load(&weights, None, &candle_core::Device::Cpu) {
-                Ok(model) => {
-                    for (file, hash) in &model.weights_sha256 {
-                        println!("weights {file} sha256 {hash}");
-                    }
-                }
-                Err(err) => println!("\nno trained weights loaded from {}: {err:#}", weights.display()),
-            }
-            println!("\nThe HTTP service is not implemented yet; this command prints the model summary until it is.");
-            Ok(())
-        }
+        Command::Serve(args) => surgwam::server::run(args),
         Command::Summary {
             preset,
             config,

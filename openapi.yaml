@@ -1,0 +1,241 @@
+openapi: 3.0.3
+info:
+  title: surgwam forecast service
+  version: 0.1.0
+  description: |
+    Joint visual-state and instrument-trajectory forecasting (Towards Surgical World-Action Modeling).
+    From five past endoscopic frames and the five matching instrument points, POST /forecast runs the
+    model's rollout (five chunks of three by default) and returns the predicted trajectory and frames.
+    Every error has the same JSON shape, Error.
+servers:
+  - url: http://127.0.0.1:8080
+paths:
+  /forecast:
+    post:
+      summary: Forecast future frames and instrument points from five history frames and points.
+      operationId: forecast
+      requestBody:
+        required: true
+        content:
+          application/json:
+            schema:
+              $ref: '#/components/schemas/ForecastRequest'
+          multipart/form-data:
+            schema:
+              $ref: '#/components/schemas/ForecastMultipart'
+            encoding:
+              frame:
+                contentType: image/png, image/jpeg
+      responses:
+        '200':
+          description: The forecast.
+          headers:
+            x-queue-time-ms: {schema: {type: number}, description: Time waiting for the model.}
+            x-encode-time-ms: {schema: {type: number}, description: Encoder time of the batch.}
+            x-rollout-time-ms: {schema: {type: number}, description: Predictor rollout time of the batch.}
+            x-decode-time-ms: {schema: {type: number}, description: Decoder time of the batch.}
+            x-total-time-ms: {schema: {type: number}, description: Arrival to response.}
+            x-batch-size: {schema: {type: integer}, description: Requests run through the model together.}
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ForecastResponse'
+        '400': {$ref: '#/components/responses/Error'}
+        '401': {$ref: '#/components/responses/Error'}
+        '413': {$ref: '#/components/responses/Error'}
+        '415': {$ref: '#/components/responses/Error'}
+        '422': {$ref: '#/components/responses/Error'}
+        '429':
+          description: The request queue is full; retry after the given number of seconds.
+          headers:
+            Retry-After: {schema: {type: integer}}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+        '500': {$ref: '#/components/responses/Error'}
+        '504': {$ref: '#/components/responses/Error'}
+  /health:
+    get:
+      summary: Liveness of the service and its model worker (never needs a token).
+      operationId: health
+      responses:
+        '200':
+          description: Healthy.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [status]
+                properties:
+                  status: {type: string, enum: [ok]}
+        '503': {$ref: '#/components/responses/Error'}
+  /info:
+    get:
+      summary: The served model.
+      operationId: info
+      responses:
+        '200':
+          description: Model information.
+          content:
+            application/json:
+              schema:
+                $ref: '#/components/schemas/ModelInfo'
+        '401': {$ref: '#/components/responses/Error'}
+  /metrics:
+    get:
+      summary: Prometheus metrics (requests by route and status, stage latency histograms, queue depth, batch sizes).
+      operationId: metrics
+      responses:
+        '200':
+          description: Prometheus text exposition format.
+          content:
+            text/plain:
+              schema: {type: string}
+        '401': {$ref: '#/components/responses/Error'}
+  /openapi.yaml:
+    get:
+      summary: This document.
+      operationId: openapi
+      responses:
+        '200':
+          description: The OpenAPI document.
+          content:
+            application/yaml:
+              schema: {type: string}
+components:
+  responses:
+    Error:
+      description: An error; error_type says which kind.
+      content:
+        application/json:
+          schema: {$ref: '#/components/schemas/Error'}
+  schemas:
+    Error:
+      type: object
+      required: [error, error_type]
+      properties:
+        error: {type: string, description: What went wrong, for a person.}
+        error_type:
+          type: string
+          enum: [validation, empty, bad_request, unsupported_media_type, payload_too_large, overloaded, timeout, unauthorized, not_found, method_not_allowed, unhealthy, backend]
+    ForecastRequest:
+      type: object
+      additionalProperties: false
+      required: [frames, points]
+      properties:
+        frames:
+          type: array
+          minItems: 5
+          maxItems: 5
+          description: Five PNG or JPEG frames, base64 (a data URL prefix is accepted), oldest first, all of one size.
+          items: {type: string, format: byte}
+        points:
+          type: array
+          minItems: 5
+          maxItems: 5
+          description: The instrument point [x, y] of each frame, in that frame's pixels, origin top-left.
+          items:
+            type: array
+            minItems: 2
+            maxItems: 2
+            items: {type: number}
+        mode: {type: string, enum: [chunked, oneshot], default: chunked}
+        horizon: {type: integer, minimum: 3, maximum: 15, multipleOf: 3, default: 15}
+        return_frames: {type: boolean, default: true}
+        output_size:
+          type: string
+          enum: [model, input]
+          default: model
+          description: Frames at the model's resolution, or resized (bicubic) to the input frames' size.
+    ForecastMultipart:
+      type: object
+      required: [frame, points]
+      properties:
+        frame:
+          type: array
+          minItems: 5
+          maxItems: 5
+          description: Five `frame` file parts, oldest first.
+          items: {type: string, format: binary}
+        points: {type: string, description: 'JSON text, e.g. [[x,y],[x,y],[x,y],[x,y],[x,y]]'}
+        mode: {type: string, enum: [chunked, oneshot]}
+        horizon: {type: integer}
+        return_frames: {type: string, enum: ['true', 'false']}
+        output_size: {type: string, enum: [model, input]}
+    ModelIdentity:
+      type: object
+      required: [preset, weights_sha256, files, trained]
+      properties:
+        preset: {type: string}
+        weights_sha256: {type: string, nullable: true, description: sha256 over the weights files' sha256 values in file-name order; null for an untrained model.}
+        files:
+          type: array
+          items:
+            type: object
+            required: [file, sha256]
+            properties:
+              file: {type: string}
+              sha256: {type: string}
+        trained: {type: boolean, description: False when no trained weights were found and the model is randomly initialised.}
+    TrajectoryPoint:
+      type: object
+      required: [step, x, y, x_norm, y_norm]
+      properties:
+        step: {type: integer, description: 1-based future step.}
+        x: {type: number, description: Input-frame pixels.}
+        y: {type: number}
+        x_norm: {type: number, description: x / input width.}
+        y_norm: {type: number, description: y / input height.}
+    FrameOut:
+      type: object
+      required: [step, width, height, png_base64]
+      properties:
+        step: {type: integer}
+        width: {type: integer}
+        height: {type: integer}
+        png_base64: {type: string, format: byte}
+    Size:
+      type: object
+      required: [width, height]
+      properties:
+        width: {type: integer}
+        height: {type: integer}
+    TimingsMs:
+      type: object
+      required: [queue, encode, rollout, decode, total]
+      properties:
+        queue: {type: number}
+        encode: {type: number}
+        rollout: {type: number}
+        decode: {type: number}
+        total: {type: number}
+    ForecastResponse:
+      type: object
+      required: [model, mode, horizon, input_size, trajectory, batch_size, timings_ms]
+      properties:
+        model: {$ref: '#/components/schemas/ModelIdentity'}
+        mode: {type: string, enum: [chunked, oneshot]}
+        horizon: {type: integer}
+        input_size: {$ref: '#/components/schemas/Size'}
+        trajectory:
+          type: array
+          items: {$ref: '#/components/schemas/TrajectoryPoint'}
+        frames:
+          type: array
+          description: Absent when return_frames is false.
+          items: {$ref: '#/components/schemas/FrameOut'}
+        batch_size: {type: integer}
+        timings_ms: {$ref: '#/components/schemas/TimingsMs'}
+    ModelInfo:
+      type: object
+      required: [model, input_size, history, chunk, horizon, modes, max_batch_size]
+      properties:
+        model: {$ref: '#/components/schemas/ModelIdentity'}
+        input_size: {type: integer, description: Side of the square model input, in pixels.}
+        history: {type: integer}
+        chunk: {type: integer}
+        horizon: {type: integer}
+        modes:
+          type: array
+          items: {type: string}
+        max_batch_size: {type: integer}

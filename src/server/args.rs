@@ -1,0 +1,44 @@
+//! `surgwam serve` flags; each can also come from an environment variable.
+
+use std::path::PathBuf;
+
+use clap::{Args, ValueEnum};
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct ServeArgs {
+    /// Model bundle directory: config.toml plus safetensors weights.
+    #[arg(long, env = "SURGWAM_WEIGHTS", default_value = "weights")]
+    pub weights: PathBuf,
+    /// Encoder weights to use instead of the bundle's (e.g. SurgMotion-vitl.pt).
+    #[arg(long, env = "SURGWAM_ENCODER_WEIGHTS")]
+    pub encoder_weights: Option<PathBuf>,
+    #[arg(long, env = "SURGWAM_HOST", default_value = "127.0.0.1")]
+    pub host: String,
+    /// 0 picks a free port (it is logged).
+    #[arg(long, env = "SURGWAM_PORT", default_value_t = 8080)]
+    pub port: u16,
+    /// Largest number of requests run through the model together.
+    #[arg(long, env = "SURGWAM_MAX_BATCH_SIZE", default_value_t = 4)]
+    pub max_batch_size: usize,
+    /// How long the batcher waits for more requests after the first, in milliseconds.
+    #[arg(long, env = "SURGWAM_MAX_BATCH_WAIT_MS", default_value_t = 5)]
+    pub max_batch_wait_ms: u64,
+    /// Requests that may wait for the model; beyond this the server answers 429 at once.
+    #[arg(long, env = "SURGWAM_QUEUE_CAPACITY", default_value_t = 32)]
+    pub queue_capacity: usize,
+    /// Per-request limit, in seconds, from arrival to answer.
+    #[arg(long, env = "SURGWAM_REQUEST_TIMEOUT_S", default_value_t = 60.0)]
+    pub request_timeout_s: f64,
+    /// Largest accepted request body, in bytes.
+    #[arg(long, env = "SURGWAM_MAX_BODY_BYTES", default_value_t = 32 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Require `Authorization: Bearer <key>` on every route but /health.
+    #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+}

@@ -1,0 +1,235 @@
+//! Routes, handlers and middleware.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use axum::body::Body;
+use axum::extract::{DefaultBodyLimit, FromRequest, MatchedPath, Multipart, Request, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::middleware::{self, Next};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use metrics_exporter_prometheus::PrometheusHandle;
+use serde::Serialize;
+use tower_http::catch_panic::CatchPanicLayer;
+
+use super::error::ApiError;
+use super::input::{self, InputSpec};
+use super::output::{self, ModelIdentity};
+use super::queue::Queue;
+
+/// The OpenAPI document, the same file as openapi.yaml at the repository root.
+pub const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
+
+/// (method, path) of every route; tests hold openapi.yaml to this list.
+pub const ROUTES: [(&str, &str); 5] = [
+    ("post", "/forecast"),
+    ("get", "/health"),
+    ("get", "/info"),
+    ("get", "/metrics"),
+    ("get", "/openapi.yaml"),
+];
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelInfo {
+    pub model: ModelIdentity,
+    /// Side of the square model input and output frames, in pixels.
+    pub input_size: usize,
+    pub history: usize,
+    pub chunk: usize,
+    pub horizon: usize,
+    pub modes: Vec<String>,
+    pub max_batch_size: usize,
+}
+
+pub struct AppState {
+    pub queue: Queue,
+    pub spec: InputSpec,
+    pub info: ModelInfo,
+    pub api_key: Option<String>,
+    pub request_timeout: Duration,
+    pub max_body_bytes: usize,
+    pub worker_alive: Arc<AtomicBool>,
+    pub metrics: PrometheusHandle,
+}
+
+pub fn router(state: Arc<AppState>) -> Router {
+    let max_body = state.max_body_bytes;
+    Router::new()
+        .route("/forecast", post(forecast))
+        .route("/health", get(health))
+        .route("/info", get(info))
+        .route("/metrics", get(metrics_text))
+        .route("/openapi.yaml", get(openapi))
+        .fallback(|| async { ApiError::not_found("no such route; see GET /openapi.yaml") })
+        .method_not_allowed_fallback(|| async { ApiError::method_not_allowed() })
+        .layer(middleware::from_fn_with_state(state.clone(), auth))
+        .layer(middleware::from_fn(track))
+        .layer(DefaultBodyLimit::max(max_body))
+        .layer(CatchPanicLayer::custom(|_| {
+            ApiError::backend("internal error: a handler panicked").into_response()
+        }))
+        .with_state(state)
+}
+
+async fn track(req: Request, next: Next) -> Response {
+    let route = req
+        .extensions()
+        .get::<MatchedPath>()
+        .map(|p| p.as_str().to_owned())
+        .unwrap_or_else(|| "unmatched".into());
+    let start = Instant::now();
+    let res = next.run(req).await;
+    let status = res.status().as_u16().to_string();
+    metrics::counter!("surgwam_requests_total", "route" => route.clone(), "status" => status).increment(1);
+    metrics::histogram!("surgwam_request_seconds", "route" => route).record(start.elapsed().as_secs_f64());
+    res
+}
+
+async fn auth(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
+    if let Some(key) = &st.api_key {
+        let public = req.uri().path() == "/health";
+        let ok = req
+            .headers()
+            .get(header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok())
+            .and_then(|v| v.strip_prefix("Bearer "))
+            .is_some_and(|token| constant_time_eq(token.as_bytes(), key.as_bytes()));
+        if !public && !ok {
+            return ApiError::unauthorized().into_response();
+        }
+    }
+    next.run(req).await
+}
+
+fn constant_time_eq(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+async fn health(State(st): State<Arc<AppState>>) -> Response {
+    if st.worker_alive.load(Ordering::SeqCst) {
+        Json(serde_json::json!({"status": "ok"})).into_response()
+    } else {
+        ApiError::unhealthy("the model worker has stopped").into_response()
+    }
+}
+
+async fn info(State(st): State<Arc<AppState>>) -> Json<ModelInfo> {
+    Json(st.info.clone())
+}
+
+async fn metrics_text(State(st): State<Arc<AppState>>) -> Response {
+    metrics::gauge!("surgwam_queue_depth").set(st.queue.depth() as f64);
+    (
+        [(header::CONTENT_TYPE, "text/plain; version=0.0.4")],
+        st.metrics.render(),
+    )
+        .into_response()
+}
+
+async fn openapi() -> Response {
+    ([(header::CONTENT_TYPE, "application/yaml")], OPENAPI_YAML).into_response()
+}
+
+async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<axum::body::Bytes, ApiError> {
+    let declared = headers
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<usize>().ok());
+    if declared.is_some_and(|n| n > limit) {
+        return Err(ApiError::payload_too_large(limit));
+    }
+    axum::body::to_bytes(body, limit).await.map_err(|e| {
+        let text = format!("{e:#}");
+        if text.contains("length limit") {
+            ApiError::payload_too_large(limit)
+        } else {
+            ApiError::bad_request(format!("could not read the request body: {text}"))
+        }
+    })
+}
+
+async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
+    let arrived = Instant::now();
+    let content_type = req
+        .headers()
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .unwrap_or("")
+        .to_ascii_lowercase();
+    let raw = if content_type.starts_with("application/json") {
+        let (parts, body) = req.into_parts();
+        let bytes = read_body(body, &parts.headers, st.max_body_bytes).await?;
+        input::parse_json(&bytes, &st.spec)?
+    } else if content_type.starts_with("multipart/form-data") {
+        let mp = Multipart::from_request(req, &())
+            .await
+            .map_err(|e| ApiError::bad_request(format!("bad multipart request: {}", e.body_text())))?;
+        input::parse_multipart(mp, &st.spec).await?
+    } else {
+        let (parts, body) = req.into_parts();
+        let bytes = read_body(body, &parts.headers, st.max_body_bytes).await?;
+        if bytes.is_empty() {
+            return Err(ApiError::empty(
+                "request body is empty; send application/json or multipart/form-data",
+            ));
+        }
+        let shown = if content_type.is_empty() {
+            "none".to_string()
+        } else {
+            content_type
+        };
+        return Err(ApiError::unsupported_media_type(format!(
+            "content type {shown} is not accepted; send application/json or multipart/form-data"
+        )));
+    };
+
+    let spec = st.spec.clone();
+    let input = tokio::task::spawn_blocking(move || input::build(&spec, raw))
+        .await
+        .map_err(|_| ApiError::backend("input decoding task failed"))??;
+    let rx = st.queue.submit(input.clone())?;
+    let out = match tokio::time::timeout(st.request_timeout.saturating_sub(arrived.elapsed()), rx).await {
+        Err(_) => return Err(ApiError::timeout(st.request_timeout.as_secs_f64())),
+        Ok(Err(_)) => return Err(ApiError::backend("the model worker dropped the request")),
+        Ok(Ok(result)) => result?,
+    };
+    let identity = st.info.model.clone();
+    let (out, mut response) = tokio::task::spawn_blocking(move || {
+        let r = output::build_response(&identity, &input, &out);
+        (out, r)
+    })
+    .await
+    .map_err(|_| ApiError::backend("response encoding task failed"))?;
+    let response = response
+        .as_mut()
+        .map_err(|e| ApiError::backend(format!("could not encode the response: {e:#}")))?;
+    let total_ms = arrived.elapsed().as_secs_f64() * 1e3;
+    response.timings_ms = output::timings_ms(&out.timings, total_ms);
+    for (stage, ms) in [
+        ("queue", out.timings.queue_ms),
+        ("encode", out.timings.encode_ms),
+        ("rollout", out.timings.rollout_ms),
+        ("decode", out.timings.decode_ms),
+        ("total", total_ms),
+    ] {
+        metrics::histogram!("surgwam_stage_seconds", "stage" => stage).record(ms / 1e3);
+    }
+    let mut res = (StatusCode::OK, Json(&*response)).into_response();
+    let headers = res.headers_mut();
+    for (name, ms) in [
+        ("x-queue-time-ms", out.timings.queue_ms),
+        ("x-encode-time-ms", out.timings.encode_ms),
+        ("x-rollout-time-ms", out.timings.rollout_ms),
+        ("x-decode-time-ms", out.timings.decode_ms),
+        ("x-total-time-ms", total_ms),
+    ] {
+        if let Ok(v) = HeaderValue::from_str(&format!("{ms:.2}")) {
+            headers.insert(name, v);
+        }
+    }
+    headers.insert("x-batch-size", HeaderValue::from(out.batch_size));
+    Ok(res)
+}

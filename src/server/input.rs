@@ -1,0 +1,309 @@
+//! Turning a request (JSON or multipart) into a validated forecast job.
+//!
+//! Frames are resized to the model's square input (bilinear, aspect not kept, as at training) and
+//! points are normalised by the input size (x / width, y / height), which that resize leaves unchanged.
+
+use axum::extract::multipart::{Multipart, MultipartError};
+use base64::Engine;
+use serde::Deserialize;
+
+use super::error::ApiError;
+use crate::model::RolloutMode;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, serde::Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum OutputSize {
+    /// Frames at the model's resolution.
+    Model,
+    /// Frames resized (bicubic) back to the input frames' size.
+    Input,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct ForecastOptions {
+    pub mode: RolloutMode,
+    pub horizon: usize,
+    pub return_frames: bool,
+    pub output_size: OutputSize,
+}
+
+/// What the model needs from one request.
+#[derive(Debug, Clone)]
+pub struct ForecastInput {
+    /// [history, 3, side, side] RGB in [0, 1], flattened.
+    pub frames: Vec<f32>,
+    /// [history] normalised points.
+    pub points: Vec<[f32; 2]>,
+    /// (width, height) of the input frames.
+    pub input_size: (u32, u32),
+    pub options: ForecastOptions,
+}
+
+/// A request whose fields are parsed but whose frames are not decoded yet (decoding is CPU work that
+/// belongs off the async runtime).
+#[derive(Debug, Clone)]
+pub struct RawRequest {
+    pub frames: Vec<Vec<u8>>,
+    pub points: serde_json::Value,
+    pub options: ForecastOptions,
+}
+
+/// What the request must look like, from the model config.
+#[derive(Debug, Clone)]
+pub struct InputSpec {
+    pub history: usize,
+    pub side: usize,
+    pub chunk: usize,
+    pub max_horizon: usize,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct JsonRequest {
+    frames: Vec<String>,
+    points: serde_json::Value,
+    mode: Option<String>,
+    horizon: Option<serde_json::Value>,
+    return_frames: Option<bool>,
+    output_size: Option<OutputSize>,
+}
+
+pub fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, ApiError> {
+    if body.iter().all(u8::is_ascii_whitespace) {
+        return Err(ApiError::empty("request body is empty"));
+    }
+    let req: JsonRequest =
+        serde_json::from_slice(body).map_err(|e| ApiError::validation(format!("invalid JSON request: {e}")))?;
+    let frames = req
+        .frames
+        .iter()
+        .enumerate()
+        .map(|(i, s)| {
+            let s = s.split_once("base64,").map(|(_, b)| b).unwrap_or(s);
+            base64::engine::general_purpose::STANDARD
+                .decode(s.trim())
+                .map_err(|e| ApiError::validation(format!("frames[{i}] is not valid base64: {e}")))
+        })
+        .collect::<Result<Vec<_>, _>>()?;
+    let horizon = match req.horizon {
+        None => None,
+        Some(v) => Some(
+            v.as_u64()
+                .ok_or_else(|| ApiError::validation(format!("horizon must be a whole number, got {v}")))?
+                as usize,
+        ),
+    };
+    let options = options(spec, req.mode.as_deref(), horizon, req.return_frames, req.output_size)?;
+    Ok(RawRequest {
+        frames,
+        points: req.points,
+        options,
+    })
+}
+
+fn multipart_error(e: MultipartError) -> ApiError {
+    if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+        ApiError {
+            message: format!("request body too large: {e}"),
+            ..ApiError::payload_too_large(0)
+        }
+    } else {
+        ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
+    }
+}
+
+pub async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawRequest, ApiError> {
+    let mut frames = Vec::new();
+    let (mut points, mut mode, mut horizon, mut return_frames, mut output_size) = (None, None, None, None, None);
+    let mut any = false;
+    while let Some(field) = mp.next_field().await.map_err(multipart_error)? {
+        any = true;
+        let name = field.name().unwrap_or("").to_string();
+        let data = field.bytes().await.map_err(multipart_error)?;
+        let text = || {
+            String::from_utf8(data.to_vec())
+                .map_err(|_| ApiError::validation(format!("field '{name}' is not UTF-8 text")))
+        };
+        match name.as_str() {
+            "frame" | "frames" => frames.push(data.to_vec()),
+            "points" => points = Some(text()?),
+            "mode" => mode = Some(text()?),
+            "horizon" => {
+                let t = text()?;
+                horizon = Some(
+                    t.trim()
+                        .parse::<usize>()
+                        .map_err(|_| ApiError::validation(format!("horizon must be a whole number, got '{t}'")))?,
+                );
+            }
+            "return_frames" => {
+                let t = text()?;
+                return_frames = Some(match t.trim() {
+                    "true" | "1" => true,
+                    "false" | "0" => false,
+                    _ => {
+                        return Err(ApiError::validation(format!(
+                            "return_frames must be true or false, got '{t}'"
+                        )))
+                    }
+                });
+            }
+            "output_size" => {
+                let t = text()?;
+                output_size = Some(match t.trim() {
+                    "model" => OutputSize::Model,
+                    "input" => OutputSize::Input,
+                    _ => {
+                        return Err(ApiError::validation(format!(
+                            "output_size must be 'model' or 'input', got '{t}'"
+                        )))
+                    }
+                });
+            }
+            other => return Err(ApiError::validation(format!("unknown multipart field '{other}'"))),
+        }
+    }
+    if !any {
+        return Err(ApiError::empty("multipart body has no fields"));
+    }
+    let points = points.ok_or_else(|| ApiError::validation("missing field 'points'"))?;
+    let points: serde_json::Value = serde_json::from_str(&points).map_err(|e| {
+        let lower = points.to_ascii_lowercase();
+        if lower.contains("nan") || lower.contains("inf") {
+            ApiError::validation("points must be finite numbers (NaN and infinity are not allowed)")
+        } else {
+            ApiError::validation(format!("points is not valid JSON: {e}"))
+        }
+    })?;
+    let options = options(spec, mode.as_deref(), horizon, return_frames, output_size)?;
+    Ok(RawRequest {
+        frames,
+        points,
+        options,
+    })
+}
+
+fn options(
+    spec: &InputSpec,
+    mode: Option<&str>,
+    horizon: Option<usize>,
+    return_frames: Option<bool>,
+    output_size: Option<OutputSize>,
+) -> Result<ForecastOptions, ApiError> {
+    let mode = match mode {
+        None => RolloutMode::Chunked,
+        Some(m) => m
+            .parse::<RolloutMode>()
+            .map_err(|e| ApiError::validation(e.to_string()))?,
+    };
+    let horizon = horizon.unwrap_or(spec.max_horizon);
+    if horizon == 0 || horizon % spec.chunk != 0 || horizon > spec.max_horizon {
+        return Err(ApiError::validation(format!(
+            "horizon must be a multiple of {} from {} to {}, got {horizon}",
+            spec.chunk, spec.chunk, spec.max_horizon
+        )));
+    }
+    Ok(ForecastOptions {
+        mode,
+        horizon,
+        return_frames: return_frames.unwrap_or(true),
+        output_size: output_size.unwrap_or(OutputSize::Model),
+    })
+}
+
+fn parse_points(v: &serde_json::Value, history: usize) -> Result<Vec<[f64; 2]>, ApiError> {
+    let shape_err = || ApiError::validation(format!("points must be {history} pairs [x, y] in input pixels"));
+    let arr = v.as_array().ok_or_else(shape_err)?;
+    if arr.len() != history {
+        return Err(ApiError::validation(format!(
+            "expected {history} points, got {}",
+            arr.len()
+        )));
+    }
+    arr.iter()
+        .enumerate()
+        .map(|(i, p)| {
+            let xy = p.as_array().filter(|a| a.len() == 2).ok_or_else(shape_err)?;
+            let num = |j: usize| {
+                xy[j]
+                    .as_f64()
+                    .ok_or_else(|| ApiError::validation(format!("points[{i}][{j}] is not a number: {}", xy[j])))
+            };
+            Ok([num(0)?, num(1)?])
+        })
+        .collect()
+}
+
+/// Decodes, checks and resizes the frames; checks and normalises the points.
+pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiError> {
+    let RawRequest {
+        frames,
+        points,
+        options,
+    } = raw;
+    if frames.len() != spec.history {
+        return Err(ApiError::validation(format!(
+            "expected {} frames, got {}",
+            spec.history,
+            frames.len()
+        )));
+    }
+    let points = parse_points(&points, spec.history)?;
+    let mut images = Vec::with_capacity(frames.len());
+    for (i, bytes) in frames.iter().enumerate() {
+        if bytes.is_empty() {
+            return Err(ApiError::validation(format!("frame {i} is empty")));
+        }
+        let img = image::load_from_memory(bytes)
+            .map_err(|e| ApiError::validation(format!("frame {i} does not decode as PNG or JPEG: {e}")))?;
+        images.push(img.to_rgb8());
+    }
+    let (w, h) = images[0].dimensions();
+    if let Some((i, img)) = images.iter().enumerate().find(|(_, img)| img.dimensions() != (w, h)) {
+        return Err(ApiError::validation(format!(
+            "frames differ in size: frame 0 is {w}x{h}, frame {i} is {}x{}",
+            img.width(),
+            img.height()
+        )));
+    }
+    let mut norm = Vec::with_capacity(points.len());
+    for (i, [x, y]) in points.iter().copied().enumerate() {
+        if !x.is_finite() || !y.is_finite() {
+            return Err(ApiError::validation(format!("points[{i}] is not finite")));
+        }
+        if x < 0.0 || y < 0.0 || x > w as f64 || y > h as f64 {
+            return Err(ApiError::validation(format!(
+                "points[{i}] = [{x}, {y}] lies outside the {w}x{h} frame"
+            )));
+        }
+        norm.push([(x / w as f64) as f32, (y / h as f64) as f32]);
+    }
+    let side = spec.side as u32;
+    let mut data = Vec::with_capacity(spec.history * 3 * spec.side * spec.side);
+    for img in &images {
+        data.extend(rgb_to_chw(&image::imageops::resize(
+            img,
+            side,
+            side,
+            image::imageops::FilterType::Triangle,
+        )));
+    }
+    Ok(ForecastInput {
+        frames: data,
+        points: norm,
+        input_size: (w, h),
+        options,
+    })
+}
+
+/// RGB8 image -> channel-major f32 in [0, 1].
+pub fn rgb_to_chw(img: &image::RgbImage) -> Vec<f32> {
+    let n = (img.width() * img.height()) as usize;
+    let mut out = vec![0f32; 3 * n];
+    for (i, p) in img.pixels().enumerate() {
+        for c in 0..3 {
+            out[c * n + i] = p[c] as f32 / 255.0;
+        }
+    }
+    out
+}

@@ -1,0 +1,213 @@
+//! The forecast service: HTTP layer (`http`), request parsing (`input`, `output`), the bounded queue
+//! and dynamic batcher (`queue`), and the model worker thread (`worker`).
+
+pub mod args;
+pub mod error;
+pub mod http;
+pub mod input;
+pub mod output;
+pub mod queue;
+pub mod worker;
+
+use std::net::SocketAddr;
+use std::sync::atomic::AtomicBool;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use anyhow::Context;
+use candle_core::Device;
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use sha2::Digest;
+
+pub use args::ServeArgs;
+
+use crate::model::{ModelConfig, WorldModel};
+use output::{ModelIdentity, WeightsFile};
+
+/// The process-wide Prometheus recorder (metrics allows one per process).
+pub fn metrics_handle() -> PrometheusHandle {
+    static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+    HANDLE
+        .get_or_init(|| {
+            let buckets = [0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 30.0];
+            let recorder = PrometheusBuilder::new()
+                .set_buckets_for_metric(Matcher::Suffix("seconds".into()), &buckets)
+                .and_then(|b| {
+                    b.set_buckets_for_metric(
+                        Matcher::Full("surgwam_batch_size".into()),
+                        &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0],
+                    )
+                })
+                .expect("static bucket lists are not empty")
+                .build_recorder();
+            let handle = recorder.handle();
+            let _ = metrics::set_global_recorder(recorder);
+            handle
+        })
+        .clone()
+}
+
+/// Loads the bundle, or falls back to a randomly initialised model of the bundle's config when the
+/// directory holds no trained weights yet, saying so in the log and in every response.
+pub fn load_model(args: &ServeArgs) -> anyhow::Result<(WorldModel, bool)> {
+    let has_weights = args.weights.join(crate::model::bundle::ENCODER).exists() || args.encoder_weights.is_some();
+    if has_weights {
+        return Ok((
+            WorldModel::load(&args.weights, args.encoder_weights.as_deref(), &Device::Cpu)?,
+            true,
+        ));
+    }
+    let cfg_path = args.weights.join(crate::model::bundle::CONFIG);
+    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("cannot read {}", cfg_path.display()))?;
+    let cfg = ModelConfig::from_toml_str(&text)?;
+    tracing::warn!(
+        dir = %args.weights.display(),
+        "no trained weights found: serving a RANDOMLY INITIALISED {} model; its forecasts are meaningless",
+        cfg.preset
+    );
+    Ok((WorldModel::random(&cfg, &Device::Cpu)?.0, false))
+}
+
+pub fn identity(model: &WorldModel, trained: bool) -> ModelIdentity {
+    let mut files: Vec<WeightsFile> = model
+        .weights_sha256
+        .iter()
+        .map(|(file, sha256)| WeightsFile {
+            file: file.clone(),
+            sha256: sha256.clone(),
+        })
+        .collect();
+    files.sort_by(|a, b| a.file.cmp(&b.file));
+    let weights_sha256 = (!files.is_empty()).then(|| {
+        let mut h = sha2::Sha256::new();
+        for f in &files {
+            h.update(f.sha256.as_bytes());
+        }
+        format!("{:x}", h.finalize())
+    });
+    ModelIdentity {
+        preset: model.cfg.preset.clone(),
+        weights_sha256,
+        files,
+        trained,
+    }
+}
+
+/// A running server: its address and a handle to stop it gracefully.
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    shutdown: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl RunningServer {
+    /// Stops accepting connections, lets in-flight requests finish, and waits.
+    pub async fn stop(self) -> anyhow::Result<()> {
+        let _ = self.shutdown.send(());
+        self.task.await??;
+        Ok(())
+    }
+}
+
+/// Starts the service on `args.host:args.port` with a loaded model (tests call this directly).
+pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow::Result<RunningServer> {
+    let cfg = model.cfg.clone();
+    let mut modes = Vec::new();
+    if model.chunked.is_some() {
+        modes.push("chunked".to_string());
+    }
+    if model.oneshot.is_some() {
+        modes.push("oneshot".to_string());
+    }
+    let info = http::ModelInfo {
+        model: identity(&model, trained),
+        input_size: cfg.encoder.image_size,
+        history: cfg.rollout.history,
+        chunk: cfg.rollout.chunk,
+        horizon: cfg.rollout.horizon,
+        modes,
+        max_batch_size: args.max_batch_size,
+    };
+    let (queue, batches) = queue::Queue::start(
+        args.queue_capacity,
+        args.max_batch_size,
+        Duration::from_millis(args.max_batch_wait_ms),
+    );
+    let worker_alive = Arc::new(AtomicBool::new(true));
+    worker::spawn(model, batches, worker_alive.clone())?;
+    let state = Arc::new(http::AppState {
+        queue,
+        spec: input::InputSpec {
+            history: cfg.rollout.history,
+            side: cfg.encoder.image_size,
+            chunk: cfg.rollout.chunk,
+            max_horizon: cfg.rollout.horizon,
+        },
+        info,
+        api_key: args.api_key.clone().filter(|k| !k.is_empty()),
+        request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
+        max_body_bytes: args.max_body_bytes,
+        worker_alive,
+        metrics: metrics_handle(),
+    });
+    let app = http::router(state);
+    let listener = tokio::net::TcpListener::bind((args.host.as_str(), args.port))
+        .await
+        .with_context(|| format!("cannot listen on {}:{}", args.host, args.port))?;
+    let addr = listener.local_addr()?;
+    let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                tokio::select! {
+                    _ = stop => {},
+                    _ = shutdown_signal() => {},
+                }
+                tracing::info!("shutting down: finishing in-flight requests");
+            })
+            .await
+    });
+    Ok(RunningServer { addr, shutdown, task })
+}
+
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        let _ = tokio::signal::ctrl_c().await;
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+}
+
+/// `surgwam serve`: load, start, and run until SIGTERM or ctrl-c.
+pub fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let (model, trained) = load_model(&args)?;
+        println!("{}", crate::summary::describe(&model.cfg)?);
+        let RunningServer {
+            addr,
+            shutdown: _keep_open,
+            task,
+        } = start(&args, model, trained).await?;
+        tracing::info!(%addr, trained, "surgwam listening on http://{addr}");
+        task.await??;
+        tracing::info!("stopped");
+        Ok(())
+    })
+}

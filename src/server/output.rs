@@ -1,0 +1,141 @@
+//! The forecast response: trajectory in input pixels and normalised, frames as base64 PNG.
+
+use base64::Engine;
+use serde::Serialize;
+
+use super::input::{ForecastInput, OutputSize};
+use super::worker::{ForecastOutput, StageTimings};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ModelIdentity {
+    pub preset: String,
+    /// sha256 over the weights files' own sha256 values (in file-name order); null when untrained.
+    pub weights_sha256: Option<String>,
+    pub files: Vec<WeightsFile>,
+    /// False when the server runs a randomly initialised model because no trained weights were found.
+    pub trained: bool,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct WeightsFile {
+    pub file: String,
+    pub sha256: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Size {
+    pub width: u32,
+    pub height: u32,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrajectoryPoint {
+    /// 1-based future step (t + step).
+    pub step: usize,
+    /// Input-frame pixels, origin top-left.
+    pub x: f64,
+    pub y: f64,
+    pub x_norm: f64,
+    pub y_norm: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct FrameOut {
+    pub step: usize,
+    pub width: u32,
+    pub height: u32,
+    pub png_base64: String,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TimingsMs {
+    pub queue: f64,
+    pub encode: f64,
+    pub rollout: f64,
+    pub decode: f64,
+    /// Arrival to response, including input decoding and PNG encoding.
+    pub total: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct ForecastResponse {
+    pub model: ModelIdentity,
+    pub mode: String,
+    pub horizon: usize,
+    pub input_size: Size,
+    pub trajectory: Vec<TrajectoryPoint>,
+    /// Absent when return_frames is false.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub frames: Option<Vec<FrameOut>>,
+    pub batch_size: usize,
+    pub timings_ms: TimingsMs,
+}
+
+pub fn timings_ms(t: &StageTimings, total_ms: f64) -> TimingsMs {
+    TimingsMs {
+        queue: t.queue_ms,
+        encode: t.encode_ms,
+        rollout: t.rollout_ms,
+        decode: t.decode_ms,
+        total: total_ms,
+    }
+}
+
+/// Builds the response; PNG encoding happens here, off the model thread.
+pub fn build_response(
+    model: &ModelIdentity,
+    input: &ForecastInput,
+    out: &ForecastOutput,
+) -> anyhow::Result<ForecastResponse> {
+    let (w, h) = input.input_size;
+    let trajectory = out
+        .points
+        .iter()
+        .enumerate()
+        .map(|(j, p)| TrajectoryPoint {
+            step: j + 1,
+            x: p[0] as f64 * w as f64,
+            y: p[1] as f64 * h as f64,
+            x_norm: p[0] as f64,
+            y_norm: p[1] as f64,
+        })
+        .collect();
+    let frames = match &out.frames {
+        None => None,
+        Some(frames) => {
+            let mut encoded = Vec::with_capacity(frames.len());
+            for (j, rgb) in frames.iter().enumerate() {
+                let side = out.side as u32;
+                let img = image::RgbImage::from_raw(side, side, rgb.clone())
+                    .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
+                let img = match input.options.output_size {
+                    OutputSize::Model => img,
+                    OutputSize::Input => image::imageops::resize(&img, w, h, image::imageops::FilterType::CatmullRom),
+                };
+                encoded.push(FrameOut {
+                    step: j + 1,
+                    width: img.width(),
+                    height: img.height(),
+                    png_base64: base64::engine::general_purpose::STANDARD.encode(encode_png(&img)?),
+                });
+            }
+            Some(encoded)
+        }
+    };
+    Ok(ForecastResponse {
+        model: model.clone(),
+        mode: input.options.mode.as_str().to_string(),
+        horizon: input.options.horizon,
+        input_size: Size { width: w, height: h },
+        trajectory,
+        frames,
+        batch_size: out.batch_size,
+        timings_ms: timings_ms(&out.timings, 0.0),
+    })
+}
+
+pub fn encode_png(img: &image::RgbImage) -> anyhow::Result<Vec<u8>> {
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(&mut buf, image::ImageFormat::Png)?;
+    Ok(buf.into_inner())
+}

@@ -1,0 +1,749 @@
+//! Integration tests of the forecast service: the real server on an ephemeral port, called over HTTP.
+
+use std::time::Duration;
+
+use base64::Engine;
+use candle_core::Device;
+use reqwest::multipart::{Form, Part};
+use serde_json::{json, Value};
+use surgwam::model::{ModelConfig, WorldModel};
+use surgwam::server::{self, RunningServer, ServeArgs};
+
+fn args() -> ServeArgs {
+    ServeArgs {
+        weights: "weights".into(),
+        encoder_weights: None,
+        host: "127.0.0.1".into(),
+        port: 0,
+        max_batch_size: 4,
+        max_batch_wait_ms: 5,
+        queue_capacity: 32,
+        request_timeout_s: 60.0,
+        max_body_bytes: 4 * 1024 * 1024,
+        api_key: None,
+    }
+}
+
+async fn start(args: ServeArgs) -> (RunningServer, String) {
+    let (model, _) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    start_model(args, model).await
+}
+
+async fn start_model(args: ServeArgs, model: WorldModel) -> (RunningServer, String) {
+    let s = server::start(&args, model, false).await.unwrap();
+    let url = format!("http://{}", s.addr);
+    (s, url)
+}
+
+/// A 160 x 90 frame with a gradient and a bright disc at (cx, cy), PNG or JPEG.
+fn frame(cx: f32, cy: f32, jpeg: bool, w: u32, h: u32) -> Vec<u8> {
+    let img = image::RgbImage::from_fn(w, h, |x, y| {
+        let d = ((x as f32 - cx).powi(2) + (y as f32 - cy).powi(2)).sqrt();
+        let spot = if d < 8.0 { 120 } else { 0 };
+        image::Rgb([(100 + x / 2 + spot) as u8, (40 + y + spot / 2) as u8, (60 + spot) as u8])
+    });
+    let mut buf = std::io::Cursor::new(Vec::new());
+    img.write_to(
+        &mut buf,
+        if jpeg {
+            image::ImageFormat::Jpeg
+        } else {
+            image::ImageFormat::Png
+        },
+    )
+    .unwrap();
+    buf.into_inner()
+}
+
+fn points() -> Vec<[f32; 2]> {
+    (0..5).map(|t| [40.0 + 6.0 * t as f32, 30.0 + 3.0 * t as f32]).collect()
+}
+
+fn frames_b64() -> Vec<String> {
+    points()
+        .iter()
+        .map(|p| base64::engine::general_purpose::STANDARD.encode(frame(p[0], p[1], false, 160, 90)))
+        .collect()
+}
+
+fn body() -> Value {
+    json!({"frames": frames_b64(), "points": points()})
+}
+
+async fn post_json(client: &reqwest::Client, url: &str, body: &Value) -> (u16, Value) {
+    let r = client.post(format!("{url}/forecast")).json(body).send().await.unwrap();
+    let status = r.status().as_u16();
+    (status, r.json().await.unwrap_or(Value::Null))
+}
+
+fn multipart_form(frames: Vec<Vec<u8>>, points: &str) -> Form {
+    let mut form = Form::new();
+    for (i, f) in frames.into_iter().enumerate() {
+        form = form.part(
+            "frame",
+            Part::bytes(f)
+                .file_name(format!("{i}.png"))
+                .mime_str("image/png")
+                .unwrap(),
+        );
+    }
+    form.text("points", points.to_string())
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn json_forecast_returns_trajectory_frames_and_timings() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    let r = client
+        .post(format!("{url}/forecast"))
+        .json(&body())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    for h in [
+        "x-encode-time-ms",
+        "x-rollout-time-ms",
+        "x-decode-time-ms",
+        "x-total-time-ms",
+        "x-batch-size",
+    ] {
+        assert!(r.headers().contains_key(h), "missing header {h}");
+    }
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["mode"], "chunked");
+    assert_eq!(v["horizon"], 15);
+    assert_eq!(v["model"]["preset"], "tiny");
+    assert_eq!(v["model"]["trained"], false);
+    assert_eq!(v["input_size"], json!({"width": 160, "height": 90}));
+    let traj = v["trajectory"].as_array().unwrap();
+    assert_eq!(traj.len(), 15);
+    for (j, p) in traj.iter().enumerate() {
+        assert_eq!(p["step"], j + 1);
+        let (x, xn) = (p["x"].as_f64().unwrap(), p["x_norm"].as_f64().unwrap());
+        let (y, yn) = (p["y"].as_f64().unwrap(), p["y_norm"].as_f64().unwrap());
+        assert!((x - xn * 160.0).abs() < 1e-3 && (y - yn * 90.0).abs() < 1e-3);
+    }
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 15);
+    let png = base64::engine::general_purpose::STANDARD
+        .decode(frames[14]["png_base64"].as_str().unwrap())
+        .unwrap();
+    let img = image::load_from_memory(&png).unwrap();
+    assert_eq!((img.width(), img.height()), (128, 128));
+    for stage in ["queue", "encode", "rollout", "decode", "total"] {
+        assert!(v["timings_ms"][stage].as_f64().unwrap() >= 0.0);
+    }
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn multipart_forecast_with_options_and_jpeg_frames() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    let frames = points().iter().map(|p| frame(p[0], p[1], true, 160, 90)).collect();
+    let form = multipart_form(frames, &serde_json::to_string(&points()).unwrap())
+        .text("mode", "oneshot")
+        .text("horizon", "6")
+        .text("output_size", "input");
+    let r = client
+        .post(format!("{url}/forecast"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let v: Value = r.json().await.unwrap();
+    assert_eq!(v["mode"], "oneshot");
+    assert_eq!(v["trajectory"].as_array().unwrap().len(), 6);
+    let frames = v["frames"].as_array().unwrap();
+    assert_eq!(frames.len(), 6);
+    assert_eq!(
+        (frames[0]["width"].as_u64(), frames[0]["height"].as_u64()),
+        (Some(160), Some(90))
+    );
+
+    let form = multipart_form(
+        points().iter().map(|p| frame(p[0], p[1], false, 160, 90)).collect(),
+        &serde_json::to_string(&points()).unwrap(),
+    )
+    .text("return_frames", "false");
+    let v: Value = client
+        .post(format!("{url}/forecast"))
+        .multipart(form)
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(v.get("frames").is_none(), "frames must be absent when not asked for");
+    assert_eq!(v["trajectory"].as_array().unwrap().len(), 15);
+    s.stop().await.unwrap();
+}
+
+async fn expect_error(r: reqwest::Response, status: u16, error_type: &str, case: &str) {
+    let got = r.status().as_u16();
+    let text = r.text().await.unwrap();
+    assert_eq!(got, status, "{case}: status {got}, body {text}");
+    let v: Value = serde_json::from_str(&text).unwrap_or_else(|_| panic!("{case}: body is not JSON: {text}"));
+    assert_eq!(v["error_type"], error_type, "{case}: {text}");
+    assert!(v["error"].as_str().is_some_and(|e| !e.is_empty()), "{case}: {text}");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
+    let mut a = args();
+    a.max_body_bytes = 256 * 1024;
+    let (s, url) = start(a).await;
+    let c = reqwest::Client::new();
+    let post = || c.post(format!("{url}/forecast"));
+    let with = |f: &dyn Fn(&mut Value)| {
+        let mut b = body();
+        f(&mut b);
+        b
+    };
+    let b64 = |bytes: &[u8]| base64::engine::general_purpose::STANDARD.encode(bytes);
+    let good_png = frame(10.0, 10.0, false, 160, 90);
+
+    let json_cases: Vec<(&str, Value, &str)> = vec![
+        (
+            "four frames",
+            with(&|b| {
+                b["frames"].as_array_mut().unwrap().pop();
+            }),
+            "expected 5 frames",
+        ),
+        (
+            "six points",
+            with(&|b| b["points"].as_array_mut().unwrap().push(json!([1, 1]))),
+            "expected 5 points",
+        ),
+        (
+            "corrupt png",
+            with(&|b| b["frames"][2] = json!(b64(b"\x89PNG\r\n\x1a\nnot really"))),
+            "frame 2 does not decode",
+        ),
+        (
+            "truncated png",
+            with(&|b| b["frames"][1] = json!(b64(&good_png[..good_png.len() / 2]))),
+            "frame 1 does not decode",
+        ),
+        (
+            "not base64",
+            with(&|b| b["frames"][0] = json!("@@@@")),
+            "not valid base64",
+        ),
+        (
+            "sizes differ",
+            with(&|b| b["frames"][3] = json!(b64(&frame(5.0, 5.0, false, 100, 90)))),
+            "differ in size",
+        ),
+        (
+            "out of image",
+            with(&|b| b["points"][4] = json!([161.0, 20.0])),
+            "outside the 160x90 frame",
+        ),
+        ("negative", with(&|b| b["points"][0] = json!([-1.0, 20.0])), "outside"),
+        (
+            "infinite",
+            json!({"frames": frames_b64(), "points": "[[1e999, 1]]"}),
+            "points must be",
+        ),
+        ("point not a pair", with(&|b| b["points"][1] = json!([1.0])), "pairs"),
+        (
+            "point not a number",
+            with(&|b| b["points"][1] = json!(["a", 2])),
+            "not a number",
+        ),
+        (
+            "missing points",
+            json!({"frames": frames_b64()}),
+            "missing field `points`",
+        ),
+        ("missing frames", json!({"points": points()}), "missing field `frames`"),
+        (
+            "unknown field",
+            with(&|b| b["colour"] = json!("blue")),
+            "unknown field `colour`",
+        ),
+        ("bad mode", with(&|b| b["mode"] = json!("teleport")), "unknown mode"),
+        (
+            "horizon not multiple",
+            with(&|b| b["horizon"] = json!(4)),
+            "horizon must be a multiple of 3",
+        ),
+        (
+            "horizon too long",
+            with(&|b| b["horizon"] = json!(18)),
+            "horizon must be",
+        ),
+        ("horizon zero", with(&|b| b["horizon"] = json!(0)), "horizon must be"),
+        ("horizon fraction", with(&|b| b["horizon"] = json!(4.5)), "whole number"),
+    ];
+    for (case, b, needle) in json_cases {
+        let r = post().json(&b).send().await.unwrap();
+        let status = r.status().as_u16();
+        let v: Value = r.json().await.unwrap();
+        assert_eq!(status, 422, "{case}: {v}");
+        assert_eq!(v["error_type"], "validation", "{case}: {v}");
+        assert!(v["error"].as_str().unwrap().contains(needle), "{case}: {v}");
+    }
+    // NaN is not JSON; in the multipart points field it is named as such.
+    let nan = multipart_form(
+        (0..5).map(|_| good_png.clone()).collect(),
+        "[[NaN,1],[1,1],[1,1],[1,1],[1,1]]",
+    );
+    let r = post().multipart(nan).send().await.unwrap();
+    let v: Value = r.json().await.unwrap();
+    assert!(v["error"].as_str().unwrap().contains("finite"), "{v}");
+    let unknown = multipart_form(
+        (0..5).map(|_| good_png.clone()).collect(),
+        "[[1,1],[1,1],[1,1],[1,1],[1,1]]",
+    )
+    .text("zoom", "2");
+    expect_error(
+        post().multipart(unknown).send().await.unwrap(),
+        422,
+        "validation",
+        "unknown multipart field",
+    )
+    .await;
+    let no_points = Form::new().part("frame", Part::bytes(good_png.clone()));
+    expect_error(
+        post().multipart(no_points).send().await.unwrap(),
+        422,
+        "validation",
+        "multipart without points",
+    )
+    .await;
+
+    expect_error(
+        post()
+            .body(vec![b'x'; 300 * 1024])
+            .header("content-type", "application/json")
+            .send()
+            .await
+            .unwrap(),
+        413,
+        "payload_too_large",
+        "oversize json",
+    )
+    .await;
+    let big = multipart_form((0..5).map(|_| vec![7u8; 80 * 1024]).collect(), "[]");
+    expect_error(
+        post().multipart(big).send().await.unwrap(),
+        413,
+        "payload_too_large",
+        "oversize multipart",
+    )
+    .await;
+    expect_error(
+        post()
+            .body("hello")
+            .header("content-type", "text/plain")
+            .send()
+            .await
+            .unwrap(),
+        415,
+        "unsupported_media_type",
+        "text/plain",
+    )
+    .await;
+    expect_error(
+        post()
+            .body("")
+            .header("content-type", "application/json")
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "empty",
+        "empty json",
+    )
+    .await;
+    expect_error(post().send().await.unwrap(), 400, "empty", "no body at all").await;
+    expect_error(
+        post()
+            .body("{\"frames\": [")
+            .header("content-type", "application/json")
+            .send()
+            .await
+            .unwrap(),
+        422,
+        "validation",
+        "truncated json",
+    )
+    .await;
+    let truncated = "--XYZ\r\nContent-Disposition: form-data; name=\"frame\"; filename=\"a.png\"\r\nContent-Type: image/png\r\n\r\n\u{89}PNG partial";
+    expect_error(
+        post()
+            .body(truncated)
+            .header("content-type", "multipart/form-data; boundary=XYZ")
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_request",
+        "truncated multipart",
+    )
+    .await;
+    expect_error(
+        post()
+            .body("")
+            .header("content-type", "multipart/form-data; boundary=XYZ")
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_request",
+        "empty multipart",
+    )
+    .await;
+    expect_error(
+        post()
+            .body("x")
+            .header("content-type", "multipart/form-data")
+            .send()
+            .await
+            .unwrap(),
+        400,
+        "bad_request",
+        "multipart without boundary",
+    )
+    .await;
+    expect_error(
+        c.get(format!("{url}/forecast")).send().await.unwrap(),
+        405,
+        "method_not_allowed",
+        "GET /forecast",
+    )
+    .await;
+    expect_error(
+        c.get(format!("{url}/nowhere")).send().await.unwrap(),
+        404,
+        "not_found",
+        "unknown route",
+    )
+    .await;
+
+    // Still alive and still right.
+    assert_eq!(c.get(format!("{url}/health")).send().await.unwrap().status(), 200);
+    let (status, v) = post_json(&c, &url, &body()).await;
+    assert_eq!(status, 200, "{v}");
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn thirty_two_parallel_requests_get_200_or_429_and_none_hangs() {
+    let mut a = args();
+    a.queue_capacity = 4;
+    a.max_batch_size = 2;
+    let (s, url) = start(a).await;
+    let c = reqwest::Client::builder()
+        .timeout(Duration::from_secs(120))
+        .build()
+        .unwrap();
+    let b = json!({"frames": frames_b64(), "points": points(), "return_frames": false});
+    let tasks: Vec<_> = (0..32)
+        .map(|_| {
+            let (c, url, b) = (c.clone(), url.clone(), b.clone());
+            tokio::spawn(async move {
+                let r = c.post(format!("{url}/forecast")).json(&b).send().await.unwrap();
+                let retry = r.headers().get("retry-after").is_some();
+                (r.status().as_u16(), retry)
+            })
+        })
+        .collect();
+    let mut counts = (0, 0);
+    for t in tasks {
+        let (status, retry) = tokio::time::timeout(Duration::from_secs(150), t)
+            .await
+            .expect("a request hung")
+            .unwrap();
+        match status {
+            200 => counts.0 += 1,
+            429 => {
+                assert!(retry, "429 without Retry-After");
+                counts.1 += 1
+            }
+            other => panic!("unexpected status {other}"),
+        }
+    }
+    println!("32 parallel requests: {} x 200, {} x 429", counts.0, counts.1);
+    assert!(counts.0 >= 1, "no request was served");
+    assert_eq!(counts.0 + counts.1, 32);
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn batched_results_equal_the_same_requests_run_one_by_one() {
+    let mut a = args();
+    a.max_batch_size = 4;
+    a.max_batch_wait_ms = 300;
+    let (s, url) = start(a).await;
+    let c = reqwest::Client::new();
+    let bodies: Vec<Value> = (0..4)
+        .map(|i| {
+            let pts: Vec<[f32; 2]> = points()
+                .iter()
+                .map(|p| [p[0] + 9.0 * i as f32, p[1] + 4.0 * i as f32])
+                .collect();
+            let frames: Vec<String> = pts
+                .iter()
+                .map(|p| base64::engine::general_purpose::STANDARD.encode(frame(p[0], p[1], false, 160, 90)))
+                .collect();
+            json!({"frames": frames, "points": pts, "horizon": ([15, 9, 15, 3])[i]})
+        })
+        .collect();
+    let mut alone = Vec::new();
+    for b in &bodies {
+        let (status, v) = post_json(&c, &url, b).await;
+        assert_eq!(status, 200);
+        assert_eq!(v["batch_size"], 1);
+        alone.push(v);
+    }
+    let tasks: Vec<_> = bodies
+        .iter()
+        .cloned()
+        .map(|b| {
+            let (c, url) = (c.clone(), url.clone());
+            tokio::spawn(async move { post_json(&c, &url, &b).await })
+        })
+        .collect();
+    let mut max_batch = 0;
+    for (i, t) in tasks.into_iter().enumerate() {
+        let (status, v) = t.await.unwrap();
+        assert_eq!(status, 200);
+        max_batch = max_batch.max(v["batch_size"].as_u64().unwrap());
+        let (ta, tb) = (
+            alone[i]["trajectory"].as_array().unwrap(),
+            v["trajectory"].as_array().unwrap(),
+        );
+        assert_eq!(ta.len(), tb.len());
+        for (pa, pb) in ta.iter().zip(tb) {
+            assert!((pa["x_norm"].as_f64().unwrap() - pb["x_norm"].as_f64().unwrap()).abs() < 1e-4);
+            assert!((pa["y_norm"].as_f64().unwrap() - pb["y_norm"].as_f64().unwrap()).abs() < 1e-4);
+        }
+        let decode = |v: &Value, j: usize| {
+            let png = base64::engine::general_purpose::STANDARD
+                .decode(v["frames"][j]["png_base64"].as_str().unwrap())
+                .unwrap();
+            image::load_from_memory(&png).unwrap().to_rgb8().into_raw()
+        };
+        for j in 0..ta.len() {
+            let (fa, fb) = (decode(&alone[i], j), decode(&v, j));
+            let worst = fa
+                .iter()
+                .zip(&fb)
+                .map(|(a, b)| (*a as i32 - *b as i32).abs())
+                .max()
+                .unwrap();
+            assert!(worst <= 1, "request {i} frame {j}: pixels differ by {worst}");
+        }
+    }
+    assert!(max_batch > 1, "the concurrent requests were never batched");
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn bearer_token_guards_every_route_but_health() {
+    let mut a = args();
+    a.api_key = Some("s3cret".into());
+    let (s, url) = start(a).await;
+    let c = reqwest::Client::new();
+    assert_eq!(c.get(format!("{url}/health")).send().await.unwrap().status(), 200);
+    expect_error(
+        c.get(format!("{url}/info")).send().await.unwrap(),
+        401,
+        "unauthorized",
+        "no token",
+    )
+    .await;
+    expect_error(
+        c.get(format!("{url}/info")).bearer_auth("wrong").send().await.unwrap(),
+        401,
+        "unauthorized",
+        "wrong token",
+    )
+    .await;
+    expect_error(
+        c.post(format!("{url}/forecast")).json(&body()).send().await.unwrap(),
+        401,
+        "unauthorized",
+        "forecast without token",
+    )
+    .await;
+    assert_eq!(
+        c.get(format!("{url}/info"))
+            .bearer_auth("s3cret")
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        200
+    );
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_request_past_its_timeout_gets_504() {
+    let mut a = args();
+    a.request_timeout_s = 0.001;
+    let (s, url) = start(a).await;
+    let c = reqwest::Client::new();
+    expect_error(
+        c.post(format!("{url}/forecast")).json(&body()).send().await.unwrap(),
+        504,
+        "timeout",
+        "timeout",
+    )
+    .await;
+    assert_eq!(c.get(format!("{url}/health")).send().await.unwrap().status(), 200);
+    s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn info_and_metrics_report_the_model_and_the_traffic() {
+    let (s, url) = start(args()).await;
+    let c = reqwest::Client::new();
+    let info: Value = c.get(format!("{url}/info")).send().await.unwrap().json().await.unwrap();
+    assert_eq!(info["model"]["preset"], "tiny");
+    assert_eq!(
+        (
+            info["input_size"].as_u64(),
+            info["history"].as_u64(),
+            info["chunk"].as_u64(),
+            info["horizon"].as_u64()
+        ),
+        (Some(128), Some(5), Some(3), Some(15))
+    );
+    assert_eq!(info["modes"], json!(["chunked", "oneshot"]));
+    let (status, _) = post_json(&c, &url, &body()).await;
+    assert_eq!(status, 200);
+    let text = c
+        .get(format!("{url}/metrics"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    for needle in [
+        "surgwam_requests_total{route=\"/forecast\",status=\"200\"}",
+        "surgwam_stage_seconds_bucket{stage=\"encode\"",
+        "surgwam_stage_seconds_bucket{stage=\"rollout\"",
+        "surgwam_stage_seconds_bucket{stage=\"decode\"",
+        "surgwam_queue_depth",
+        "surgwam_batch_size_bucket",
+    ] {
+        assert!(text.contains(needle), "metrics lack {needle}:\n{text}");
+    }
+    s.stop().await.unwrap();
+}
+
+/// Collects every key path of a JSON value (arrays contribute their first element).
+fn json_keys(v: &Value, prefix: &str, out: &mut std::collections::BTreeSet<String>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                let p = format!("{prefix}/{k}");
+                out.insert(p.clone());
+                json_keys(x, &p, out);
+            }
+        }
+        Value::Array(a) => {
+            if let Some(x) = a.first() {
+                json_keys(x, &format!("{prefix}[]"), out);
+            }
+        }
+        _ => {}
+    }
+}
+
+/// The same key paths as the OpenAPI schema describes them.
+fn schema_keys(doc: &Value, schema: &Value, prefix: &str, out: &mut std::collections::BTreeSet<String>) {
+    let schema = match schema.get("$ref").and_then(Value::as_str) {
+        Some(r) => &doc["components"]["schemas"][r.rsplit('/').next().unwrap()],
+        None => schema,
+    };
+    if let Some(props) = schema.get("properties").and_then(Value::as_object) {
+        for (k, s) in props {
+            let p = format!("{prefix}/{k}");
+            out.insert(p.clone());
+            schema_keys(doc, s, &p, out);
+        }
+    }
+    if let Some(items) = schema.get("items") {
+        schema_keys(doc, items, &format!("{prefix}[]"), out);
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn openapi_document_matches_the_routes_and_the_responses() {
+    let file = std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/openapi.yaml")).unwrap();
+    let doc: Value = serde_norway::from_str(&file).unwrap();
+    let paths = doc["paths"].as_object().unwrap();
+    let documented: std::collections::BTreeSet<(String, String)> = paths
+        .iter()
+        .flat_map(|(p, ops)| ops.as_object().unwrap().keys().map(move |m| (m.clone(), p.clone())))
+        .collect();
+    let served: std::collections::BTreeSet<(String, String)> = server::http::ROUTES
+        .iter()
+        .map(|(m, p)| (m.to_string(), p.to_string()))
+        .collect();
+    assert_eq!(documented, served, "openapi.yaml paths drifted from the router");
+
+    // A model with weights files, so that every field of the identity is present.
+    let (mut model, _) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    model.weights_sha256 = vec![("encoder.safetensors".into(), "0".repeat(64))];
+    let (s, url) = start_model(args(), model).await;
+    let c = reqwest::Client::new();
+    let served_doc = c
+        .get(format!("{url}/openapi.yaml"))
+        .send()
+        .await
+        .unwrap()
+        .text()
+        .await
+        .unwrap();
+    assert_eq!(
+        served_doc, file,
+        "GET /openapi.yaml must serve the repository's openapi.yaml"
+    );
+    for route in ["/health", "/info", "/metrics", "/openapi.yaml"] {
+        assert_eq!(
+            c.get(format!("{url}{route}")).send().await.unwrap().status(),
+            200,
+            "{route}"
+        );
+    }
+
+    let (_, forecast) = post_json(&c, &url, &body()).await;
+    let info: Value = c.get(format!("{url}/info")).send().await.unwrap().json().await.unwrap();
+    for (value, schema) in [(&forecast, "ForecastResponse"), (&info, "ModelInfo")] {
+        let (mut got, mut want) = (Default::default(), Default::default());
+        json_keys(value, "", &mut got);
+        schema_keys(&doc, &doc["components"]["schemas"][schema], "", &mut want);
+        assert_eq!(got, want, "{schema}: the response and openapi.yaml disagree");
+    }
+    let mut req_want = std::collections::BTreeSet::new();
+    schema_keys(
+        &doc,
+        &doc["components"]["schemas"]["ForecastRequest"],
+        "",
+        &mut req_want,
+    );
+    let full = json!({"frames": frames_b64(), "points": points(), "mode": "chunked", "horizon": 3, "return_frames": false, "output_size": "model"});
+    let mut req_got = std::collections::BTreeSet::new();
+    json_keys(&full, "", &mut req_got);
+    req_got.retain(|k| !k.starts_with("/points[]"));
+    req_want.retain(|k| !k.starts_with("/points[]"));
+    assert_eq!(
+        req_got, req_want,
+        "ForecastRequest schema drifted from the accepted fields"
+    );
+    let (status, v) = post_json(&c, &url, &full).await;
+    assert_eq!(status, 200, "{v}");
+    s.stop().await.unwrap();
+}
