@@ -25,6 +25,8 @@ struct Cli {
 enum Command {
     /// Serve the model over HTTP: POST /forecast, GET /health, /info, /metrics, /openapi.yaml.
     Serve(ServeArgs),
+    /// Forecast offline from image files: writes the PNGs, trajectory.json and overlay.png.
+    Forecast(surgwam::server::offline::ForecastArgs),
     /// Print a model configuration, its parameter counts and, with --time, forward timings.
     Summary {
         /// Preset name (tiny, surgmotion-vitl).
@@ -70,6 +72,7 @@ fn main() {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => surgwam::server::run(args),
+        Command::Forecast(args) => surgwam::server::offline::run(args),
         Command::Summary {
             preset,
             config,

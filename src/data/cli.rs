@@ -4,27 +4,166 @@ use std::path::PathBuf;
 
 use clap::{Args, Subcommand};
 
+use super::layout::{Split, HISTORY};
+use super::synth::SynthConfig;
+use super::{baselines, check, montage, Dataset};
+
 /// Write a synthetic benchmark in the SurgWMBench final layout.
 #[derive(Debug, Args)]
 pub struct SynthArgs {
+    /// Output directory (must not exist or be empty).
     #[arg(long)]
     pub out: PathBuf,
     #[arg(long, default_value_t = 1000)]
     pub clips: usize,
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
+    /// Original frame width in pixels.
+    #[arg(long, default_value_t = 480)]
+    pub width: usize,
+    /// Original frame height in pixels.
+    #[arg(long, default_value_t = 270)]
+    pub height: usize,
+    /// Dense frames per anchor interval, one drawn per clip: num_frames = 19 * step + 1.
+    #[arg(long, value_delimiter = ',', default_value = "1")]
+    pub frame_steps: Vec<usize>,
+    /// Worker threads (default: all cores). The output does not depend on it.
+    #[arg(long)]
+    pub threads: Option<usize>,
 }
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
     /// Walk a dataset and report every problem with its file and field.
     Check { dir: PathBuf },
+    /// Clip counts and the constant-velocity and copy-last ADE / FDE per segment, in original pixels.
+    Stats {
+        dir: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: Split,
+    },
+    /// Compose one clip's 20 anchor frames into a 5 x 4 PNG grid with the anchor track drawn.
+    Montage {
+        dir: PathBuf,
+        #[arg(long, default_value = "test")]
+        split: Split,
+        /// Index of the clip in the split.
+        #[arg(long, default_value_t = 0)]
+        clip: usize,
+        /// Width of one tile; tiles keep the frames' aspect ratio.
+        #[arg(long, default_value_t = 320)]
+        tile_width: u32,
+        #[arg(long)]
+        out: PathBuf,
+    },
+    /// Encode a split with a model bundle's frozen encoder into the latent cache.
+    Cache {
+        dir: PathBuf,
+        #[arg(long, default_value = "train")]
+        split: Split,
+        /// Model bundle directory (config.toml, encoder.safetensors, ...).
+        #[arg(long, default_value = "weights")]
+        weights: PathBuf,
+        /// Cache root; entries live in a subdirectory named by the cache key.
+        #[arg(long, default_value = "cache")]
+        cache_dir: PathBuf,
+    },
 }
 
-pub fn run_synth(_args: SynthArgs) -> anyhow::Result<()> {
-    anyhow::bail!("synth is not implemented yet")
+pub fn run_synth(args: SynthArgs) -> anyhow::Result<()> {
+    let mut cfg = SynthConfig {
+        clips: args.clips,
+        seed: args.seed,
+        width: args.width,
+        height: args.height,
+        frame_steps: args.frame_steps,
+        ..SynthConfig::default()
+    };
+    if let Some(t) = args.threads {
+        cfg.threads = t.max(1);
+    }
+    let start = std::time::Instant::now();
+    super::synth::generate(&cfg, &args.out)?;
+    println!(
+        "wrote {} clips ({}x{}) to {} in {:.1} s",
+        cfg.clips,
+        cfg.width,
+        cfg.height,
+        args.out.display(),
+        start.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
-pub fn run_data(_cmd: DataCommand) -> anyhow::Result<()> {
-    anyhow::bail!("data commands are not implemented yet")
+pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
+    match cmd {
+        DataCommand::Check { dir } => {
+            let report = check::check_dataset(&dir);
+            for p in &report.problems {
+                println!("{p}");
+            }
+            println!(
+                "checked {} manifest rows: {} good, {} problems",
+                report.rows,
+                report.good_rows,
+                report.problems.len()
+            );
+            anyhow::ensure!(
+                report.problems.is_empty(),
+                "{} problems in {}",
+                report.problems.len(),
+                dir.display()
+            );
+            Ok(())
+        }
+        DataCommand::Stats { dir, split } => {
+            let ds = Dataset::open(&dir, split, 1)?;
+            println!("{} split: {} clips", split, ds.len());
+            for d in ["low", "medium", "high"] {
+                let n = ds.clips().iter().filter(|c| c.difficulty.as_deref() == Some(d)).count();
+                println!("  difficulty {d}: {n}");
+            }
+            anyhow::ensure!(!ds.is_empty(), "no clips to score");
+            let (cv, last) = baselines::baseline_errors(ds.clips().iter().map(|c| (&c.points_px[..], c.original_size)));
+            println!(
+                "\ntrajectory baselines from anchors 1-{HISTORY}, original pixels, mean over {} clips:",
+                cv.clips
+            );
+            print!(
+                "{}",
+                baselines::format_table(&[("constant velocity", &cv), ("copy last", &last)])
+            );
+            Ok(())
+        }
+        DataCommand::Montage {
+            dir,
+            split,
+            clip,
+            tile_width,
+            out,
+        } => {
+            let ds = Dataset::open(&dir, split, 1)?;
+            montage::write_montage(ds.clip(clip)?, tile_width, &out)?;
+            println!("wrote {}", out.display());
+            Ok(())
+        }
+        DataCommand::Cache {
+            dir,
+            split,
+            weights,
+            cache_dir,
+        } => {
+            let device = candle_core::Device::Cpu;
+            let model = crate::model::WorldModel::load(&weights, None, &device)?;
+            let hash = model
+                .weights_sha256
+                .first()
+                .map(|(_, h)| h.clone())
+                .ok_or_else(|| anyhow::anyhow!("the model has no encoder weights hash"))?;
+            let ds = Dataset::open(&dir, split, model.cfg.encoder.image_size)?;
+            let cache = super::LatentCache::open_or_build(&cache_dir, &ds, &model, &hash, &device)?;
+            println!("cache of {} clips at {}", cache.len(), cache.dir().display());
+            Ok(())
+        }
+    }
 }

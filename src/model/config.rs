@@ -73,6 +73,10 @@ pub struct PredictorConfig {
     pub visual_head_layers: usize,
     /// Hidden width of the trajectory head's MLP.
     pub traj_head_hidden: usize,
+    /// Points enter phi_traj and the trajectory head as features [2 (p - 0.5), s (p_t - p_{t-1})]:
+    /// centred positions and velocities scaled by s, so that per-step motions of a few hundredths of
+    /// the frame reach the MLPs at unit scale instead of being drowned by the position.
+    pub traj_velocity_scale: f64,
     pub layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -169,6 +173,7 @@ impl ModelConfig {
                 traj_embed_hidden: 64,
                 visual_head_layers: 1,
                 traj_head_hidden: 256,
+                traj_velocity_scale: 20.0,
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -213,6 +218,7 @@ impl ModelConfig {
                 traj_embed_hidden: 128,
                 visual_head_layers: 1,
                 traj_head_hidden: 512,
+                traj_velocity_scale: 20.0,
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },

@@ -3,6 +3,7 @@
 pub mod config;
 pub mod decoder;
 pub mod encoder;
+pub mod init;
 pub mod layers;
 pub mod predictor;
 pub mod rollout;
@@ -104,61 +105,31 @@ impl WorldModel {
         Ok((model, vars))
     }
 
-    /// Loads a bundle directory: config.toml, encoder, decoder, and whichever predictors exist.
-    /// `encoder_override` points at another encoder file (e.g. the SurgMotion `.pt` checkpoint).
+    /// Loads a bundle directory: config.toml, encoder, decoder, and whichever predictors exist
+    /// (at least one must). `encoder_override` points at another encoder file (e.g. the SurgMotion
+    /// `.pt` checkpoint).
     pub fn load(dir: &Path, encoder_override: Option<&Path>, device: &Device) -> anyhow::Result<Self> {
-        let cfg_path = dir.join(bundle::CONFIG);
-        let text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("cannot read model config {}", cfg_path.display()))?;
-        let cfg = ModelConfig::from_toml_str(&text).with_context(|| format!("in {}", cfg_path.display()))?;
-        let mut hashes = Vec::new();
-        let mut hashed = |p: &Path| -> anyhow::Result<PathBuf> {
-            hashes.push((
-                p.file_name().unwrap_or_default().to_string_lossy().into_owned(),
-                sha256_file(p)?,
-            ));
-            Ok(p.to_path_buf())
-        };
-
-        let enc_path = hashed(
-            &encoder_override
-                .map(Path::to_path_buf)
-                .unwrap_or_else(|| dir.join(bundle::ENCODER)),
-        )?;
-        let encoder = weights::load_component(
-            "encoder",
-            &enc_path,
-            weights::read_encoder_tensors(&enc_path)?,
-            device,
-            |vb| Encoder::new(&cfg.encoder, vb),
-        )?;
-        let dec_path = hashed(&dir.join(bundle::DECODER))?;
-        let decoder = weights::load_component(
-            "decoder",
-            &dec_path,
-            weights::read_tensors(&dec_path, None)?,
-            device,
-            |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
-        )?;
-        let mut predictors = Vec::new();
+        let mut model = Self::load_frozen(dir, encoder_override, device)?;
         for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
             let p = dir.join(bundle::predictor(mode));
             if !p.exists() {
-                predictors.push(None);
                 continue;
             }
-            let p = hashed(&p)?;
-            predictors.push(Some(weights::load_component(
+            let cfg = &model.cfg;
+            let predictor = weights::load_component(
                 &format!("{} predictor", mode.as_str()),
                 &p,
                 weights::read_tensors(&p, None)?,
                 device,
                 |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
-            )?));
+            )?;
+            model.weights_sha256.push((bundle::predictor(mode), sha256_file(&p)?));
+            match mode {
+                RolloutMode::Chunked => model.chunked = Some(predictor),
+                RolloutMode::Oneshot => model.oneshot = Some(predictor),
+            }
         }
-        let oneshot = predictors.pop().flatten();
-        let chunked = predictors.pop().flatten();
-        if chunked.is_none() && oneshot.is_none() {
+        if model.chunked.is_none() && model.oneshot.is_none() {
             anyhow::bail!(
                 "model bundle {} has no predictor ({} or {})",
                 dir.display(),
@@ -166,14 +137,52 @@ impl WorldModel {
                 bundle::predictor(RolloutMode::Oneshot)
             );
         }
+        Ok(model)
+    }
+
+    /// Loads the frozen parts of a bundle (config, encoder, decoder) without predictors: what the
+    /// predictor stage of training and the latent cache need.
+    pub fn load_frozen(dir: &Path, encoder_override: Option<&Path>, device: &Device) -> anyhow::Result<Self> {
+        let cfg_path = dir.join(bundle::CONFIG);
+        let text = std::fs::read_to_string(&cfg_path)
+            .with_context(|| format!("cannot read model config {}", cfg_path.display()))?;
+        let cfg = ModelConfig::from_toml_str(&text).with_context(|| format!("in {}", cfg_path.display()))?;
+        let enc_path: PathBuf = encoder_override
+            .map(Path::to_path_buf)
+            .unwrap_or_else(|| dir.join(bundle::ENCODER));
+        let encoder = weights::load_component(
+            "encoder",
+            &enc_path,
+            weights::read_encoder_tensors(&enc_path)?,
+            device,
+            |vb| Encoder::new(&cfg.encoder, vb),
+        )?;
+        let dec_path = dir.join(bundle::DECODER);
+        let decoder = weights::load_component(
+            "decoder",
+            &dec_path,
+            weights::read_tensors(&dec_path, None)?,
+            device,
+            |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
+        )?;
+        let file_name = |p: &Path| p.file_name().unwrap_or_default().to_string_lossy().into_owned();
+        let weights_sha256 = vec![
+            (file_name(&enc_path), sha256_file(&enc_path)?),
+            (file_name(&dec_path), sha256_file(&dec_path)?),
+        ];
         Ok(Self {
             cfg,
             encoder,
             decoder,
-            chunked,
-            oneshot,
-            weights_sha256: hashes,
+            chunked: None,
+            oneshot: None,
+            weights_sha256,
         })
+    }
+
+    /// sha256 of the encoder file this model was loaded from (the latent cache's key).
+    pub fn encoder_sha256(&self) -> Option<&str> {
+        self.weights_sha256.first().map(|(_, h)| h.as_str())
     }
 
     pub fn predictor(&self, mode: RolloutMode) -> anyhow::Result<&Predictor> {

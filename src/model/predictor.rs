@@ -72,6 +72,7 @@ pub struct Predictor {
     traj_mlp: Mlp,
     mode: RolloutMode,
     history: usize,
+    velocity_scale: f64,
 }
 
 impl Predictor {
@@ -92,7 +93,7 @@ impl Predictor {
         Ok(Self {
             phi_mid: Linear::new(de, d, true, vb.pp("phi_mid"))?,
             phi_final: Linear::new(de, d, true, vb.pp("phi_final"))?,
-            phi_traj: Mlp::new(2, cfg.traj_embed_hidden, d, vb.pp("phi_traj"))?,
+            phi_traj: Mlp::new(4, cfg.traj_embed_hidden, d, vb.pp("phi_traj"))?,
             time_embed: embedding_param(&[rollout.history, d], "time_embed", &vb)?,
             space_embed: embedding_param(&[n, d], "space_embed", &vb)?,
             blocks: (0..cfg.num_layers)
@@ -108,6 +109,7 @@ impl Predictor {
             traj_mlp: Mlp::with_out_std(d + 4, cfg.traj_head_hidden, 2, cfg.head_init_std, th.pp("mlp"))?,
             mode,
             history: rollout.history,
+            velocity_scale: cfg.traj_velocity_scale,
         })
     }
 
@@ -129,7 +131,10 @@ impl Predictor {
         let steps = self.steps_per_forward()?;
 
         // (3): fuse the two visual streams and the broadcast point embedding.
-        let traj = self.phi_traj.forward(&window.points)?.unsqueeze(2)?; // [b, k, 1, d]
+        let traj = self
+            .phi_traj
+            .forward(&self.point_features(&window.points)?)?
+            .unsqueeze(2)?; // [b, k, 1, d]
         let x = self
             .phi_mid
             .forward(&window.mid)?
@@ -172,6 +177,16 @@ impl Predictor {
         let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
 
         LatentState::from_grids(&grids, points)
+    }
+}
+
+impl Predictor {
+    /// Per step [2 (p_t - 0.5), s (p_t - p_{t-1})] with p_0's velocity taken as 0: [b, k, 2] -> [b, k, 4].
+    fn point_features(&self, points: &Tensor) -> Result<Tensor> {
+        let k = points.dim(1)?;
+        let prev = Tensor::cat(&[&points.narrow(1, 0, 1)?, &points.narrow(1, 0, k - 1)?], 1)?;
+        let velocity = (points.sub(&prev)? * self.velocity_scale)?;
+        Tensor::cat(&[&points.affine(2.0, -1.0)?, &velocity], 2)
     }
 }
 

@@ -42,3 +42,16 @@ pub struct ServeArgs {
     #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
 }
+
+impl ServeArgs {
+    /// The flag defaults, for callers that build the arguments in code.
+    pub fn defaults() -> Self {
+        use clap::Parser;
+        #[derive(Parser)]
+        struct Wrapper {
+            #[command(flatten)]
+            args: ServeArgs,
+        }
+        Wrapper::parse_from(["surgwam"]).args
+    }
+}

@@ -5,6 +5,7 @@ pub mod args;
 pub mod error;
 pub mod http;
 pub mod input;
+pub mod offline;
 pub mod output;
 pub mod queue;
 pub mod worker;

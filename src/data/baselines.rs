@@ -1,0 +1,96 @@
+//! Trajectory baselines of the benchmark (constant velocity, copy-last) and the paper's per-segment
+//! ADE / FDE in original pixels.
+
+use super::layout::{HISTORY, TARGETS};
+
+/// The paper's five segments of the 15 predicted steps, 1-based inclusive: t+1:3 ... t+13:15.
+pub const SEGMENTS: [(usize, usize); 5] = [(1, 3), (4, 6), (7, 9), (10, 12), (13, 15)];
+
+/// `p[-1] + k (p[-1] - p[-2])` for k = 1..=steps, clipped to the image, as the benchmark does.
+pub fn constant_velocity(history: &[[f64; 2]], steps: usize, size: (u32, u32)) -> Vec<[f64; 2]> {
+    let n = history.len();
+    let last = history[n - 1];
+    let v = if n >= 2 {
+        [last[0] - history[n - 2][0], last[1] - history[n - 2][1]]
+    } else {
+        [0.0, 0.0]
+    };
+    (1..=steps)
+        .map(|k| {
+            let k = k as f64;
+            [
+                (last[0] + k * v[0]).clamp(0.0, size.0 as f64),
+                (last[1] + k * v[1]).clamp(0.0, size.1 as f64),
+            ]
+        })
+        .collect()
+}
+
+pub fn copy_last(history: &[[f64; 2]], steps: usize) -> Vec<[f64; 2]> {
+    vec![history[history.len() - 1]; steps]
+}
+
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+/// Mean over clips of per-segment ADE and FDE, in the units of the points given.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct SegmentErrors {
+    pub ade: [f64; 5],
+    pub fde: [f64; 5],
+    pub clips: usize,
+}
+
+impl SegmentErrors {
+    /// Adds one clip: `pred` and `truth` are the 15 future points.
+    pub fn add(&mut self, pred: &[[f64; 2]], truth: &[[f64; 2]]) {
+        assert_eq!(pred.len(), truth.len(), "prediction and truth differ in length");
+        for (s, &(a, b)) in SEGMENTS.iter().enumerate() {
+            let errs: Vec<f64> = (a - 1..b).map(|i| dist(pred[i], truth[i])).collect();
+            self.ade[s] += errs.iter().sum::<f64>() / errs.len() as f64;
+            self.fde[s] += errs[errs.len() - 1];
+        }
+        self.clips += 1;
+    }
+
+    /// The means (the sums divided by the clip count).
+    pub fn mean(&self) -> SegmentErrors {
+        let n = self.clips.max(1) as f64;
+        SegmentErrors {
+            ade: self.ade.map(|x| x / n),
+            fde: self.fde.map(|x| x / n),
+            clips: self.clips,
+        }
+    }
+}
+
+/// Constant-velocity and copy-last errors of a set of clips' 20 anchors in pixels.
+pub fn baseline_errors<'a>(
+    clips: impl IntoIterator<Item = (&'a [[f64; 2]], (u32, u32))>,
+) -> (SegmentErrors, SegmentErrors) {
+    let (mut cv, mut last) = (SegmentErrors::default(), SegmentErrors::default());
+    for (pts, size) in clips {
+        let (hist, truth) = pts.split_at(HISTORY);
+        cv.add(&constant_velocity(hist, TARGETS, size), truth);
+        last.add(&copy_last(hist, TARGETS), truth);
+    }
+    (cv.mean(), last.mean())
+}
+
+/// A table of ADE / FDE per segment, one row per method.
+pub fn format_table(rows: &[(&str, &SegmentErrors)]) -> String {
+    let mut s = format!("{:<18}", "method");
+    for (a, b) in SEGMENTS {
+        s += &format!(" {:>17}", format!("t+{a}:{b} ADE/FDE"));
+    }
+    s.push('\n');
+    for (name, e) in rows {
+        s += &format!("{name:<18}");
+        for i in 0..SEGMENTS.len() {
+            s += &format!(" {:>17}", format!("{:.2}/{:.2}", e.ade[i], e.fde[i]));
+        }
+        s.push('\n');
+    }
+    s
+}

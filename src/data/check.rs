@@ -1,0 +1,112 @@
+//! `surgwam data check`: walks a dataset and reports every problem with its file and field.
+
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::path::Path;
+
+use super::layout::{self, Split};
+use super::validate::{self, Problem};
+
+#[derive(Debug, Default)]
+pub struct Report {
+    /// Manifest rows seen, over all manifests (a clip in `all.jsonl` and `train.jsonl` counts twice).
+    pub rows: usize,
+    /// Rows whose clip passed every check.
+    pub good_rows: usize,
+    pub problems: Vec<Problem>,
+}
+
+impl Report {
+    fn push(&mut self, seen: &mut HashSet<String>, p: Problem) {
+        // all.jsonl repeats every clip of the splits; report each problem in a clip once.
+        if seen.insert(p.to_string()) {
+            self.problems.push(p);
+        }
+    }
+}
+
+/// Checks every manifest, every clip it lists, every frame of those clips, and that no source video
+/// is in two of train / val / test.
+pub fn check_dataset(root: &Path) -> Report {
+    let mut report = Report::default();
+    let mut seen = HashSet::new();
+    let mut video_splits: BTreeMap<String, BTreeSet<Split>> = BTreeMap::new();
+    for split in [Split::Train, Split::Val, Split::Test, Split::All] {
+        let manifest = split.manifest_path(root);
+        if !manifest.exists() {
+            report.push(&mut seen, Problem::new(&manifest, "", "manifest is missing"));
+            continue;
+        }
+        let rows = match layout::read_manifest(&manifest) {
+            Ok(r) => r,
+            Err(e) => {
+                report.push(&mut seen, Problem::new(&manifest, "", format!("{e:#}")));
+                continue;
+            }
+        };
+        for (line, row) in rows {
+            report.rows += 1;
+            let row = match row {
+                Ok(r) => r,
+                Err(e) => {
+                    let file = format!("{} line {line}", manifest.display());
+                    let msg = format!("{e:#}");
+                    let reason = msg.rsplit(": invalid manifest row: ").next().unwrap_or(&msg);
+                    report.push(
+                        &mut seen,
+                        Problem::new(Path::new(&file), "", format!("unreadable JSON: {reason}")),
+                    );
+                    continue;
+                }
+            };
+            if split != Split::All {
+                video_splits
+                    .entry(row.source_video_id.clone())
+                    .or_default()
+                    .insert(split);
+            }
+            let (clip, problems) = validate::check_clip(root, &manifest, line, &row);
+            let mut ok = problems.is_empty();
+            for p in problems {
+                report.push(&mut seen, p);
+            }
+            if let Some(clip) = clip {
+                for (k, f) in clip.anchor_frames.iter().enumerate() {
+                    match image::image_dimensions(f) {
+                        Ok(dims) if dims == clip.original_size => {}
+                        Ok((w, h)) => {
+                            ok = false;
+                            let (ew, eh) = clip.original_size;
+                            report.push(
+                                &mut seen,
+                                Problem::new(
+                                    f,
+                                    "",
+                                    format!("anchor {k} frame is {w}x{h} but the annotation's image_size is {ew}x{eh}"),
+                                ),
+                            );
+                        }
+                        Err(e) => {
+                            ok = false;
+                            report.push(&mut seen, Problem::new(f, "", format!("unreadable frame: {e}")));
+                        }
+                    }
+                }
+            }
+            report.good_rows += ok as usize;
+        }
+    }
+    for (video, splits) in video_splits {
+        if splits.len() > 1 {
+            let names: Vec<&str> = splits.iter().map(|s| s.as_str()).collect();
+            report.push(
+                &mut seen,
+                Problem::new(
+                    &root.join("manifests"),
+                    "source_video_id",
+                    format!("source video '{video}' is in more than one split: {}", names.join(", ")),
+                ),
+            );
+        }
+    }
+    report
+}

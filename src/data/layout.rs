@@ -1,0 +1,239 @@
+//! The SurgWMBench final layout: file names, the manifest row and annotation.json as serde structs,
+//! and path resolution with the benchmark's two path quirks.
+//!
+//! Field names and order follow the public benchmark exactly. Readers ignore unknown fields, so a
+//! later benchmark version that adds fields still loads; a missing or mistyped field is an error that
+//! names the file and the field.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub const DATASET_VERSION: &str = "SurgWMBench";
+/// Human anchors per clip in the `sparse_20_anchor` protocol.
+pub const NUM_ANCHORS: usize = 20;
+/// Anchors 1-5 are the observed history.
+pub const HISTORY: usize = 5;
+/// Anchors 6-20 are the targets.
+pub const TARGETS: usize = NUM_ANCHORS - HISTORY;
+/// Horizons the benchmark reports (anchors 6-10, 6-15, 6-20).
+pub const HORIZONS: [usize; 3] = [5, 10, 15];
+/// The character a manifest may hold where the path on disk has a literal `*`.
+pub const STAR_ALIAS: char = '\u{f021}';
+pub const FRAME_EXTENSIONS: [&str; 3] = ["png", "jpg", "jpeg"];
+
+/// The official splits; `All` is the benchmark's `all.jsonl`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Split {
+    Train,
+    Val,
+    Test,
+    All,
+}
+
+impl Split {
+    pub const DISJOINT: [Split; 3] = [Split::Train, Split::Val, Split::Test];
+
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Split::Train => "train",
+            Split::Val => "val",
+            Split::Test => "test",
+            Split::All => "all",
+        }
+    }
+
+    pub fn manifest_path(self, root: &Path) -> PathBuf {
+        root.join("manifests").join(format!("{}.jsonl", self.as_str()))
+    }
+}
+
+impl std::str::FromStr for Split {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        match s {
+            "train" => Ok(Split::Train),
+            "val" => Ok(Split::Val),
+            "test" => Ok(Split::Test),
+            "all" => Ok(Split::All),
+            _ => anyhow::bail!("unknown split '{s}': expected train, val, test or all"),
+        }
+    }
+}
+
+impl std::fmt::Display for Split {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.as_str())
+    }
+}
+
+/// One line of `manifests/<split>.jsonl`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct ManifestRow {
+    pub dataset_version: String,
+    pub patient_id: String,
+    pub source_video_id: String,
+    pub source_video_path: String,
+    pub trajectory_id: String,
+    pub difficulty: Option<String>,
+    pub num_frames: usize,
+    pub annotation_path: String,
+    pub frames_dir: String,
+    #[serde(default)]
+    pub interpolation_files: BTreeMap<String, String>,
+    #[serde(default)]
+    pub default_interpolation_method: Option<String>,
+    pub num_human_anchors: usize,
+    /// Signed so that a negative index is reported as out of range instead of as a parse error.
+    pub sampled_indices: Vec<i64>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub struct ImageSize {
+    pub width: u32,
+    pub height: u32,
+}
+
+/// `frames[i]` of annotation.json: one per dense clip frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FrameEntry {
+    pub local_frame_idx: i64,
+    pub source_frame_idx: i64,
+    pub frame_path: String,
+    pub is_human_labeled: bool,
+    pub anchor_idx: Option<i64>,
+    pub human_coord_px: Option<[f64; 2]>,
+    pub human_coord_norm: Option<[f64; 2]>,
+    pub coord_source: String,
+}
+
+/// `human_anchors[k]` of annotation.json.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct HumanAnchor {
+    pub anchor_idx: i64,
+    /// Legacy labelling-tool index; NOT a frame index, kept only to round-trip the file.
+    #[serde(default)]
+    pub old_frame_idx: serde_json::Value,
+    pub local_frame_idx: i64,
+    pub source_frame_idx: i64,
+    #[serde(default)]
+    pub label_name: String,
+    #[serde(default)]
+    pub value: serde_json::Value,
+    pub coord_px: [f64; 2],
+    pub coord_norm: [f64; 2],
+}
+
+/// `clips/<patient>/<trajectory>/annotation.json`: the manifest fields plus the labels.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Annotation {
+    pub dataset_version: String,
+    pub patient_id: String,
+    pub source_video_id: String,
+    pub source_video_path: String,
+    pub trajectory_id: String,
+    pub difficulty: Option<String>,
+    pub num_frames: usize,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub annotation_path: Option<String>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub frames_dir: Option<String>,
+    pub image_size: ImageSize,
+    pub coordinate_format: String,
+    pub coordinate_origin: String,
+    pub num_human_anchors: usize,
+    pub sampled_indices: Vec<i64>,
+    #[serde(default)]
+    pub available_interpolation_methods: Vec<String>,
+    #[serde(default)]
+    pub default_interpolation_method: Option<String>,
+    #[serde(default)]
+    pub interpolation_files: BTreeMap<String, String>,
+    pub frames: Vec<FrameEntry>,
+    pub human_anchors: Vec<HumanAnchor>,
+}
+
+/// One entry of an interpolation file's `coordinates[]` (auxiliary dense pseudo-labels).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InterpolatedCoord {
+    pub local_frame_idx: i64,
+    pub coord_px: [f64; 2],
+    pub coord_norm: [f64; 2],
+    pub source: String,
+    pub confidence: f64,
+    pub label_weight: f64,
+    pub is_out_of_bounds: bool,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct InterpolationFile {
+    pub patient_id: String,
+    pub trajectory_id: String,
+    pub method: String,
+    pub num_frames: usize,
+    pub coordinates: Vec<InterpolatedCoord>,
+}
+
+/// The benchmark's clip id with the U+F021 quirk undone, so the same clip has one id whichever
+/// spelling a file used.
+pub fn canonical_id(id: &str) -> String {
+    id.replace(STAR_ALIAS, "*")
+}
+
+/// Resolves a dataset-relative path on disk. Tries the path as written, then with U+F021 and `*`
+/// swapped (every public loader does), and for frames the other image extensions, because the
+/// benchmark's loaders accept .png, .jpg and .jpeg for the same frame. Returns None if nothing exists.
+pub fn resolve(root: &Path, rel: &str) -> Option<PathBuf> {
+    let mut spellings = vec![rel.to_string()];
+    for alt in [rel.replace(STAR_ALIAS, "*"), rel.replace('*', &STAR_ALIAS.to_string())] {
+        if !spellings.contains(&alt) {
+            spellings.push(alt);
+        }
+    }
+    for s in &spellings {
+        let p = root.join(s);
+        if p.exists() {
+            return Some(p);
+        }
+    }
+    for s in &spellings {
+        let p = root.join(s);
+        let is_image = p
+            .extension()
+            .and_then(|e| e.to_str())
+            .is_some_and(|e| FRAME_EXTENSIONS.contains(&e.to_ascii_lowercase().as_str()));
+        if !is_image {
+            continue;
+        }
+        for ext in FRAME_EXTENSIONS {
+            let q = p.with_extension(ext);
+            if q.exists() {
+                return Some(q);
+            }
+        }
+    }
+    None
+}
+
+/// Parses a JSON file into `T`; the error names the file and serde's reason (which names the field).
+pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+    serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: invalid JSON: {e}", path.display()))
+}
+
+/// Reads a manifest: one result per non-empty line, with its 1-based line number. A line that does
+/// not parse is an Err naming the file, the line and the field.
+pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<(usize, anyhow::Result<ManifestRow>)>> {
+    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
+    Ok(text
+        .lines()
+        .enumerate()
+        .filter(|(_, l)| !l.trim().is_empty())
+        .map(|(i, l)| {
+            let row = serde_json::from_str::<ManifestRow>(l)
+                .map_err(|e| anyhow::anyhow!("{} line {}: invalid manifest row: {e}", path.display(), i + 1));
+            (i + 1, row)
+        })
+        .collect())
+}

@@ -1,0 +1,182 @@
+//! Reads a SurgWMBench-layout dataset for the `sparse_20_anchor` protocol.
+//!
+//! Only the official manifests are used (`manifests/{train,val,test,all}.jsonl`); the reader never
+//! makes its own split. Every row is checked when the dataset is opened (see `validate`), so a bad
+//! file fails at `Dataset::open` with its path and field rather than in the middle of training.
+//!
+//! Frames go to the model by the resize rule in the module docs of `data` (plain resize of the whole
+//! frame to `image_size` x `image_size`, triangle filter, aspect not preserved).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+use image::imageops::FilterType;
+
+use super::layout::{self, Split, HISTORY, NUM_ANCHORS};
+use super::validate::{self, ClipInfo};
+
+/// The filter of the resize rule. Triangle (bilinear, widened when shrinking) averages over the
+/// source footprint, so 1920x1080 -> 256x256 does not alias the way nearest or plain bilinear would.
+pub const RESIZE_FILTER: FilterType = FilterType::Triangle;
+/// Named in cache keys: change it when the resize rule changes, so old latents are not reused.
+pub const RESIZE_RULE: &str = "whole-frame-square-triangle-v1";
+
+/// One clip ready for the model.
+#[derive(Debug, Clone)]
+pub struct ClipSample {
+    pub info: ClipInfo,
+    /// [20, 3, S, S], RGB in [0, 1].
+    pub frames: Tensor,
+    /// [20, 2], (x / W, y / H) in the original image.
+    pub points_norm: Tensor,
+    /// Anchor coordinates in original pixels.
+    pub points_px: Vec<[f64; 2]>,
+}
+
+impl ClipSample {
+    /// Anchors 1-5: [5, 3, S, S].
+    pub fn history_frames(&self) -> candle_core::Result<Tensor> {
+        self.frames.narrow(0, 0, HISTORY)
+    }
+    /// Anchors 6-20: [15, 3, S, S].
+    pub fn target_frames(&self) -> candle_core::Result<Tensor> {
+        self.frames.narrow(0, HISTORY, NUM_ANCHORS - HISTORY)
+    }
+    pub fn history_points(&self) -> candle_core::Result<Tensor> {
+        self.points_norm.narrow(0, 0, HISTORY)
+    }
+    pub fn target_points(&self) -> candle_core::Result<Tensor> {
+        self.points_norm.narrow(0, HISTORY, NUM_ANCHORS - HISTORY)
+    }
+}
+
+/// The clips of one official split.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    pub root: PathBuf,
+    pub split: Split,
+    /// Square side frames are resized to.
+    pub image_size: usize,
+    clips: Vec<ClipInfo>,
+}
+
+impl Dataset {
+    /// Opens `root/manifests/<split>.jsonl` and checks every clip it lists.
+    pub fn open(root: &Path, split: Split, image_size: usize) -> anyhow::Result<Self> {
+        anyhow::ensure!(image_size > 0, "image_size must be positive");
+        let manifest = split.manifest_path(root);
+        let mut clips = Vec::new();
+        for (line, row) in layout::read_manifest(&manifest)? {
+            let row = row?;
+            let (clip, problems) = validate::check_clip(root, &manifest, line, &row);
+            if !problems.is_empty() {
+                let shown: Vec<String> = problems.iter().take(8).map(|p| p.to_string()).collect();
+                let more = problems.len().saturating_sub(shown.len());
+                anyhow::bail!(
+                    "clip '{}' is not usable:\n  {}{}",
+                    row.trajectory_id,
+                    shown.join("\n  "),
+                    if more > 0 {
+                        format!("\n  ... and {more} more")
+                    } else {
+                        String::new()
+                    }
+                );
+            }
+            clips.extend(clip);
+        }
+        Ok(Self {
+            root: root.to_path_buf(),
+            split,
+            image_size,
+            clips,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.clips.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.clips.is_empty()
+    }
+
+    pub fn clips(&self) -> &[ClipInfo] {
+        &self.clips
+    }
+
+    pub fn clip(&self, i: usize) -> anyhow::Result<&ClipInfo> {
+        self.clips
+            .get(i)
+            .ok_or_else(|| anyhow::anyhow!("clip {i} is out of range: the {} split has {}", self.split, self.len()))
+    }
+
+    /// Loads clip `i`'s 20 anchor frames (on the CPU) and points.
+    pub fn get(&self, i: usize) -> anyhow::Result<ClipSample> {
+        let info = self.clip(i)?.clone();
+        let frames = load_frames(
+            &info.anchor_frames,
+            self.image_size,
+            Some(info.original_size),
+            &Device::Cpu,
+        )?;
+        let norm: Vec<f32> = info
+            .points_norm()
+            .iter()
+            .flat_map(|p| [p[0] as f32, p[1] as f32])
+            .collect();
+        let points_norm = Tensor::from_vec(norm, (info.points_px.len(), 2), &Device::Cpu)?;
+        Ok(ClipSample {
+            points_px: info.points_px.clone(),
+            info,
+            frames,
+            points_norm,
+        })
+    }
+}
+
+/// Decodes one frame and resizes it to `size` x `size`: RGB u8, row-major HWC.
+pub fn load_frame_rgb(path: &Path, size: usize, expect: Option<(u32, u32)>) -> anyhow::Result<Vec<u8>> {
+    let img = image::open(path).with_context(|| format!("{}: cannot decode frame", path.display()))?;
+    if let Some((w, h)) = expect {
+        if (img.width(), img.height()) != (w, h) {
+            anyhow::bail!(
+                "{}: frame is {}x{} but the annotation's image_size is {w}x{h}",
+                path.display(),
+                img.width(),
+                img.height()
+            );
+        }
+    }
+    let rgb = img.into_rgb8();
+    let s = size as u32;
+    let rgb = if rgb.dimensions() == (s, s) {
+        rgb
+    } else {
+        image::imageops::resize(&rgb, s, s, RESIZE_FILTER)
+    };
+    Ok(rgb.into_raw())
+}
+
+/// Loads frames as a [n, 3, size, size] f32 tensor in [0, 1], by the documented resize rule.
+/// `expect` is the (width, height) every frame must have, when known.
+pub fn load_frames(
+    paths: &[PathBuf],
+    size: usize,
+    expect: Option<(u32, u32)>,
+    device: &Device,
+) -> anyhow::Result<Tensor> {
+    let plane = size * size;
+    let mut data = vec![0f32; paths.len() * 3 * plane];
+    for (n, p) in paths.iter().enumerate() {
+        let rgb = load_frame_rgb(p, size, expect)?;
+        let base = n * 3 * plane;
+        for (i, px) in rgb.chunks_exact(3).enumerate() {
+            for c in 0..3 {
+                data[base + c * plane + i] = px[c] as f32 / 255.0;
+            }
+        }
+    }
+    Ok(Tensor::from_vec(data, (paths.len(), 3, size, size), device)?)
+}

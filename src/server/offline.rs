@@ -1,0 +1,159 @@
+//! `surgwam forecast`: the service's request path driven from image files, without HTTP.
+//! Writes the predicted frames as PNG, the response JSON (trajectory, model identity, timings) and an
+//! overlay picture of the forecast.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use base64::Engine;
+use clap::Args;
+
+use super::input::{self, ForecastOptions, InputSpec, OutputSize, RawRequest};
+use super::output;
+use super::worker::run_batch;
+use crate::model::RolloutMode;
+use crate::viz;
+
+#[derive(Debug, Args)]
+pub struct ForecastArgs {
+    /// The five history frames, oldest first (PNG or JPEG).
+    #[arg(long, num_args = 1.., required = true)]
+    pub frames: Vec<PathBuf>,
+    /// The five instrument points as JSON, [[x,y],...] in frame pixels, or a path to a JSON file.
+    #[arg(long)]
+    pub points: String,
+    /// Output directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    #[arg(long, env = "SURGWAM_WEIGHTS", default_value = "weights")]
+    pub weights: PathBuf,
+    #[arg(long, env = "SURGWAM_ENCODER_WEIGHTS")]
+    pub encoder_weights: Option<PathBuf>,
+    #[arg(long, default_value = "chunked")]
+    pub mode: RolloutMode,
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// Write frames at the input size (bicubic) instead of the model's.
+    #[arg(long)]
+    pub input_size: bool,
+}
+
+pub fn run(args: ForecastArgs) -> anyhow::Result<()> {
+    let serve_like = super::ServeArgs {
+        weights: args.weights.clone(),
+        encoder_weights: args.encoder_weights.clone(),
+        ..super::args::ServeArgs::defaults()
+    };
+    let (model, trained) = super::load_model(&serve_like)?;
+    let points_text = if Path::new(&args.points).is_file() {
+        std::fs::read_to_string(&args.points)?
+    } else {
+        args.points.clone()
+    };
+    let points: serde_json::Value = serde_json::from_str(&points_text).context("--points is not valid JSON")?;
+    let frames = args
+        .frames
+        .iter()
+        .map(|p| std::fs::read(p).with_context(|| format!("cannot read frame {}", p.display())))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let cfg = &model.cfg;
+    let options = ForecastOptions {
+        mode: args.mode,
+        horizon: args.horizon.unwrap_or(cfg.rollout.horizon),
+        return_frames: true,
+        output_size: if args.input_size {
+            OutputSize::Input
+        } else {
+            OutputSize::Model
+        },
+    };
+    let spec = InputSpec {
+        history: cfg.rollout.history,
+        side: cfg.encoder.image_size,
+        chunk: cfg.rollout.chunk,
+        max_horizon: cfg.rollout.horizon,
+    };
+    let raw = RawRequest {
+        frames: frames.clone(),
+        points,
+        options,
+    };
+    let input = input::build(&spec, raw).map_err(|e| anyhow::anyhow!("{}", e.message))?;
+    let out = run_batch(&model, &[&input])?.pop().context("no forecast")?;
+    let response = output::build_response(&super::identity(&model, trained), &input, &out)?;
+
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let mut written = Vec::new();
+    for f in response.frames.as_deref().unwrap_or_default() {
+        let path = args.out.join(format!("forecast_t+{:02}.png", f.step));
+        std::fs::write(&path, base64::engine::general_purpose::STANDARD.decode(&f.png_base64)?)?;
+        written.push(path);
+    }
+    let mut json = serde_json::to_value(&response)?;
+    if let Some(frames) = json.get_mut("frames").and_then(|f| f.as_array_mut()) {
+        for (f, path) in frames.iter_mut().zip(&written) {
+            f["png_base64"] = serde_json::Value::Null;
+            f["path"] = serde_json::json!(path.file_name().map(|n| n.to_string_lossy().into_owned()));
+        }
+    }
+    std::fs::write(args.out.join("trajectory.json"), serde_json::to_string_pretty(&json)?)?;
+
+    let overlay = overlay(&frames, &input, &response)?;
+    overlay.save(args.out.join("overlay.png"))?;
+    if !trained {
+        eprintln!(
+            "warning: no trained weights in {}: this forecast comes from a RANDOM model",
+            args.weights.display()
+        );
+    }
+    println!(
+        "wrote {} frames, trajectory.json and overlay.png to {}",
+        written.len(),
+        args.out.display()
+    );
+    for p in &response.trajectory {
+        println!("t+{:02}  x {:8.2}  y {:8.2}", p.step, p.x, p.y);
+    }
+    Ok(())
+}
+
+/// The last observed frame with the observed track (green) and the forecast (amber), beside the
+/// predicted frames at every third step.
+fn overlay(
+    frames: &[Vec<u8>],
+    input: &input::ForecastInput,
+    response: &output::ForecastResponse,
+) -> anyhow::Result<image::RgbImage> {
+    let (w, h) = input.input_size;
+    let mut last = image::load_from_memory(frames.last().context("no frames")?)?.to_rgb8();
+    let history: Vec<(f64, f64)> = input
+        .points
+        .iter()
+        .map(|p| (p[0] as f64 * w as f64, p[1] as f64 * h as f64))
+        .collect();
+    let mut future = vec![*history.last().unwrap()];
+    future.extend(response.trajectory.iter().map(|p| (p.x, p.y)));
+    let thick = (w.max(h) as f64 / 200.0).max(1.5);
+    viz::draw_track(&mut last, &history, thick, viz::HISTORY);
+    viz::draw_track(&mut last, &future, thick, viz::FORECAST);
+    let mut tiles = vec![last];
+    for f in response
+        .frames
+        .as_deref()
+        .unwrap_or_default()
+        .iter()
+        .filter(|f| f.step % 3 == 0)
+    {
+        let png = base64::engine::general_purpose::STANDARD.decode(&f.png_base64)?;
+        let mut img = image::imageops::resize(
+            &image::load_from_memory(&png)?.to_rgb8(),
+            w,
+            h,
+            image::imageops::FilterType::CatmullRom,
+        );
+        let p = &response.trajectory[f.step - 1];
+        viz::draw_disc(&mut img, p.x, p.y, thick * 2.0, viz::FORECAST);
+        tiles.push(img);
+    }
+    Ok(viz::grid(&tiles, 3, 4))
+}

@@ -1,0 +1,241 @@
+//! Training configuration. Defaults are the paper's recipe; a stage's TOML file overrides any value.
+
+use std::path::PathBuf;
+
+use serde::{Deserialize, Serialize};
+
+use crate::model::RolloutMode;
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
+#[serde(rename_all = "snake_case")]
+pub enum Stage {
+    /// Encoder and decoder together on frame reconstruction (the tiny preset has no pretrained encoder).
+    Autoencoder,
+    /// Decoder only, on a frozen encoder (e.g. real SurgMotion weights).
+    Decoder,
+    /// The paper's stage: the predictor, with encoder and decoder frozen; latents from the cache.
+    Predictor,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct OptimConfig {
+    pub lr: f64,
+    pub weight_decay: f64,
+    pub beta1: f64,
+    pub beta2: f64,
+    pub eps: f64,
+    /// Global-norm gradient clipping; 0 turns it off.
+    pub grad_clip: f64,
+}
+
+impl Default for OptimConfig {
+    fn default() -> Self {
+        Self {
+            lr: 7e-5,
+            weight_decay: 1e-4,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+            grad_clip: 1.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ScheduleConfig {
+    pub warmup_epochs: f64,
+    pub max_epochs: usize,
+    /// The cosine decays to this fraction of the initial rate at `max_epochs`.
+    pub final_lr_fraction: f64,
+    /// Early stopping: epochs without a better validation score before stopping.
+    pub patience: usize,
+}
+
+impl Default for ScheduleConfig {
+    fn default() -> Self {
+        Self {
+            warmup_epochs: 5.0,
+            max_epochs: 70,
+            final_lr_fraction: 0.05,
+            patience: 14,
+        }
+    }
+}
+
+/// Scheduled sampling (paper eq. 9): the chance of feeding a predicted state, per history state.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SamplingConfig {
+    /// Before this epoch the probability is 0.
+    pub start_epoch: f64,
+    /// The probability reaches `max_prob` here, rising linearly from `start_epoch`.
+    pub full_epoch: f64,
+    pub max_prob: f64,
+}
+
+impl Default for SamplingConfig {
+    fn default() -> Self {
+        Self {
+            start_epoch: 8.0,
+            full_epoch: 45.0,
+            max_prob: 0.75,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LossConfig {
+    pub token_mse: f64,
+    pub token_cosine: f64,
+    pub rgb: f64,
+    pub sobel: f64,
+    pub temporal_diff: f64,
+    pub traj_position: f64,
+    pub velocity: f64,
+    pub endpoint: f64,
+    /// Per-step weights rise linearly from `step_weight_first` (step 1) to `step_weight_last` (step H).
+    pub step_weight_first: f64,
+    pub step_weight_last: f64,
+    /// Future steps decoded per sample for the RGB, Sobel and temporal-difference losses: a random
+    /// contiguous run of this many steps (0 or >= horizon: all of them, as in the paper).
+    pub rgb_steps_per_sample: usize,
+}
+
+impl Default for LossConfig {
+    fn default() -> Self {
+        Self {
+            token_mse: 1.0,
+            token_cosine: 0.05,
+            rgb: 0.25,
+            sobel: 0.10,
+            temporal_diff: 0.10,
+            traj_position: 5.0,
+            velocity: 2.0,
+            endpoint: 2.0,
+            step_weight_first: 1.0,
+            step_weight_last: 1.8,
+            rgb_steps_per_sample: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Dataset root in the SurgWMBench layout.
+    pub root: PathBuf,
+    /// Latent cache directory (predictor stage).
+    pub cache: PathBuf,
+    /// Use at most this many clips of a split (0: all).
+    pub max_train_clips: usize,
+    pub max_val_clips: usize,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        Self {
+            root: "data/synth".into(),
+            cache: "runs/cache".into(),
+            max_train_clips: 0,
+            max_val_clips: 0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct TrainConfig {
+    pub stage: Stage,
+    pub mode: RolloutMode,
+    /// Model preset, or a model config TOML path (`model_config`) that wins over it.
+    pub preset: String,
+    pub model_config: Option<PathBuf>,
+    pub batch_size: usize,
+    pub seed: u64,
+    pub optim: OptimConfig,
+    pub schedule: ScheduleConfig,
+    pub sampling: SamplingConfig,
+    pub loss: LossConfig,
+    pub data: DataConfig,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        Self {
+            stage: Stage::Predictor,
+            mode: RolloutMode::Chunked,
+            preset: "tiny".into(),
+            model_config: None,
+            batch_size: 1,
+            seed: 0,
+            optim: OptimConfig::default(),
+            schedule: ScheduleConfig::default(),
+            sampling: SamplingConfig::default(),
+            loss: LossConfig::default(),
+            data: DataConfig::default(),
+        }
+    }
+}
+
+impl TrainConfig {
+    pub fn from_toml_str(text: &str) -> anyhow::Result<Self> {
+        let cfg: Self = toml::from_str(text)?;
+        anyhow::ensure!(cfg.batch_size >= 1, "batch_size must be at least 1");
+        anyhow::ensure!(cfg.schedule.max_epochs >= 1, "schedule.max_epochs must be at least 1");
+        Ok(cfg)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_are_the_papers_recipe() {
+        let c = TrainConfig::default();
+        assert_eq!((c.optim.lr, c.optim.weight_decay, c.batch_size), (7e-5, 1e-4, 1));
+        assert_eq!(
+            (
+                c.schedule.warmup_epochs,
+                c.schedule.max_epochs,
+                c.schedule.final_lr_fraction,
+                c.schedule.patience
+            ),
+            (5.0, 70, 0.05, 14)
+        );
+        assert_eq!(
+            (c.sampling.start_epoch, c.sampling.full_epoch, c.sampling.max_prob),
+            (8.0, 45.0, 0.75)
+        );
+        let l = &c.loss;
+        assert_eq!(
+            [
+                l.token_mse,
+                l.token_cosine,
+                l.rgb,
+                l.sobel,
+                l.temporal_diff,
+                l.traj_position,
+                l.velocity,
+                l.endpoint
+            ],
+            [1.0, 0.05, 0.25, 0.10, 0.10, 5.0, 2.0, 2.0]
+        );
+        assert_eq!((l.step_weight_first, l.step_weight_last), (1.0, 1.8));
+    }
+
+    #[test]
+    fn a_partial_toml_overrides_only_what_it_names() {
+        let c = TrainConfig::from_toml_str("stage = \"autoencoder\"\n[optim]\nlr = 1e-3\n").unwrap();
+        assert_eq!(c.stage, Stage::Autoencoder);
+        assert_eq!(c.optim.lr, 1e-3);
+        assert_eq!(c.optim.weight_decay, 1e-4);
+        assert!(
+            TrainConfig::from_toml_str("[optim]\nlearning_rate = 1\n").is_err(),
+            "unknown keys are refused"
+        );
+    }
+}

@@ -1,0 +1,174 @@
+//! The paper's loss terms, each a small pure function of tensors.
+//!
+//! Every term is a per-step error averaged with normalised step weights `w` ([steps], summing to 1).
+//! Latents are [batch, steps, tokens, channels]; frames [batch, steps, 3, H, W] in [0, 1]; points
+//! [batch, steps, 2] normalised.
+
+use candle_core::{DType, Device, Result, Tensor, D};
+
+/// Normalised step weights for the given 1-based steps of a horizon.
+pub fn step_weights(steps: &[usize], horizon: usize, first: f64, last: f64, device: &Device) -> Result<Tensor> {
+    let w: Vec<f32> = steps
+        .iter()
+        .map(|&j| super::schedule::step_weight(j, horizon, first, last) as f32)
+        .collect();
+    let sum: f32 = w.iter().sum();
+    Tensor::from_vec(w.iter().map(|x| x / sum).collect::<Vec<_>>(), steps.len(), device)
+}
+
+/// Reduces a [batch, steps, ...] error to [steps] by the mean, then to a scalar by the weights.
+fn weighted(err: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let (b, s) = (err.dim(0)?, err.dim(1)?);
+    let per_step = err.reshape((b, s, ()))?.mean(2)?.mean(0)?;
+    per_step.mul(w)?.sum_all()
+}
+
+pub fn token_mse(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    weighted(&pred.sub(gt)?.sqr()?, w)
+}
+
+/// 1 - cosine similarity of each token's channel vector.
+pub fn token_cosine(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let dot = pred.mul(gt)?.sum(D::Minus1)?;
+    let norms = pred
+        .sqr()?
+        .sum(D::Minus1)?
+        .sqrt()?
+        .mul(&gt.sqr()?.sum(D::Minus1)?.sqrt()?)?;
+    let cos = dot.div(&(norms + 1e-8)?)?;
+    weighted(&cos.affine(-1.0, 1.0)?, w)
+}
+
+pub fn rgb_mse(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    weighted(&pred.sub(gt)?.sqr()?, w)
+}
+
+/// Horizontal and vertical Sobel responses of the grey image: [batch, steps, 2, H-2, W-2].
+pub fn sobel(frames: &Tensor) -> Result<Tensor> {
+    let (b, s, _, h, wd) = frames.dims5()?;
+    let grey = frames.mean_keepdim(2)?.reshape((b * s, 1, h, wd))?;
+    let k = Tensor::new(&[[-1f32, 0., 1.], [-2., 0., 2.], [-1., 0., 1.]], frames.device())?;
+    let kernels = Tensor::stack(&[&k, &k.t()?], 0)?
+        .unsqueeze(1)?
+        .to_dtype(frames.dtype())?; // [2, 1, 3, 3]
+    let g = grey.conv2d(&kernels, 0, 1, 1, 1)?;
+    let (_, _, gh, gw) = g.dims4()?;
+    g.reshape((b, s, 2, gh, gw))
+}
+
+/// L1 between Sobel edge responses.
+pub fn sobel_l1(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    weighted(&sobel(pred)?.sub(&sobel(gt)?)?.abs()?, w)
+}
+
+/// MSE between consecutive-frame differences. `w` has one weight per difference (steps - 1).
+pub fn temporal_difference(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let s = pred.dim(1)?;
+    let d = |x: &Tensor| -> Result<Tensor> { x.narrow(1, 1, s - 1)?.sub(&x.narrow(1, 0, s - 1)?) };
+    weighted(&d(pred)?.sub(&d(gt)?)?.sqr()?, w)
+}
+
+/// L1 on normalised positions.
+pub fn trajectory_position(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    weighted(&pred.sub(gt)?.abs()?, w)
+}
+
+/// L1 on per-step displacements; the step before the first is the last observed point `p_last`
+/// ([batch, 1, 2]).
+pub fn velocity(pred: &Tensor, gt: &Tensor, p_last: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let s = pred.dim(1)?;
+    let disp = |x: &Tensor| -> Result<Tensor> {
+        let prev = Tensor::cat(&[p_last, &x.narrow(1, 0, s - 1)?], 1)?;
+        x.sub(&prev)
+    };
+    weighted(&disp(pred)?.sub(&disp(gt)?)?.abs()?, w)
+}
+
+/// Euclidean distance at the last step, averaged over the batch.
+pub fn endpoint(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
+    let s = pred.dim(1)?;
+    let d = pred.narrow(1, s - 1, 1)?.sub(&gt.narrow(1, s - 1, 1)?)?;
+    (d.sqr()?.sum(D::Minus1)? + 1e-12)?.sqrt()?.mean_all()
+}
+
+pub fn scalar(t: &Tensor) -> Result<f64> {
+    t.to_dtype(DType::F64)?.to_scalar::<f64>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn dev() -> Device {
+        Device::Cpu
+    }
+
+    fn t(v: &[f32], shape: &[usize]) -> Tensor {
+        Tensor::from_vec(v.to_vec(), shape, &dev()).unwrap()
+    }
+
+    #[test]
+    fn step_weights_are_normalised_and_rising() {
+        let w: Vec<f32> = step_weights(&[1, 15], 15, 1.0, 1.8, &dev()).unwrap().to_vec1().unwrap();
+        assert!((w[0] - 1.0 / 2.8).abs() < 1e-6 && (w[1] - 1.8 / 2.8).abs() < 1e-6);
+    }
+
+    #[test]
+    fn token_losses_on_known_values() {
+        // batch 1, 2 steps, 1 token, 2 channels. Step 1 exact, step 2 off by (1, 1).
+        let gt = t(&[1., 0., 0., 1.], &[1, 2, 1, 2]);
+        let pred = t(&[1., 0., 1., 2.], &[1, 2, 1, 2]);
+        let w = t(&[0.25, 0.75], &[2]);
+        assert!((scalar(&token_mse(&pred, &gt, &w).unwrap()).unwrap() - 0.75).abs() < 1e-6);
+        // step 2: cos((1,2),(0,1)) = 2 / sqrt(5)
+        let want = 0.75 * (1.0 - 2.0 / 5f64.sqrt());
+        assert!((scalar(&token_cosine(&pred, &gt, &w).unwrap()).unwrap() - want).abs() < 1e-5);
+        // A scaled copy has zero cosine loss.
+        assert!(
+            scalar(&token_cosine(&(gt.clone() * 3.0).unwrap(), &gt, &w).unwrap())
+                .unwrap()
+                .abs()
+                < 1e-6
+        );
+    }
+
+    #[test]
+    fn sobel_of_a_vertical_edge() {
+        // 1 x 1 x 3 x 4 x 4 image: left half 0, right half 1.
+        let row = [0f32, 0., 1., 1.];
+        let img: Vec<f32> = (0..3).flat_map(|_| (0..4).flat_map(|_| row)).collect();
+        let f = t(&img, &[1, 1, 3, 4, 4]);
+        let g: Vec<f32> = sobel(&f).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        // gx over the 2 x 2 interior: every window straddles the edge: 1 + 2 + 1 = 4; gy = 0.
+        assert_eq!(&g[..4], &[4., 4., 4., 4.]);
+        assert_eq!(&g[4..], &[0., 0., 0., 0.]);
+        let w = t(&[1.0], &[1]);
+        assert!(scalar(&sobel_l1(&f, &f, &w).unwrap()).unwrap().abs() < 1e-9);
+        let flat = f.zeros_like().unwrap();
+        // |4 - 0| averaged with the zero gy half: 2.
+        assert!((scalar(&sobel_l1(&f, &flat, &w).unwrap()).unwrap() - 2.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn temporal_difference_ignores_constant_offsets() {
+        let gt = t(&[0., 1., 2.], &[1, 3, 1, 1, 1]);
+        let shifted = (gt.clone() + 5.0).unwrap();
+        let w = t(&[0.5, 0.5], &[2]);
+        assert!(scalar(&temporal_difference(&shifted, &gt, &w).unwrap()).unwrap().abs() < 1e-9);
+        let frozen = t(&[0., 0., 0.], &[1, 3, 1, 1, 1]);
+        assert!((scalar(&temporal_difference(&frozen, &gt, &w).unwrap()).unwrap() - 1.0).abs() < 1e-6);
+    }
+
+    #[test]
+    fn trajectory_losses_on_known_values() {
+        let gt = t(&[0.1, 0.1, 0.2, 0.2], &[1, 2, 2]);
+        let pred = t(&[0.1, 0.1, 0.5, 0.6], &[1, 2, 2]);
+        let p_last = t(&[0.0, 0.0], &[1, 1, 2]);
+        let w = t(&[0.5, 0.5], &[2]);
+        // position: step 2 errors (0.3, 0.4) -> mean 0.35, weighted 0.175
+        assert!((scalar(&trajectory_position(&pred, &gt, &w).unwrap()).unwrap() - 0.175).abs() < 1e-6);
+        // velocity: step 1 (0.1,0.1) vs (0.1,0.1); step 2 (0.4,0.5) vs (0.1,0.1) -> mean 0.35, weighted 0.175
+        assert!((scalar(&velocity(&pred, &gt, &p_last, &w).unwrap()).unwrap() - 0.175).abs() < 1e-6);
+        assert!((scalar(&endpoint(&pred, &gt).unwrap()).unwrap() - 0.5).abs() < 1e-6);
+    }
+}

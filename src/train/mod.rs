@@ -1,0 +1,14 @@
+//! Offline training (the `surgwam-train` binary): the paper's recipe over the same model module.
+
+pub mod adamw;
+pub mod batch;
+pub mod checkpoint;
+pub mod config;
+pub mod curve;
+pub mod losses;
+pub mod objective;
+pub mod schedule;
+pub mod trainer;
+
+pub use config::{Stage, TrainConfig};
+pub use trainer::{run, Outcome, RunArgs};

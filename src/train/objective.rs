@@ -1,0 +1,254 @@
+//! What one training sample costs: the predictor rollout with scheduled sampling and the paper's
+//! weighted loss terms, and the autoencoder's reconstruction loss.
+
+use candle_core::{Device, Result, Tensor};
+use serde::Serialize;
+
+use super::config::{LossConfig, TrainConfig};
+use super::losses;
+use crate::data::rng::Rng;
+use crate::model::state::{slide_window, LatentState};
+use crate::model::{Predictor, RolloutMode, WorldModel};
+
+/// Every loss term (unweighted) and the weighted total, for logs.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct LossTerms {
+    pub total: f64,
+    pub token_mse: f64,
+    pub token_cosine: f64,
+    pub rgb: f64,
+    pub sobel: f64,
+    pub temporal_diff: f64,
+    pub traj_position: f64,
+    pub velocity: f64,
+    pub endpoint: f64,
+}
+
+impl LossTerms {
+    pub fn add(&mut self, o: &LossTerms) {
+        for (a, b) in self.fields_mut().into_iter().zip(o.fields()) {
+            *a += b;
+        }
+    }
+    pub fn scale(&mut self, k: f64) {
+        for a in self.fields_mut() {
+            *a *= k;
+        }
+    }
+    fn fields(&self) -> [f64; 9] {
+        [
+            self.total,
+            self.token_mse,
+            self.token_cosine,
+            self.rgb,
+            self.sobel,
+            self.temporal_diff,
+            self.traj_position,
+            self.velocity,
+            self.endpoint,
+        ]
+    }
+    fn fields_mut(&mut self) -> [&mut f64; 9] {
+        [
+            &mut self.total,
+            &mut self.token_mse,
+            &mut self.token_cosine,
+            &mut self.rgb,
+            &mut self.sobel,
+            &mut self.temporal_diff,
+            &mut self.traj_position,
+            &mut self.velocity,
+            &mut self.endpoint,
+        ]
+    }
+}
+
+/// Ground truth of a batch: all 20 anchors. Latents [b, 20, n, d]; points [b, 20, 2]; frames
+/// [b, 20, 3, s, s] (needed only when an image loss has weight).
+pub struct Truth {
+    pub state: LatentState,
+    pub frames: Option<Tensor>,
+}
+
+/// Chooses, per batch element and per step, the predicted state with probability `rho` and the
+/// ground truth otherwise (paper eq. 9). Predictions are detached: no gradient flows through the
+/// fed-back history.
+fn mix_states(pred: &LatentState, truth: &LatentState, rho: f64, rng: &mut Rng) -> Result<LatentState> {
+    if rho <= 0.0 {
+        return Ok(truth.clone());
+    }
+    let (b, s) = (pred.batch()?, pred.steps()?);
+    let mask: Vec<f32> = (0..b * s).map(|_| if rng.chance(rho) { 1.0 } else { 0.0 }).collect();
+    let dev = pred.points.device();
+    let m = Tensor::from_vec(mask, (b, s), dev)?;
+    let pick = |p: &Tensor, t: &Tensor| -> Result<Tensor> {
+        let mut shape = vec![b, s];
+        shape.resize(p.rank(), 1);
+        let m = m.reshape(shape)?.broadcast_as(p.shape())?;
+        p.detach().mul(&m)?.add(&t.mul(&m.affine(-1.0, 1.0)?)?)
+    };
+    Ok(LatentState {
+        mid: pick(&pred.mid, &truth.mid)?,
+        last: pick(&pred.last, &truth.last)?,
+        points: pick(&pred.points, &truth.points)?,
+    })
+}
+
+/// Predicts the 15 future states of a batch as in training: chunked with scheduled sampling
+/// (`rho`), or one-shot.
+pub fn training_rollout(
+    predictor: &Predictor,
+    history: usize,
+    truth: &LatentState,
+    rho: f64,
+    rng: &mut Rng,
+) -> Result<LatentState> {
+    let total = truth.steps()?;
+    let window = truth.narrow_steps(0, history)?;
+    match predictor.mode() {
+        RolloutMode::Oneshot => predictor.forward(&window),
+        RolloutMode::Chunked => {
+            let chunk = predictor.steps_per_forward()?;
+            let mut window = window;
+            let mut preds = Vec::new();
+            let mut next = history;
+            while next < total {
+                let pred = predictor.forward(&window)?;
+                let gt = truth.narrow_steps(next, chunk)?;
+                window = slide_window(&window, &mix_states(&pred, &gt, rho, rng)?)?;
+                preds.push(pred);
+                next += chunk;
+            }
+            let refs: Vec<&LatentState> = preds.iter().collect();
+            LatentState::cat_steps(&refs)
+        }
+    }
+}
+
+/// The paper's weighted loss of predicted future states against the truth.
+pub fn predictor_loss(
+    model: &WorldModel,
+    pred: &LatentState,
+    truth: &Truth,
+    history: usize,
+    loss: &LossConfig,
+    rng: &mut Rng,
+) -> anyhow::Result<(Tensor, LossTerms)> {
+    let dev = pred.points.device().clone();
+    let h = pred.steps()?;
+    let steps: Vec<usize> = (1..=h).collect();
+    let w = losses::step_weights(&steps, h, loss.step_weight_first, loss.step_weight_last, &dev)?;
+    let gt = truth.state.narrow_steps(history, h)?;
+    let (pg, tg) = (pred.grids()?, gt.grids()?);
+    let p_last = truth.state.points.narrow(1, history - 1, 1)?;
+
+    let mut terms = LossTerms::default();
+    let mut total = Tensor::zeros((), candle_core::DType::F32, &dev)?;
+    let mut add = |value: Tensor, weight: f64, slot: &mut f64| -> Result<()> {
+        *slot = losses::scalar(&value)?;
+        if weight != 0.0 {
+            total = total.add(&(value * weight)?)?;
+        }
+        Ok(())
+    };
+    add(losses::token_mse(&pg, &tg, &w)?, loss.token_mse, &mut terms.token_mse)?;
+    add(
+        losses::token_cosine(&pg, &tg, &w)?,
+        loss.token_cosine,
+        &mut terms.token_cosine,
+    )?;
+    add(
+        losses::trajectory_position(&pred.points, &gt.points, &w)?,
+        loss.traj_position,
+        &mut terms.traj_position,
+    )?;
+    add(
+        losses::velocity(&pred.points, &gt.points, &p_last, &w)?,
+        loss.velocity,
+        &mut terms.velocity,
+    )?;
+    add(
+        losses::endpoint(&pred.points, &gt.points)?,
+        loss.endpoint,
+        &mut terms.endpoint,
+    )?;
+
+    let image_terms = loss.rgb != 0.0 || loss.sobel != 0.0 || loss.temporal_diff != 0.0;
+    if let (true, Some(frames)) = (image_terms, &truth.frames) {
+        // A random contiguous run of decoded steps (all of them by default, as the paper).
+        let n = if loss.rgb_steps_per_sample == 0 {
+            h
+        } else {
+            loss.rgb_steps_per_sample.min(h)
+        };
+        let start = if n < h { rng.below(h - n + 1) } else { 0 };
+        let run = LatentState::from_grids(&pg.narrow(1, start, n)?, pred.points.narrow(1, start, n)?)?;
+        let decoded = model.decoder.decode_steps(&run.grids()?)?;
+        let target = frames.narrow(1, history + start, n)?;
+        let run_steps: Vec<usize> = (start + 1..=start + n).collect();
+        let wr = losses::step_weights(&run_steps, h, loss.step_weight_first, loss.step_weight_last, &dev)?;
+        add(losses::rgb_mse(&decoded, &target, &wr)?, loss.rgb, &mut terms.rgb)?;
+        add(losses::sobel_l1(&decoded, &target, &wr)?, loss.sobel, &mut terms.sobel)?;
+        if n >= 2 {
+            let wd = losses::step_weights(&run_steps[1..], h, loss.step_weight_first, loss.step_weight_last, &dev)?;
+            add(
+                losses::temporal_difference(&decoded, &target, &wd)?,
+                loss.temporal_diff,
+                &mut terms.temporal_diff,
+            )?;
+        }
+    }
+    terms.total = losses::scalar(&total)?;
+    Ok((total, terms))
+}
+
+/// Reconstructs each chosen step's frame from its causal latent grid (the same (frame t-1, frame t)
+/// clip the rollout history uses). frames: [b, 20, 3, s, s]; `steps` are 0-based anchor indices.
+/// Returns (reconstruction, target), each [b, steps, 3, s, s].
+pub fn reconstruct(model: &WorldModel, frames: &Tensor, steps: &[usize]) -> Result<(Tensor, Tensor)> {
+    let dev: Device = frames.device().clone();
+    let idx = Tensor::new(steps.iter().map(|&s| s as u32).collect::<Vec<_>>().as_slice(), &dev)?;
+    let prev = Tensor::new(
+        steps
+            .iter()
+            .map(|&s| s.saturating_sub(1) as u32)
+            .collect::<Vec<_>>()
+            .as_slice(),
+        &dev,
+    )?;
+    let cur = frames.index_select(&idx, 1)?;
+    let before = frames.index_select(&prev, 1)?;
+    let (b, k, c, h, w) = cur.dims5()?;
+    let clips = Tensor::stack(&[&before, &cur], 3)?.reshape((b * k, c, 2, h, w))?;
+    let cfg = model.encoder.config();
+    let mean = Tensor::new(&cfg.image_mean, &dev)?.reshape((1, 3, 1, 1, 1))?;
+    let std = Tensor::new(&cfg.image_std, &dev)?.reshape((1, 3, 1, 1, 1))?;
+    let out = model
+        .encoder
+        .forward(&clips.broadcast_sub(&mean)?.broadcast_div(&std)?)?;
+    let grids = Tensor::cat(&[&out.mid, &out.last], 2)?;
+    let recon = model.decoder.forward(&grids)?.reshape((b, k, c, h, w))?;
+    Ok((recon, cur))
+}
+
+/// Autoencoder / decoder stages: RGB MSE plus the Sobel-edge term (weight `loss.sobel`).
+pub fn reconstruction_loss(
+    model: &WorldModel,
+    frames: &Tensor,
+    steps: &[usize],
+    cfg: &TrainConfig,
+) -> anyhow::Result<(Tensor, LossTerms)> {
+    let (recon, target) = reconstruct(model, frames, steps)?;
+    let k = steps.len();
+    let w = Tensor::from_vec(vec![1f32 / k as f32; k], k, frames.device())?;
+    let rgb = losses::rgb_mse(&recon, &target, &w)?;
+    let sobel = losses::sobel_l1(&recon, &target, &w)?;
+    let total = (rgb.clone() + (sobel.clone() * cfg.loss.sobel)?)?;
+    let terms = LossTerms {
+        total: losses::scalar(&total)?,
+        rgb: losses::scalar(&rgb)?,
+        sobel: losses::scalar(&sobel)?,
+        ..Default::default()
+    };
+    Ok((total, terms))
+}

@@ -1,0 +1,564 @@
+//! The training loop, one readable function from top to bottom (nanoGPT style), for every stage.
+
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context};
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use serde::Serialize;
+
+use super::adamw::AdamW;
+use super::batch::{self, FrameBank};
+use super::checkpoint::{self, TrainState};
+use super::config::{Stage, TrainConfig};
+use super::objective::{self, LossTerms, Truth};
+use super::schedule;
+use crate::data::rng::Rng;
+use crate::data::{Dataset, LatentCache, Split};
+use crate::model::init::seeded_var_builder;
+use crate::model::state::LatentState;
+use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
+
+pub struct RunArgs {
+    /// Run directory: checkpoints, metrics.jsonl, loss_curve.png.
+    pub out: PathBuf,
+    /// Model bundle: read for frozen parts, written with the trained component at the end.
+    pub bundle: PathBuf,
+    /// Encoder weights instead of the bundle's (decoder stage on real SurgMotion weights).
+    pub encoder_weights: Option<PathBuf>,
+    pub resume: bool,
+    /// Draw a progress bar (otherwise one line per epoch).
+    pub progress: bool,
+    /// Stop after this many epochs in this invocation, as if the process were killed at an epoch
+    /// boundary (the run continues with `resume`); for splitting a long run across sessions.
+    pub stop_after_epochs: Option<usize>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Validation {
+    /// Closed-loop weighted loss (predictor) or reconstruction loss (autoencoder, decoder): the
+    /// early-stopping score, lower is better.
+    pub score: f64,
+    pub terms: LossTerms,
+    /// Closed-loop ADE / FDE over the 15 steps, in original pixels (predictor stage).
+    pub ade_px: Option<f64>,
+    pub fde_px: Option<f64>,
+    /// Mean PSNR (dB) of decoded frames against the truth.
+    pub psnr: Option<f64>,
+}
+
+#[derive(Debug, Clone, Serialize)]
+struct EpochLog<'a> {
+    epoch: usize,
+    stage: Stage,
+    mode: &'a str,
+    lr_end: f64,
+    sampling_probability: f64,
+    seconds: f64,
+    val_seconds: f64,
+    train: LossTerms,
+    val: &'a Validation,
+    best_epoch: Option<usize>,
+}
+
+pub struct Outcome {
+    pub epochs_completed: usize,
+    pub best_epoch: Option<usize>,
+    pub best_score: Option<f64>,
+    pub stopped_early: bool,
+    pub seconds_per_epoch: Vec<f64>,
+    pub peak_rss_mb: Option<f64>,
+}
+
+/// What the stage trains, and the model around it.
+struct Setup {
+    model: WorldModel,
+    predictor: Option<Predictor>,
+    vars: VarMap,
+}
+
+fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<Setup> {
+    let vars = VarMap::new();
+    let vb = seeded_var_builder(&vars, cfg.seed, device);
+    match cfg.stage {
+        Stage::Autoencoder => {
+            let mcfg = match &cfg.model_config {
+                Some(p) => ModelConfig::from_toml_str(
+                    &std::fs::read_to_string(p).with_context(|| format!("cannot read {}", p.display()))?,
+                )?,
+                None => ModelConfig::preset(&cfg.preset)?,
+            };
+            let model = WorldModel::build(&mcfg, vb.pp("encoder"), vb.pp("decoder"), None, None)?;
+            Ok(Setup {
+                model,
+                predictor: None,
+                vars,
+            })
+        }
+        Stage::Decoder => {
+            let mut model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
+            model.decoder = Decoder::new(&model.cfg.decoder, &model.cfg.encoder, vb.pp("decoder"))?;
+            Ok(Setup {
+                model,
+                predictor: None,
+                vars,
+            })
+        }
+        Stage::Predictor => {
+            let model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
+            let c = &model.cfg;
+            let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?;
+            Ok(Setup {
+                model,
+                predictor: Some(predictor),
+                vars,
+            })
+        }
+    }
+}
+
+/// Writes the trained component(s) into the bundle (atomically), as the files `WorldModel::load` reads.
+pub fn export(
+    cfg: &TrainConfig,
+    vars_tensors: &std::collections::HashMap<String, Tensor>,
+    model_cfg: &ModelConfig,
+    bundle_dir: &Path,
+) -> anyhow::Result<Vec<PathBuf>> {
+    let mut written = Vec::new();
+    let mut write = |file: String, prefix: &str| -> anyhow::Result<()> {
+        let part: Vec<(String, &Tensor)> = vars_tensors
+            .iter()
+            .filter_map(|(k, t)| {
+                if prefix.is_empty() {
+                    Some((k.clone(), t))
+                } else {
+                    k.strip_prefix(prefix).map(|s| (s.to_string(), t))
+                }
+            })
+            .collect();
+        anyhow::ensure!(!part.is_empty(), "nothing to export for {file}");
+        let mut part = part;
+        part.sort_by(|a, b| a.0.cmp(&b.0));
+        let bytes = safetensors::serialize(part.iter().map(|(k, t)| (k.as_str(), *t)), None)?;
+        let path = bundle_dir.join(file);
+        checkpoint::write_atomic(&path, &bytes)?;
+        written.push(path);
+        Ok(())
+    };
+    match cfg.stage {
+        Stage::Autoencoder => {
+            write(bundle::ENCODER.into(), "encoder.")?;
+            write(bundle::DECODER.into(), "decoder.")?;
+            checkpoint::write_atomic(&bundle_dir.join(bundle::CONFIG), model_cfg.to_toml_string()?.as_bytes())?;
+            written.push(bundle_dir.join(bundle::CONFIG));
+        }
+        Stage::Decoder => write(bundle::DECODER.into(), "decoder.")?,
+        Stage::Predictor => write(bundle::predictor(cfg.mode), "")?,
+    }
+    Ok(written)
+}
+
+fn var_tensors(vars: &VarMap) -> std::collections::HashMap<String, Tensor> {
+    vars.data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect()
+}
+
+fn peak_rss_mb() -> Option<f64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb / 1024.0)
+}
+
+fn limit(n: usize, max: usize) -> usize {
+    if max == 0 {
+        n
+    } else {
+        n.min(max)
+    }
+}
+
+/// Anchor steps reconstructed per clip in the autoencoder and decoder stages.
+const RECON_STEPS: usize = 4;
+
+pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
+    let device = Device::Cpu;
+    let config_toml = toml::to_string_pretty(cfg)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    let latest = args.out.join("latest.ckpt.safetensors");
+    let best = args.out.join("best.safetensors");
+    let metrics_path = args.out.join("metrics.jsonl");
+
+    // Model and what this stage trains.
+    let Setup { model, predictor, vars } = setup(cfg, args, &device)?;
+    let mcfg = model.cfg.clone();
+    let history = mcfg.rollout.history;
+    let mut opt = AdamW::new(&vars, cfg.optim.clone())?;
+    let mut state = TrainState {
+        epoch: 0,
+        rng_state: Rng::new(cfg.seed).state(),
+        best_score: None,
+        best_epoch: None,
+        bad_epochs: 0,
+        config_toml: config_toml.clone(),
+    };
+    if args.resume && latest.exists() {
+        let ckpt = checkpoint::load(&latest)?;
+        if ckpt.state.config_toml != config_toml {
+            bail!(
+                "{} was written with another training config; resume with the same config or start a new run directory",
+                latest.display()
+            );
+        }
+        ckpt.restore(&vars, &mut opt)?;
+        state = ckpt.state.clone();
+        eprintln!("resumed from {} after epoch {}", latest.display(), state.epoch);
+    } else if args.resume {
+        eprintln!("no checkpoint at {}: starting from scratch", latest.display());
+    }
+    // Keep only the metrics of completed epochs (a killed run may have logged nothing past them).
+    let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
+        .unwrap_or_default()
+        .lines()
+        .filter(|l| {
+            serde_json::from_str::<serde_json::Value>(l)
+                .ok()
+                .and_then(|v| v["epoch"].as_u64())
+                .is_some_and(|e| (e as usize) <= state.epoch)
+        })
+        .map(str::to_string)
+        .collect();
+    std::fs::write(&metrics_path, kept.iter().map(|l| format!("{l}\n")).collect::<String>())?;
+    std::fs::write(args.out.join("train.toml"), &config_toml)?;
+
+    // Data.
+    let root = &cfg.data.root;
+    let train_ds = Dataset::open(root, Split::Train, mcfg.encoder.image_size)
+        .with_context(|| format!("opening the train split of {}", root.display()))?;
+    let val_ds = Dataset::open(root, Split::Val, mcfg.encoder.image_size)
+        .with_context(|| format!("opening the val split of {}", root.display()))?;
+    let n_train = limit(train_ds.len(), cfg.data.max_train_clips);
+    let n_val = limit(val_ds.len(), cfg.data.max_val_clips);
+    anyhow::ensure!(
+        n_train > 0 && n_val > 0,
+        "the train and val splits of {} must hold clips",
+        root.display()
+    );
+    let image_losses =
+        cfg.stage != Stage::Predictor || cfg.loss.rgb != 0.0 || cfg.loss.sobel != 0.0 || cfg.loss.temporal_diff != 0.0;
+    let train_frames = if image_losses {
+        Some(FrameBank::load(&train_ds, n_train)?)
+    } else {
+        None
+    };
+    let val_frames = FrameBank::load(&val_ds, n_val)?;
+    let caches = match cfg.stage {
+        Stage::Predictor => {
+            let hash = model
+                .encoder_sha256()
+                .context("the encoder's weights hash is unknown")?
+                .to_string();
+            let cache_root = &cfg.data.cache;
+            Some((
+                LatentCache::open_or_build(cache_root, &train_ds, &model, &hash, &device)?,
+                LatentCache::open_or_build(cache_root, &val_ds, &model, &hash, &device)?,
+            ))
+        }
+        _ => None,
+    };
+
+    let steps_per_epoch = n_train.div_ceil(cfg.batch_size);
+    let mut outcome = Outcome {
+        epochs_completed: state.epoch,
+        best_epoch: state.best_epoch,
+        best_score: state.best_score,
+        stopped_early: false,
+        seconds_per_epoch: Vec::new(),
+        peak_rss_mb: None,
+    };
+    let first_epoch = state.epoch;
+    for epoch in state.epoch..cfg.schedule.max_epochs {
+        let started = Instant::now();
+        let mut rng = Rng::from_state(state.rng_state);
+        let mut order: Vec<usize> = (0..n_train).collect();
+        rng.shuffle(&mut order);
+        let rho = schedule::sampling_probability(epoch as f64, &cfg.sampling);
+        let bar = progress_bar(args.progress, steps_per_epoch, epoch, cfg.schedule.max_epochs);
+        let mut sum = LossTerms::default();
+        let mut lr = 0.0;
+        for (step, clips) in order.chunks(cfg.batch_size).enumerate() {
+            lr = schedule::learning_rate_at_step(cfg.optim.lr, epoch, step, steps_per_epoch, &cfg.schedule);
+            let (loss, terms) = match (&predictor, &caches) {
+                (Some(p), Some((train_cache, _))) => {
+                    let (mid, last) = batch::latents(train_cache, clips)?;
+                    let points = match &train_frames {
+                        Some(b) => b.points(clips, &device)?,
+                        None => Tensor::stack(
+                            &clips
+                                .iter()
+                                .map(|&c| train_cache.get(c).map(|x| x.points_norm))
+                                .collect::<anyhow::Result<Vec<_>>>()?,
+                            0,
+                        )?,
+                    };
+                    let truth = Truth {
+                        state: LatentState { mid, last, points },
+                        frames: train_frames.as_ref().map(|b| b.frames(clips, &device)).transpose()?,
+                    };
+                    let pred = objective::training_rollout(p, history, &truth.state, rho, &mut rng)?;
+                    objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?
+                }
+                _ => {
+                    let frames = train_frames
+                        .as_ref()
+                        .context("frames are loaded for this stage")?
+                        .frames(clips, &device)?;
+                    let total = frames.dim(1)?;
+                    let steps: Vec<usize> = (0..RECON_STEPS).map(|_| rng.below(total)).collect();
+                    objective::reconstruction_loss(&model, &frames, &steps, cfg)?
+                }
+            };
+            if !terms.total.is_finite() {
+                bail!(
+                    "the loss became {} at epoch {} step {}; stopping. The last good checkpoint is {}",
+                    terms.total,
+                    epoch + 1,
+                    step + 1,
+                    latest.display()
+                );
+            }
+            let grads = loss.backward()?;
+            opt.step(&grads, lr).with_context(|| {
+                format!(
+                    "at epoch {} step {}; the last good checkpoint is {}",
+                    epoch + 1,
+                    step + 1,
+                    latest.display()
+                )
+            })?;
+            sum.add(&terms);
+            if let Some(bar) = &bar {
+                bar.set_message(format!("loss {:.4} lr {:.2e}", sum.total / (step + 1) as f64, lr));
+                bar.inc(1);
+            }
+        }
+        if let Some(bar) = &bar {
+            bar.finish_and_clear();
+        }
+        sum.scale(1.0 / steps_per_epoch as f64);
+        state.rng_state = rng.state();
+
+        let val_started = Instant::now();
+        let val = match (&predictor, &caches) {
+            (Some(p), Some((_, val_cache))) => validate_predictor(&model, p, val_cache, &val_frames, n_val, cfg)?,
+            _ => validate_reconstruction(&model, &val_frames, cfg)?,
+        };
+        let improved = state.best_score.is_none_or(|b| val.score < b);
+        if improved {
+            state.best_score = Some(val.score);
+            state.best_epoch = Some(epoch + 1);
+            state.bad_epochs = 0;
+            let tensors = var_tensors(&vars);
+            let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)?;
+            checkpoint::write_atomic(&best, &bytes)?;
+        } else {
+            state.bad_epochs += 1;
+        }
+        state.epoch = epoch + 1;
+        checkpoint::save(&latest, &vars, &opt, &state)?;
+        let seconds = started.elapsed().as_secs_f64();
+        outcome.seconds_per_epoch.push(seconds);
+        let val_seconds = val_started.elapsed().as_secs_f64();
+        let log = EpochLog {
+            epoch: epoch + 1,
+            stage: cfg.stage,
+            mode: cfg.mode.as_str(),
+            lr_end: lr,
+            sampling_probability: rho,
+            seconds,
+            val_seconds,
+            train: sum.clone(),
+            val: &val,
+            best_epoch: state.best_epoch,
+        };
+        let mut f = std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(&metrics_path)?;
+        writeln!(f, "{}", serde_json::to_string(&log)?)?;
+        eprintln!(
+            "epoch {:>3}/{}  train {:.4}  val {:.4}{}{}  lr {:.2e}  rho {:.2}  {:.1} s{}",
+            epoch + 1,
+            cfg.schedule.max_epochs,
+            sum.total,
+            val.score,
+            val.ade_px.map(|a| format!("  ADE {a:.2}px")).unwrap_or_default(),
+            val.psnr.map(|p| format!("  PSNR {p:.2}dB")).unwrap_or_default(),
+            lr,
+            rho,
+            seconds,
+            if improved { "  *best" } else { "" }
+        );
+        outcome.epochs_completed = state.epoch;
+        if args.stop_after_epochs.is_some_and(|n| epoch + 1 - first_epoch >= n) {
+            eprintln!(
+                "stopping after {} epochs as asked; continue with --resume",
+                epoch + 1 - first_epoch
+            );
+            outcome.peak_rss_mb = peak_rss_mb();
+            return Ok(outcome);
+        }
+        if state.bad_epochs >= cfg.schedule.patience {
+            eprintln!(
+                "early stop: no better validation score for {} epochs",
+                cfg.schedule.patience
+            );
+            outcome.stopped_early = true;
+            break;
+        }
+    }
+    outcome.best_epoch = state.best_epoch;
+    outcome.best_score = state.best_score;
+    outcome.peak_rss_mb = peak_rss_mb();
+    super::curve::write_loss_curve(&metrics_path, &args.out.join("loss_curve.png"))?;
+
+    // The bundle gets the best weights, not the last.
+    if best.exists() {
+        let tensors = candle_core::safetensors::load(&best, &device)?;
+        for (k, t) in &tensors {
+            if let Some(v) = vars.data().lock().unwrap().get(k) {
+                v.set(t)?;
+            }
+        }
+        std::fs::create_dir_all(&args.bundle)?;
+        for p in export(cfg, &var_tensors(&vars), &mcfg, &args.bundle)? {
+            eprintln!("wrote {}", p.display());
+        }
+    }
+    Ok(outcome)
+}
+
+fn progress_bar(enabled: bool, len: usize, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {
+    if !enabled {
+        return None;
+    }
+    let bar = indicatif::ProgressBar::new(len as u64);
+    let style =
+        indicatif::ProgressStyle::with_template("epoch {prefix} [{bar:30}] {pos}/{len} {msg}  {per_sec}  eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> ");
+    bar.set_style(style);
+    bar.set_prefix(format!("{}/{epochs}", epoch + 1));
+    Some(bar)
+}
+
+fn psnr(pred: &Tensor, truth: &Tensor) -> anyhow::Result<Vec<f64>> {
+    // Per frame over [.., 3, h, w]; data range 1.
+    let (b, s) = (pred.dim(0)?, pred.dim(1)?);
+    let mse = pred
+        .clamp(0f32, 1f32)?
+        .sub(truth)?
+        .sqr()?
+        .reshape((b * s, ()))?
+        .mean(1)?
+        .to_vec1::<f32>()?;
+    Ok(mse.iter().map(|&m| -10.0 * (m.max(1e-12) as f64).log10()).collect())
+}
+
+/// Closed loop over the validation clips: the model sees only its own predictions after the history.
+fn validate_predictor(
+    model: &WorldModel,
+    predictor: &Predictor,
+    cache: &LatentCache,
+    frames: &FrameBank,
+    n: usize,
+    cfg: &TrainConfig,
+) -> anyhow::Result<Validation> {
+    let dev = Device::Cpu;
+    let r = &model.cfg.rollout;
+    let mut terms = LossTerms::default();
+    let (mut ade, mut fde, mut psnrs) = (0.0, 0.0, Vec::new());
+    let mut rng = Rng::new(cfg.seed ^ 0x5a5a);
+    let loss_cfg = crate::train::config::LossConfig {
+        rgb_steps_per_sample: 0,
+        ..cfg.loss.clone()
+    };
+    let idx: Vec<usize> = (0..n).collect();
+    for clips in idx.chunks(8) {
+        let (mid, last) = batch::latents(cache, clips)?;
+        let truth = Truth {
+            state: LatentState {
+                mid,
+                last,
+                points: frames.points(clips, &dev)?,
+            },
+            frames: Some(frames.frames(clips, &dev)?),
+        };
+        let history = truth.state.narrow_steps(0, r.history)?;
+        let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?;
+        let (_, t) = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
+        let mut t = t;
+        t.scale(clips.len() as f64);
+        terms.add(&t);
+        let p = pred.points.to_vec3::<f32>()?;
+        let g = truth.state.points.narrow(1, r.history, r.horizon)?.to_vec3::<f32>()?;
+        for (i, &c) in clips.iter().enumerate() {
+            let (w, h) = frames.sizes[c];
+            let d: Vec<f64> = (0..r.horizon)
+                .map(|j| {
+                    (((p[i][j][0] - g[i][j][0]) as f64 * w as f64).powi(2)
+                        + ((p[i][j][1] - g[i][j][1]) as f64 * h as f64).powi(2))
+                    .sqrt()
+                })
+                .collect();
+            ade += d.iter().sum::<f64>() / d.len() as f64;
+            fde += d[d.len() - 1];
+        }
+        let decoded = model.decode(&pred)?;
+        psnrs.extend(psnr(
+            &decoded,
+            &truth.frames.as_ref().unwrap().narrow(1, r.history, r.horizon)?,
+        )?);
+    }
+    terms.scale(1.0 / n as f64);
+    Ok(Validation {
+        score: terms.total,
+        terms,
+        ade_px: Some(ade / n as f64),
+        fde_px: Some(fde / n as f64),
+        psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+    })
+}
+
+fn validate_reconstruction(model: &WorldModel, frames: &FrameBank, cfg: &TrainConfig) -> anyhow::Result<Validation> {
+    let dev = Device::Cpu;
+    let mut terms = LossTerms::default();
+    let mut psnrs = Vec::new();
+    let idx: Vec<usize> = (0..frames.len()).collect();
+    for clips in idx.chunks(8) {
+        let f = frames.frames(clips, &dev)?;
+        let steps: Vec<usize> = [0usize, 4, 9, 14, 19]
+            .into_iter()
+            .filter(|&s| s < f.dim(1).unwrap_or(0))
+            .collect();
+        let (_, mut t) = objective::reconstruction_loss(model, &f, &steps, cfg)?;
+        t.scale(clips.len() as f64);
+        terms.add(&t);
+        let (recon, target) = objective::reconstruct(model, &f, &steps)?;
+        psnrs.extend(psnr(&recon, &target)?);
+    }
+    terms.scale(1.0 / frames.len() as f64);
+    Ok(Validation {
+        score: terms.total,
+        terms,
+        ade_px: None,
+        fde_px: None,
+        psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+    })
+}

@@ -1,0 +1,94 @@
+//! `surgwam data check` finds each kind of problem, with its file and field, and passes clean data.
+
+use std::path::{Path, PathBuf};
+
+use surgwam::data::check::check_dataset;
+
+const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/surgwmbench");
+const ANN_A: &str = "clips/video_01/traj_01/annotation.json";
+const ANN_B: &str = "clips/video_02/traj_02*a/annotation.json";
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap() {
+        let e = e.unwrap();
+        let dst = to.join(e.file_name());
+        if e.file_type().unwrap().is_dir() {
+            copy_dir(&e.path(), &dst);
+        } else {
+            std::fs::copy(e.path(), dst).unwrap();
+        }
+    }
+}
+
+fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    f(&mut v);
+    std::fs::write(path, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+}
+
+#[test]
+fn checker_passes_the_fixture() {
+    let report = check_dataset(Path::new(FIXTURE));
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    assert_eq!((report.rows, report.good_rows), (4, 4));
+}
+
+#[test]
+fn checker_reports_each_problem_type() {
+    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-check-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+
+    std::fs::remove_file(root.join("clips/video_01/traj_01/frames/000011.png")).unwrap();
+    edit_json(&root.join(ANN_A), |v| {
+        v["human_anchors"][3]["coord_px"] = serde_json::json!([6.0, 30.0]);
+        v["human_anchors"][3]["coord_norm"] = serde_json::json!([6.0 / 32.0, 30.0 / 18.0]);
+        v["human_anchors"][8]["coord_norm"][0] = 0.99.into();
+    });
+    edit_json(&root.join(ANN_B), |v| {
+        let first = v["human_anchors"][0].clone();
+        v["human_anchors"].as_array_mut().unwrap().push(first);
+    });
+    // Clip B's manifest row: anchors out of order and one out of range; and it is listed in train
+    // as well as test, so its source video is in two splits.
+    let test_row = std::fs::read_to_string(root.join("manifests/test.jsonl")).unwrap();
+    let bad_row = test_row
+        .replace("[0, 2, 4, 6,", "[0, 4, 2, 6,")
+        .replace(", 38]", ", 40]");
+    std::fs::write(root.join("manifests/test.jsonl"), &bad_row).unwrap();
+    let train = std::fs::read_to_string(root.join("manifests/train.jsonl")).unwrap();
+    std::fs::write(root.join("manifests/train.jsonl"), train + &test_row).unwrap();
+    std::fs::write(
+        root.join("manifests/val.jsonl"),
+        "{\"dataset_version\": \"SurgWMBench\",\n",
+    )
+    .unwrap();
+
+    let report = check_dataset(&root);
+    let lines: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+    let text = lines.join("\n");
+    let expect: [(&str, &str, &str); 8] = [
+        (ANN_A, "frames[11].frame_path", "missing frame"),
+        (ANN_B, "human_anchors", "21 anchors, expected 20"),
+        ("test.jsonl line 1", "sampled_indices[2]", "out of order"),
+        ("test.jsonl line 1", "sampled_indices[19]", "out of range"),
+        (ANN_A, "human_anchors[3].coord_px", "outside the 32x18 image"),
+        (ANN_A, "human_anchors[8].coord_norm", "disagrees with coord_px"),
+        (
+            "manifests",
+            "source_video_id",
+            "source video 'video_02' is in more than one split: train, test",
+        ),
+        ("val.jsonl line 1", "", "unreadable JSON"),
+    ];
+    for (file, field, msg) in expect {
+        let hit = report
+            .problems
+            .iter()
+            .any(|p| p.file.to_string_lossy().ends_with(file) && p.field == field && p.message.contains(msg));
+        assert!(hit, "no problem ({file}, {field}, {msg}) in:\n{text}");
+    }
+    assert!(report.good_rows < report.rows);
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -1,0 +1,295 @@
+//! Training: loss falls, resume is exact, a killed run loses nothing, corrupt checkpoints are refused.
+//! All on a micro model and a small generated set, so each test takes seconds.
+
+use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
+
+use surgwam::data::synth::{generate, SynthConfig};
+use surgwam::model::ModelConfig;
+use surgwam::train::{checkpoint, RunArgs, Stage, TrainConfig};
+
+/// A micro model: 64 x 64 input, width 64, one head of 64 (the RoPE layout of the real ones).
+fn micro_model_config() -> ModelConfig {
+    let mut c = ModelConfig::tiny();
+    c.preset = "micro".into();
+    c.encoder.image_size = 64;
+    c.encoder.hidden_size = 64;
+    c.encoder.num_heads = 1;
+    c.encoder.num_layers = 2;
+    c.encoder.mlp_hidden_size = 128;
+    c.encoder.mid_layer = 0;
+    c.predictor.hidden_size = 64;
+    c.predictor.num_heads = 1;
+    c.predictor.num_layers = 1;
+    c.predictor.mlp_hidden_size = 128;
+    c.predictor.traj_embed_hidden = 32;
+    c.predictor.traj_head_hidden = 64;
+    c.decoder.hidden_size = 64;
+    c.decoder.num_heads = 1;
+    c.decoder.num_layers = 1;
+    c.decoder.mlp_hidden_size = 128;
+    c
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("surgwam-train-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+/// One generated set shared by the tests of this binary.
+fn dataset() -> &'static Path {
+    static DIR: OnceLock<PathBuf> = OnceLock::new();
+    DIR.get_or_init(|| {
+        let dir = std::env::temp_dir().join(format!("surgwam-train-{}-data", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        let cfg = SynthConfig {
+            clips: 12,
+            seed: 3,
+            width: 160,
+            height: 90,
+            ..SynthConfig::default()
+        };
+        generate(&cfg, &dir).unwrap();
+        dir
+    })
+}
+
+fn config(stage: Stage, dir: &Path, epochs: usize) -> TrainConfig {
+    let model_cfg = dir.join("model.toml");
+    std::fs::write(&model_cfg, micro_model_config().to_toml_string().unwrap()).unwrap();
+    let mut c = TrainConfig {
+        stage,
+        batch_size: 2,
+        seed: 11,
+        model_config: Some(model_cfg),
+        ..TrainConfig::default()
+    };
+    c.optim.lr = 2e-3;
+    c.schedule.warmup_epochs = 0.5;
+    c.schedule.max_epochs = epochs;
+    c.schedule.patience = 100;
+    c.sampling.start_epoch = 0.0;
+    c.sampling.full_epoch = 2.0;
+    c.loss.rgb_steps_per_sample = 4;
+    c.data.root = dataset().to_path_buf();
+    c.data.cache = dir.join("cache");
+    c
+}
+
+fn args(out: &Path, bundle: &Path) -> RunArgs {
+    RunArgs {
+        out: out.into(),
+        bundle: bundle.into(),
+        encoder_weights: None,
+        resume: false,
+        progress: false,
+        stop_after_epochs: None,
+    }
+}
+
+fn train_losses(run: &Path) -> Vec<f64> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["train"]["total"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect()
+}
+
+/// An autoencoder bundle to train predictors on.
+fn autoencoder_bundle(dir: &Path) -> PathBuf {
+    let bundle = dir.join("bundle");
+    surgwam::train::run(&config(Stage::Autoencoder, dir, 1), &args(&dir.join("ae"), &bundle)).unwrap();
+    bundle
+}
+
+#[test]
+fn loss_falls_for_the_autoencoder_and_the_predictor() {
+    let dir = tmp("falls");
+    let bundle = dir.join("bundle");
+    let ae = dir.join("ae");
+    surgwam::train::run(&config(Stage::Autoencoder, &dir, 4), &args(&ae, &bundle)).unwrap();
+    let l = train_losses(&ae);
+    assert!(l[3] < l[0], "autoencoder loss did not fall: {l:?}");
+    for f in ["encoder.safetensors", "decoder.safetensors", "config.toml"] {
+        assert!(bundle.join(f).exists(), "{f} not exported");
+    }
+    assert!(ae.join("loss_curve.png").exists());
+
+    let pred = dir.join("pred");
+    let mut c = config(Stage::Predictor, &dir, 20);
+    c.batch_size = 1;
+    c.schedule.warmup_epochs = 0.0;
+    c.schedule.final_lr_fraction = 1.0;
+    c.sampling.start_epoch = 100.0; // teacher forcing: the comparison is between like epochs
+    c.sampling.full_epoch = 101.0;
+    surgwam::train::run(&c, &args(&pred, &bundle)).unwrap();
+    let l = train_losses(&pred);
+    let late = l[17..].iter().cloned().fold(f64::INFINITY, f64::min);
+    assert!(late < 0.93 * l[0], "predictor loss did not fall: {l:?}");
+    assert!(bundle.join("predictor_chunked.safetensors").exists());
+    // The exported bundle serves forecasts.
+    let model = surgwam::model::WorldModel::load(&bundle, None, &candle_core::Device::Cpu).unwrap();
+    assert!(model.chunked.is_some() && model.oneshot.is_none());
+}
+
+#[test]
+fn resume_after_a_stop_equals_an_uninterrupted_run() {
+    let dir = tmp("resume");
+    let bundle = autoencoder_bundle(&dir);
+    let mut c = config(Stage::Predictor, &dir, 3);
+    c.sampling.start_epoch = 0.0; // scheduled sampling on: the RNG state must carry over too
+    c.sampling.full_epoch = 1.0;
+    let (whole, split) = (dir.join("whole"), dir.join("split"));
+    let (b1, b2) = (dir.join("b1"), dir.join("b2"));
+    for b in [&b1, &b2] {
+        std::fs::create_dir_all(b).unwrap();
+        for f in ["config.toml", "encoder.safetensors", "decoder.safetensors"] {
+            std::fs::copy(bundle.join(f), b.join(f)).unwrap();
+        }
+    }
+    surgwam::train::run(&c, &args(&whole, &b1)).unwrap();
+    let mut first = args(&split, &b2);
+    first.stop_after_epochs = Some(1);
+    surgwam::train::run(&c, &first).unwrap();
+    assert_eq!(train_losses(&split).len(), 1);
+    let mut rest = args(&split, &b2);
+    rest.resume = true;
+    surgwam::train::run(&c, &rest).unwrap();
+
+    let (a, b) = (train_losses(&whole), train_losses(&split));
+    assert_eq!(a.len(), 3);
+    assert_eq!(b.len(), 3);
+    for (x, y) in a.iter().zip(&b) {
+        assert!(
+            (x - y).abs() <= 1e-5 * x.abs().max(1.0),
+            "losses differ: {a:?} vs {b:?}"
+        );
+    }
+    let wa =
+        candle_core::safetensors::load(b1.join("predictor_chunked.safetensors"), &candle_core::Device::Cpu).unwrap();
+    let wb =
+        candle_core::safetensors::load(b2.join("predictor_chunked.safetensors"), &candle_core::Device::Cpu).unwrap();
+    for (k, t) in &wa {
+        let d = t
+            .sub(&wb[k])
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!(d < 1e-4, "{k} differs by {d}");
+    }
+}
+
+#[test]
+fn corrupt_or_truncated_checkpoints_are_refused_whole() {
+    let dir = tmp("corrupt");
+    let bundle = dir.join("bundle");
+    let run = dir.join("ae");
+    let c = config(Stage::Autoencoder, &dir, 1);
+    surgwam::train::run(&c, &args(&run, &bundle)).unwrap();
+    let latest = run.join("latest.ckpt.safetensors");
+    let good = std::fs::read(&latest).unwrap();
+    assert!(checkpoint::load(&latest).is_ok());
+
+    std::fs::write(&latest, &good[..good.len() / 2]).unwrap();
+    let msg = format!(
+        "{:#}",
+        checkpoint::load(&latest)
+            .err()
+            .expect("a truncated checkpoint must be refused")
+    );
+    assert!(msg.contains("corrupt or truncated"), "{msg}");
+    let mut resumed = args(&run, &bundle);
+    resumed.resume = true;
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&c, &resumed).err().expect("resume must refuse it")
+    );
+    assert!(msg.contains("latest.ckpt.safetensors"), "{msg}");
+
+    let mut flipped = good.clone();
+    let n = flipped.len();
+    flipped[8..16].copy_from_slice(b"garbage!");
+    std::fs::write(&latest, &flipped).unwrap();
+    assert!(checkpoint::load(&latest).is_err(), "a damaged header must be refused");
+    let _ = n;
+
+    // Written with another config: refused rather than silently mixed.
+    std::fs::write(&latest, &good).unwrap();
+    let mut other = c.clone();
+    other.optim.lr *= 2.0;
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&other, &resumed)
+            .err()
+            .expect("a config change must be refused")
+    );
+    assert!(msg.contains("another training config"), "{msg}");
+}
+
+#[test]
+fn a_killed_training_process_leaves_a_loadable_checkpoint_and_resumes() {
+    let dir = tmp("kill");
+    let bundle = dir.join("bundle");
+    let run = dir.join("ae");
+    let mut c = config(Stage::Autoencoder, &dir, 40);
+    c.model_config = Some(dir.join("model.toml"));
+    let cfg_path = dir.join("train.toml");
+    std::fs::write(&cfg_path, toml::to_string(&c).unwrap()).unwrap();
+    let bin = env!("CARGO_BIN_EXE_surgwam-train");
+    let mut child = std::process::Command::new(bin)
+        .args([
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+            "--bundle",
+            bundle.to_str().unwrap(),
+            "--no-progress",
+        ])
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let latest = run.join("latest.ckpt.safetensors");
+    let t0 = std::time::Instant::now();
+    while !latest.exists() && t0.elapsed().as_secs() < 120 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    // Kill it at some moment after the first checkpoint, likely mid-write of a later one.
+    std::thread::sleep(std::time::Duration::from_millis(700));
+    child.kill().unwrap();
+    child.wait().unwrap();
+    let ckpt = checkpoint::load(&latest).expect("the last checkpoint is whole after a kill");
+    let done = ckpt.state.epoch;
+    assert!(done >= 1);
+
+    let out = std::process::Command::new(bin)
+        .args([
+            "--config",
+            cfg_path.to_str().unwrap(),
+            "--out",
+            run.to_str().unwrap(),
+            "--bundle",
+            bundle.to_str().unwrap(),
+            "--no-progress",
+            "--resume",
+            "--stop-after",
+            "1",
+        ])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains(&format!("resumed from {} after epoch {done}", latest.display()))
+    );
+    assert_eq!(checkpoint::load(&latest).unwrap().state.epoch, done + 1);
+}
