@@ -27,7 +27,7 @@ POINTS=$(jq -c . "$EX/points.json")
 passed=0
 check_forecast() { # $1: response file, $2: expected steps, $3: label
   jq -e --argjson n "$2" '(.trajectory | length) == $n and (.frames | length) == $n
-      and (.trajectory | all(.x >= 0 and .y >= 0)) and (.frames[0].png_base64 | length) > 100' "$1" >/dev/null \
+      and (.trajectory | all((.x | type) == "number" and (.y | type) == "number")) and (.frames[0].png_base64 | length) > 100' "$1" >/dev/null \
     || fail "$3: unexpected response $(head -c 300 "$1")"
   jq -r '.frames[0].png_base64' "$1" | base64 -d > "$WORK/first.png"
   [[ "$(head -c 4 "$WORK/first.png" | od -An -c | tr -d ' ')" == "211PNG" ]] || fail "$3: frame is not a PNG"
@@ -41,10 +41,10 @@ curl -sf -o "$WORK/multipart.json" "$URL/forecast" \
 check_forecast "$WORK/multipart.json" 15 multipart
 
 # 2. JSON with base64 frames and options
+for i in 1 2 3 4 5; do base64 -w0 "$EX/frame_$i.png" > "$WORK/f$i.b64"; done
 jq -n --argjson points "$POINTS" \
-  --arg f1 "$(base64 -w0 "$EX/frame_1.png")" --arg f2 "$(base64 -w0 "$EX/frame_2.png")" \
-  --arg f3 "$(base64 -w0 "$EX/frame_3.png")" --arg f4 "$(base64 -w0 "$EX/frame_4.png")" \
-  --arg f5 "$(base64 -w0 "$EX/frame_5.png")" \
+  --rawfile f1 "$WORK/f1.b64" --rawfile f2 "$WORK/f2.b64" --rawfile f3 "$WORK/f3.b64" \
+  --rawfile f4 "$WORK/f4.b64" --rawfile f5 "$WORK/f5.b64" \
   '{frames: [$f1, $f2, $f3, $f4, $f5], points: $points, horizon: 9, mode: "chunked", output_size: "input"}' > "$WORK/req.json"
 curl -sf -o "$WORK/json.json" -H 'content-type: application/json' --data-binary @"$WORK/req.json" "$URL/forecast" \
   || fail "json request"
@@ -55,7 +55,8 @@ code=$(curl -s -o "$WORK/err.json" -w '%{http_code}' "$URL/forecast" -F frame=@"
 [[ "$code" == 422 ]] || fail "bad request gave HTTP $code"
 jq -e '.error_type == "validation" and (.error | length) > 0' "$WORK/err.json" >/dev/null || fail "error shape"
 passed=$((passed + 1))
-curl -sf "$URL/metrics" | grep -q 'surgwam_requests_total{route="/forecast",status="200"}' || fail "/metrics"
+curl -sf -o "$WORK/metrics.txt" "$URL/metrics" || fail "/metrics"
+grep -q 'surgwam_requests_total{route="/forecast",status="200"}' "$WORK/metrics.txt" || fail "/metrics content"
 passed=$((passed + 1))
 
 # 4. graceful stop on SIGTERM

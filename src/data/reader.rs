@@ -149,14 +149,28 @@ pub fn load_frame_rgb(path: &Path, size: usize, expect: Option<(u32, u32)>) -> a
             );
         }
     }
-    let rgb = img.into_rgb8();
+    Ok(resize_to_model(img.into_rgb8(), size).into_raw())
+}
+
+/// The documented resize rule (module doc): the whole frame to `size` x `size` with `RESIZE_FILTER`.
+/// Training, evaluation and the service all go through it.
+pub fn resize_to_model(rgb: image::RgbImage, size: usize) -> image::RgbImage {
     let s = size as u32;
-    let rgb = if rgb.dimensions() == (s, s) {
+    if rgb.dimensions() == (s, s) {
         rgb
     } else {
         image::imageops::resize(&rgb, s, s, RESIZE_FILTER)
-    };
-    Ok(rgb.into_raw())
+    }
+}
+
+/// Row-major RGB u8 (HWC) into channel-major f32 in [0, 1]; `out` holds 3 planes of `rgb.len() / 3`.
+pub fn hwc_to_chw(rgb: &[u8], out: &mut [f32]) {
+    let plane = rgb.len() / 3;
+    for (i, px) in rgb.chunks_exact(3).enumerate() {
+        for c in 0..3 {
+            out[c * plane + i] = px[c] as f32 / 255.0;
+        }
+    }
 }
 
 /// Loads frames as a [n, 3, size, size] f32 tensor in [0, 1], by the documented resize rule.
@@ -171,12 +185,7 @@ pub fn load_frames(
     let mut data = vec![0f32; paths.len() * 3 * plane];
     for (n, p) in paths.iter().enumerate() {
         let rgb = load_frame_rgb(p, size, expect)?;
-        let base = n * 3 * plane;
-        for (i, px) in rgb.chunks_exact(3).enumerate() {
-            for c in 0..3 {
-                data[base + c * plane + i] = px[c] as f32 / 255.0;
-            }
-        }
+        hwc_to_chw(&rgb, &mut data[n * 3 * plane..(n + 1) * 3 * plane]);
     }
     Ok(Tensor::from_vec(data, (paths.len(), 3, size, size), device)?)
 }

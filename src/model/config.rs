@@ -165,11 +165,13 @@ impl ModelConfig {
                 image_std: IMAGENET_STD,
             },
             causal_rule: CausalRule::PreviousAndCurrent,
+            // Narrower than the encoder: a chunked training step runs the predictor five times with
+            // backward, and this width keeps the whole recipe within the 2-core budget.
             predictor: PredictorConfig {
-                hidden_size: 192,
+                hidden_size: 128,
                 num_layers: 2,
-                num_heads: 3,
-                mlp_hidden_size: 768,
+                num_heads: 2,
+                mlp_hidden_size: 512,
                 traj_embed_hidden: 64,
                 visual_head_layers: 1,
                 traj_head_hidden: 256,

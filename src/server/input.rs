@@ -1,7 +1,8 @@
 //! Turning a request (JSON or multipart) into a validated forecast job.
 //!
-//! Frames are resized to the model's square input (bilinear, aspect not kept, as at training) and
-//! points are normalised by the input size (x / width, y / height), which that resize leaves unchanged.
+//! Frames go through the same resize rule as training and evaluation (`data::reader::resize_to_model`:
+//! the whole frame to the model's square input, aspect not kept) and points are normalised by the input
+//! size (x / width, y / height), which that resize leaves unchanged.
 
 use axum::extract::multipart::{Multipart, MultipartError};
 use base64::Engine;
@@ -278,15 +279,11 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
         }
         norm.push([(x / w as f64) as f32, (y / h as f64) as f32]);
     }
-    let side = spec.side as u32;
-    let mut data = Vec::with_capacity(spec.history * 3 * spec.side * spec.side);
-    for img in &images {
-        data.extend(rgb_to_chw(&image::imageops::resize(
-            img,
-            side,
-            side,
-            image::imageops::FilterType::Triangle,
-        )));
+    let plane = 3 * spec.side * spec.side;
+    let mut data = vec![0f32; spec.history * plane];
+    for (i, img) in images.into_iter().enumerate() {
+        let rgb = crate::data::reader::resize_to_model(img, spec.side);
+        crate::data::reader::hwc_to_chw(rgb.as_raw(), &mut data[i * plane..(i + 1) * plane]);
     }
     Ok(ForecastInput {
         frames: data,
@@ -294,16 +291,4 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
         input_size: (w, h),
         options,
     })
-}
-
-/// RGB8 image -> channel-major f32 in [0, 1].
-pub fn rgb_to_chw(img: &image::RgbImage) -> Vec<f32> {
-    let n = (img.width() * img.height()) as usize;
-    let mut out = vec![0f32; 3 * n];
-    for (i, p) in img.pixels().enumerate() {
-        for c in 0..3 {
-            out[c * n + i] = p[c] as f32 / 255.0;
-        }
-    }
-    out
 }
