@@ -83,6 +83,11 @@ pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
     let frames = Tensor::rand(0f32, 1f32, (1, k, 3, e.image_size, e.image_size), &dev)?;
     let points = Tensor::rand(0f32, 1f32, (1, k, 2), &dev)?;
     let clip = Tensor::randn(0f32, 1f32, (1, 3, e.tubelet_size, e.image_size, e.image_size), &dev)?;
+    let g = e.grid_side();
+    let tokens = Tensor::randn(0f32, 1f32, (1, g * g, e.hidden_size), &dev)?;
+    let block = median_secs(runs, || {
+        Ok(model.encoder.run_block(0, &tokens, (1, g, g)).map(|_| ())?)
+    })?;
     let one_step = median_secs(runs, || Ok(model.encoder.forward(&clip).map(|_| ())?))?;
     let history = median_secs(runs, || Ok(model.encode_history(&frames, &points).map(|_| ())?))?;
     let state = model.encode_history(&frames, &points)?;
@@ -102,12 +107,15 @@ pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
     })?;
     Ok(format!(
         "median of {runs} runs, {} rayon threads, random weights:\n\
+         encoder, one block at {} tokens:        {:.4} s\n\
          encoder, one history step (1 clip):     {:.4} s\n\
          encoder, {k} history steps (one batch):  {:.4} s\n\
          predictor, one chunk:                   {:.4} s\n\
          decoder, one frame:                     {:.4} s\n\
          forecast, {} steps chunked + decode:    {:.4} s",
         candle_core::utils::get_num_threads(),
+        g * g,
+        block,
         one_step,
         history,
         chunk,

@@ -69,18 +69,18 @@ pub use crate::viz_font::{draw_text, text_width};
 const INK: Rgb<u8> = Rgb([40, 40, 40]);
 const GRID: Rgb<u8> = Rgb([225, 225, 225]);
 
-/// Formats an axis value compactly (3 significant digits, scientific for very small or large).
-pub fn format_tick(v: f64) -> String {
-    let a = v.abs();
-    if a != 0.0 && !(1e-2..1e4).contains(&a) {
-        format!("{v:.1e}")
-    } else if a >= 100.0 {
-        format!("{v:.0}")
-    } else if a >= 10.0 {
-        format!("{v:.1}")
-    } else {
-        format!("{v:.2}")
+/// Formats an axis value with enough decimals to tell ticks `step` apart (scientific when tiny or huge).
+pub fn format_tick(v: f64, step: f64) -> String {
+    let a = v.abs().max(step.abs());
+    if a != 0.0 && !(1e-3..1e5).contains(&a) {
+        return format!("{v:.2e}");
     }
+    let decimals = if step > 0.0 {
+        (-(step.log10().floor()) as i64).clamp(0, 6) as usize
+    } else {
+        2
+    };
+    format!("{v:.decimals$}")
 }
 
 /// A line chart of named series over x = 1..n on a white canvas, with axes, ticks and a legend.
@@ -113,7 +113,13 @@ pub fn line_plot(series: &[(&str, &[f64], Rgb<u8>)], width: u32, height: u32, x_
         let y = top as f64 + ph * k as f64 / 4.0;
         draw_line(&mut img, (left as f64, y), (left as f64 + pw, y), 1.0, GRID);
         let raw = hi - (hi - lo) * k as f64 / 4.0;
-        let label = format_tick(if log_y { 10f64.powf(raw) } else { raw });
+        let value = if log_y { 10f64.powf(raw) } else { raw };
+        let step = if log_y {
+            value * (1.0 - 10f64.powf(-(hi - lo) / 4.0))
+        } else {
+            (hi - lo) / 4.0
+        };
+        let label = format_tick(value, step);
         draw_text(
             &mut img,
             &label,
@@ -181,4 +187,17 @@ pub fn line_plot(series: &[(&str, &[f64], Rgb<u8>)], width: u32, height: u32, x_
         draw_text(&mut img, name, lx, ly, 2, INK);
     }
     img
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ticks_are_told_apart() {
+        let labels: Vec<String> = (0..5).map(|k| format_tick(0.02 + 0.005 * k as f64, 0.005)).collect();
+        let unique: std::collections::BTreeSet<&String> = labels.iter().collect();
+        assert_eq!(unique.len(), 5, "{labels:?}");
+        assert_eq!(format_tick(250.0, 50.0), "250");
+    }
 }

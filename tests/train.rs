@@ -234,6 +234,13 @@ fn corrupt_or_truncated_checkpoints_are_refused_whole() {
             .expect("a config change must be refused")
     );
     assert!(msg.contains("another training config"), "{msg}");
+
+    // A longer run is the same run: resuming with more epochs continues it.
+    let mut longer = c.clone();
+    longer.schedule.max_epochs = 2;
+    surgwam::train::run(&longer, &resumed).unwrap();
+    assert_eq!(checkpoint::load(&latest).unwrap().state.epoch, 2);
+    assert_eq!(train_losses(&run).len(), 2);
 }
 
 #[test]

@@ -41,7 +41,7 @@ struct Cli {
     /// One line per epoch instead of a progress bar.
     #[arg(long)]
     no_progress: bool,
-    /// Stop after this many epochs (continue later with --resume).
+    /// Stop after this many epochs of this invocation, exporting the best so far (continue with --resume).
     #[arg(long)]
     stop_after: Option<usize>,
 }

@@ -46,6 +46,8 @@ enum Command {
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(surgwam::data::cli::SynthArgs),
+    /// Evaluate a model bundle on a split: the paper's Table 1 with baselines, files and figures.
+    Eval(surgwam::eval::cli::EvalArgs),
     /// Dataset tools (check, ...).
     Data {
         #[command(subcommand)]
@@ -96,5 +98,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Synth(args) => surgwam::data::cli::run_synth(args),
         Command::Data { command } => surgwam::data::cli::run_data(command),
+        Command::Eval(args) => surgwam::eval::cli::run(args),
     }
 }

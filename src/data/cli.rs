@@ -154,7 +154,7 @@ pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
             cache_dir,
         } => {
             let device = candle_core::Device::Cpu;
-            let model = crate::model::WorldModel::load(&weights, None, &device)?;
+            let model = crate::model::WorldModel::load_frozen(&weights, None, &device)?;
             let hash = model
                 .weights_sha256
                 .first()

@@ -23,42 +23,37 @@ impl LatentState {
         self.points.dim(0)
     }
 
+    fn narrow(&self, dim: usize, start: usize, len: usize) -> Result<Self> {
+        Ok(Self {
+            mid: self.mid.narrow(dim, start, len)?,
+            last: self.last.narrow(dim, start, len)?,
+            points: self.points.narrow(dim, start, len)?,
+        })
+    }
+
+    fn cat(parts: &[&LatentState], dim: usize) -> Result<Self> {
+        let field = |f: fn(&LatentState) -> &Tensor| parts.iter().map(|p| f(p)).collect::<Vec<_>>();
+        Ok(Self {
+            mid: Tensor::cat(&field(|p| &p.mid), dim)?,
+            last: Tensor::cat(&field(|p| &p.last), dim)?,
+            points: Tensor::cat(&field(|p| &p.points), dim)?,
+        })
+    }
+
     pub fn narrow_steps(&self, start: usize, len: usize) -> Result<Self> {
-        Ok(Self {
-            mid: self.mid.narrow(1, start, len)?,
-            last: self.last.narrow(1, start, len)?,
-            points: self.points.narrow(1, start, len)?,
-        })
-    }
-
-    pub fn cat_steps(parts: &[&LatentState]) -> Result<Self> {
-        let mids: Vec<&Tensor> = parts.iter().map(|p| &p.mid).collect();
-        let lasts: Vec<&Tensor> = parts.iter().map(|p| &p.last).collect();
-        let points: Vec<&Tensor> = parts.iter().map(|p| &p.points).collect();
-        Ok(Self {
-            mid: Tensor::cat(&mids, 1)?,
-            last: Tensor::cat(&lasts, 1)?,
-            points: Tensor::cat(&points, 1)?,
-        })
-    }
-
-    pub fn cat_batch(parts: &[&LatentState]) -> Result<Self> {
-        let mids: Vec<&Tensor> = parts.iter().map(|p| &p.mid).collect();
-        let lasts: Vec<&Tensor> = parts.iter().map(|p| &p.last).collect();
-        let points: Vec<&Tensor> = parts.iter().map(|p| &p.points).collect();
-        Ok(Self {
-            mid: Tensor::cat(&mids, 0)?,
-            last: Tensor::cat(&lasts, 0)?,
-            points: Tensor::cat(&points, 0)?,
-        })
+        self.narrow(1, start, len)
     }
 
     pub fn narrow_batch(&self, start: usize, len: usize) -> Result<Self> {
-        Ok(Self {
-            mid: self.mid.narrow(0, start, len)?,
-            last: self.last.narrow(0, start, len)?,
-            points: self.points.narrow(0, start, len)?,
-        })
+        self.narrow(0, start, len)
+    }
+
+    pub fn cat_steps(parts: &[&LatentState]) -> Result<Self> {
+        Self::cat(parts, 1)
+    }
+
+    pub fn cat_batch(parts: &[&LatentState]) -> Result<Self> {
+        Self::cat(parts, 0)
     }
 
     /// The two grids side by side on the channel dim, [batch, steps, tokens, 2 * hidden]: what the

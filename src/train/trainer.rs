@@ -32,7 +32,7 @@ pub struct RunArgs {
     /// Draw a progress bar (otherwise one line per epoch).
     pub progress: bool,
     /// Stop after this many epochs in this invocation, as if the process were killed at an epoch
-    /// boundary (the run continues with `resume`); for splitting a long run across sessions.
+    /// boundary (the run continues with `resume`); the best weights so far are still exported.
     pub stop_after_epochs: Option<usize>,
 }
 
@@ -210,14 +210,26 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     };
     if args.resume && latest.exists() {
         let ckpt = checkpoint::load(&latest)?;
-        if ckpt.state.config_toml != config_toml {
+        let saved = TrainConfig::from_toml_str(&ckpt.state.config_toml)
+            .with_context(|| format!("{} holds an unreadable training config", latest.display()))?;
+        if !same_run(&saved, cfg) {
             bail!(
-                "{} was written with another training config; resume with the same config or start a new run directory",
+                "{} was written with another training config; resume with the same config (only \
+                 schedule.max_epochs and schedule.patience may change) or start a new run directory",
                 latest.display()
             );
         }
+        if saved.schedule.max_epochs != cfg.schedule.max_epochs || saved.schedule.patience != cfg.schedule.patience {
+            eprintln!(
+                "resuming with max_epochs {} (was {}) and patience {} (was {}): the learning-rate schedule follows the new length",
+                cfg.schedule.max_epochs, saved.schedule.max_epochs, cfg.schedule.patience, saved.schedule.patience
+            );
+        }
         ckpt.restore(&vars, &mut opt)?;
-        state = ckpt.state.clone();
+        state = TrainState {
+            config_toml: config_toml.clone(),
+            ..ckpt.state.clone()
+        };
         eprintln!("resumed from {} after epoch {}", latest.display(), state.epoch);
     } else if args.resume {
         eprintln!("no checkpoint at {}: starting from scratch", latest.display());
@@ -284,6 +296,13 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     };
     let first_epoch = state.epoch;
     for epoch in state.epoch..cfg.schedule.max_epochs {
+        if args.stop_after_epochs.is_some_and(|n| epoch - first_epoch >= n) {
+            eprintln!(
+                "stopping after {} epochs as asked; continue with --resume",
+                epoch - first_epoch
+            );
+            break;
+        }
         let started = Instant::now();
         let mut rng = Rng::from_state(state.rng_state);
         let mut order: Vec<usize> = (0..n_train).collect();
@@ -406,14 +425,6 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             if improved { "  *best" } else { "" }
         );
         outcome.epochs_completed = state.epoch;
-        if args.stop_after_epochs.is_some_and(|n| epoch + 1 - first_epoch >= n) {
-            eprintln!(
-                "stopping after {} epochs as asked; continue with --resume",
-                epoch + 1 - first_epoch
-            );
-            outcome.peak_rss_mb = peak_rss_mb();
-            return Ok(outcome);
-        }
         if state.bad_epochs >= cfg.schedule.patience {
             eprintln!(
                 "early stop: no better validation score for {} epochs",
@@ -442,6 +453,14 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         }
     }
     Ok(outcome)
+}
+
+/// Whether `b` continues the run `a` started: everything equal but the run length.
+fn same_run(a: &TrainConfig, b: &TrainConfig) -> bool {
+    let mut a = a.clone();
+    a.schedule.max_epochs = b.schedule.max_epochs;
+    a.schedule.patience = b.schedule.patience;
+    &a == b
 }
 
 fn progress_bar(enabled: bool, len: usize, epoch: usize, epochs: usize) -> Option<indicatif::ProgressBar> {

@@ -1,0 +1,98 @@
+//! `surgwam eval`: the paper's Table 1 (and more) for a model bundle on any SurgWMBench-layout split.
+//! Conventions and output schemas: docs/EVALUATION.md; metric definitions: docs/METRICS.md.
+
+use std::path::PathBuf;
+
+use clap::{Parser, ValueEnum};
+
+use super::image_metrics::SsimVariant;
+use crate::data::Split;
+use crate::model::RolloutMode;
+
+/// Where images are scored.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ScoreAt {
+    /// At the model's square resolution, against the anchor frames resized by the data layer's rule.
+    Model,
+    /// At the clip's original size: predictions upsampled (bicubic), truth read from the frame files.
+    Original,
+}
+
+impl ScoreAt {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            ScoreAt::Model => "model",
+            ScoreAt::Original => "original",
+        }
+    }
+}
+
+/// Evaluate a model bundle: Table 1 layout, baselines, horizons, difficulty breakdown, figures.
+#[derive(Debug, Clone, Parser)]
+#[command(name = "surgwam eval")]
+pub struct EvalArgs {
+    /// Dataset root in the SurgWMBench layout (manifests/, clips/, ...).
+    #[arg(long)]
+    pub data: PathBuf,
+    #[arg(long, default_value = "test")]
+    pub split: Split,
+    /// Model bundle directory (config.toml, encoder, decoder, predictor_{chunked,oneshot}).
+    #[arg(long, env = "SURGWAM_WEIGHTS", default_value = "weights")]
+    pub weights: PathBuf,
+    /// Latent cache root: reuse (or build) the encoder latents of the split instead of encoding here.
+    #[arg(long)]
+    pub cache: Option<PathBuf>,
+    /// Output directory (default runs/eval-<split>).
+    #[arg(long)]
+    pub out: Option<PathBuf>,
+    /// LPIPS weights (safetensors, docs/METRICS.md). Default: weights/lpips_alex.safetensors if it exists.
+    #[arg(long, conflicts_with = "no_lpips")]
+    pub lpips: Option<PathBuf>,
+    /// Do not compute LPIPS even if the default weights file exists.
+    #[arg(long)]
+    pub no_lpips: bool,
+    /// SSIM variant (docs/METRICS.md): wang, skimage-default, global, global-pooled.
+    #[arg(long, default_value = "wang")]
+    pub ssim: SsimVariant,
+    #[arg(long, value_enum, default_value_t = ScoreAt::Model)]
+    pub score_at: ScoreAt,
+    /// Evaluate only the first N clips of the split.
+    #[arg(long)]
+    pub max_clips: Option<usize>,
+    /// Model rows to evaluate.
+    #[arg(long, value_delimiter = ',', default_value = "chunked,oneshot")]
+    pub modes: Vec<RolloutMode>,
+    /// Clips in the qualitative figure (high-difficulty clips first, in split order).
+    #[arg(long, default_value_t = 1)]
+    pub figure_clips: usize,
+    /// No progress bar.
+    #[arg(long)]
+    pub quiet: bool,
+}
+
+impl EvalArgs {
+    pub fn out_dir(&self) -> PathBuf {
+        self.out
+            .clone()
+            .unwrap_or_else(|| PathBuf::from(format!("runs/eval-{}", self.split.as_str())))
+    }
+}
+
+/// Runs the evaluation, writes every output file and prints the tables.
+pub fn run(args: EvalArgs) -> anyhow::Result<()> {
+    let out = args.out_dir();
+    let eval = super::run::evaluate(&args, &out)?;
+    let written = super::outputs::write_all(&eval, &out)?;
+    print!("{}", super::table::render_text(&eval));
+    println!();
+    for p in written {
+        eprintln!("wrote {}", p.display());
+    }
+    eprintln!(
+        "evaluated {} clips in {:.1} s ({:.2} s per clip)",
+        eval.clips.len(),
+        eval.wall_s,
+        eval.wall_s / eval.clips.len().max(1) as f64
+    );
+    Ok(())
+}

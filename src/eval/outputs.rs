@@ -1,0 +1,257 @@
+//! The files of `surgwam eval` (schemas in docs/EVALUATION.md): table.md, results.json, results.csv,
+//! results_by_difficulty.csv, predictions.json, and the figures.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{Context, Result};
+use serde_json::{json, Map, Value};
+
+use super::run::{ClipResult, Evaluation};
+use super::table::{self, horizon_span, span_result, Cell, METRICS};
+use super::trajectory_metrics::{Point, Span};
+use super::{HORIZONS, SEGMENTS};
+use crate::data::layout::TARGETS;
+
+pub const RESULTS_SCHEMA: &str = "surgwam-eval-results/1";
+pub const PREDICTIONS_SCHEMA: &str = "surgwam-eval-predictions/1";
+
+/// Writes every output into `out` and returns the paths written (frames excluded: the loop wrote them).
+pub fn write_all(eval: &Evaluation, out: &Path) -> Result<Vec<PathBuf>> {
+    std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))?;
+    let mut written = Vec::new();
+    let mut put = |name: &str, text: String| -> Result<()> {
+        let p = out.join(name);
+        std::fs::write(&p, text).with_context(|| format!("cannot write {}", p.display()))?;
+        written.push(p);
+        Ok(())
+    };
+    put("table.md", table::render_markdown(eval)?)?;
+    put(
+        "results.json",
+        serde_json::to_string_pretty(&results_json(eval)?)? + "\n",
+    )?;
+    put("results.csv", csv(eval, false)?)?;
+    put("results_by_difficulty.csv", csv(eval, true)?)?;
+    put(
+        "predictions.json",
+        serde_json::to_string_pretty(&predictions_json(eval))? + "\n",
+    )?;
+    written.extend(super::figures::write_figures(eval, out)?);
+    Ok(written)
+}
+
+fn cell_json(c: Cell) -> Option<Value> {
+    match c {
+        Cell::Value(v) => Some(json!(v)),
+        Cell::NotApplicable => None,
+        Cell::Unavailable | Cell::Infinite => Some(Value::Null),
+    }
+}
+
+/// `{row key: {span label: {metric: value | null, clips, psnr_inf_frames}}}` over `clips`.
+fn spans_json(eval: &Evaluation, clips: &[usize], spans: &[Span]) -> Result<Value> {
+    let mut rows = Map::new();
+    for (ri, row) in eval.rows.iter().enumerate() {
+        let mut by_span = Map::new();
+        for span in spans {
+            let r = span_result(eval, ri, clips, *span)?;
+            let mut m = Map::new();
+            for (metric, cell) in &r.cells {
+                if let Some(v) = cell_json(*cell) {
+                    m.insert(metric.key().into(), v);
+                }
+            }
+            m.insert("clips".into(), json!(r.clips));
+            if row.kind.has_images() && row.unavailable.is_none() {
+                m.insert("psnr_inf_frames".into(), json!(r.psnr_inf_frames));
+            }
+            by_span.insert(span.label.into(), Value::Object(m));
+        }
+        rows.insert(row.kind.key().into(), Value::Object(by_span));
+    }
+    Ok(Value::Object(rows))
+}
+
+/// `{row key: {metric: [value at k = 1..=15]}}`: the metric over t+1:k (the horizon-k value).
+fn curves_json(eval: &Evaluation) -> Result<Value> {
+    let all = table::all_clips(eval);
+    let mut rows = Map::new();
+    for (ri, row) in eval.rows.iter().enumerate() {
+        let results: Vec<_> = (1..=TARGETS)
+            .map(|k| span_result(eval, ri, &all, horizon_span(k)))
+            .collect::<Result<_>>()?;
+        let mut m = Map::new();
+        for metric in METRICS {
+            if results[0].get(metric) == Cell::NotApplicable {
+                continue;
+            }
+            let v: Vec<Value> = results
+                .iter()
+                .map(|r| r.get(metric).value().map_or(Value::Null, |x| json!(x)))
+                .collect();
+            m.insert(metric.key().into(), Value::Array(v));
+        }
+        rows.insert(row.kind.key().into(), Value::Object(m));
+    }
+    Ok(Value::Object(rows))
+}
+
+fn results_json(eval: &Evaluation) -> Result<Value> {
+    let a = &eval.args;
+    let all = table::all_clips(eval);
+    let spans: Vec<Span> = SEGMENTS.iter().chain(&HORIZONS).copied().collect();
+    let mut difficulty = Map::new();
+    for (d, idx) in table::difficulty_groups(eval) {
+        difficulty.insert(
+            d,
+            json!({
+                "clips": idx.len(),
+                "clip_ids": idx.iter().map(|&i| eval.clips[i].clip_id.clone()).collect::<Vec<_>>(),
+                "spans": spans_json(eval, &idx, &spans)?,
+            }),
+        );
+    }
+    let lpips = match &eval.lpips {
+        super::LpipsStatus::Available { path, .. } => json!({"status": "available", "weights": path}),
+        super::LpipsStatus::Unavailable { reason } => json!({"status": "unavailable", "reason": reason}),
+    };
+    Ok(json!({
+        "schema": RESULTS_SCHEMA,
+        "command": std::env::args().collect::<Vec<_>>(),
+        "wall_time_s": eval.wall_s,
+        "seconds_per_clip": eval.wall_s / eval.clips.len().max(1) as f64,
+        "model": {
+            "bundle": a.weights,
+            "preset": eval.preset,
+            "image_size": eval.image_size,
+            "weights_sha256": eval.weights_sha256.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
+            "device": "cpu",
+        },
+        "dataset": {
+            "root": a.data,
+            "split": a.split.as_str(),
+            "clips_in_split": eval.dataset_clips,
+            "clips_evaluated": eval.clips.len(),
+            "max_clips": a.max_clips,
+            "latent_cache": eval.cache_dir,
+        },
+        "protocol": {
+            "track": "sparse_20_anchor",
+            "history": "anchors 1-5 (frames and points)",
+            "targets": "anchors 6-20 (t+1 .. t+15)",
+            "segments": SEGMENTS,
+            "horizons": HORIZONS,
+        },
+        "definitions": {
+            "docs": ["docs/EVALUATION.md", "docs/METRICS.md"],
+            "score_at": a.score_at.as_str(),
+            "ssim_variant": a.ssim.name(),
+            "lpips": lpips,
+            "psnr": "10 log10(1 / MSE) on [0, 1] images, data range 1; per frame, mean over the span's \
+                     finite frames, then mean over clips; frames identical to the truth (inf) are left out \
+                     and counted in psnr_inf_frames; a cell whose frames are all inf is null",
+            "image_aggregation": "per frame, mean over the span's steps, then mean over clips",
+            "trajectory_units": "*_px: original-image pixels (normalised prediction times (W, H) of the clip); \
+                                 *_norm: [x/W, y/H]",
+            "path_length_error": "paths prefixed with the last observed anchor (docs/METRICS.md)",
+            "constant_velocity": "p5 + k (p5 - p4), clipped to [0, W] x [0, H] in pixels",
+            "model_points": "the predictor's normalised points, not clipped",
+            "last_frame": "anchor 5's frame repeated for the 15 steps",
+            "decoded_last_latent": "decoder(step-5 latent state of the history), repeated",
+        },
+        "rows": eval.rows.iter().map(|r| json!({
+            "key": r.kind.key(),
+            "name": r.kind.name(),
+            "status": if r.unavailable.is_some() { "unavailable" } else { "ok" },
+            "reason": r.unavailable,
+            "images": r.kind.has_images(),
+            "trajectory": r.kind.has_trajectory(),
+        })).collect::<Vec<_>>(),
+        "segments": spans_json(eval, &all, &SEGMENTS)?,
+        "horizons": spans_json(eval, &all, &HORIZONS)?,
+        "by_difficulty": difficulty,
+        "curves": curves_json(eval)?,
+    }))
+}
+
+/// Long format: `setting,segment,metric,value` (or `difficulty,...` first when `by_difficulty`).
+/// Unavailable values are written as `unavailable`, PSNR cells of only identical frames as `inf`;
+/// metrics a row does not predict are omitted.
+fn csv(eval: &Evaluation, by_difficulty: bool) -> Result<String> {
+    let groups = if by_difficulty {
+        table::difficulty_groups(eval)
+            .into_iter()
+            .map(|(d, i)| (Some(d), i))
+            .collect()
+    } else {
+        vec![(None, table::all_clips(eval))]
+    };
+    let mut s = if by_difficulty { "difficulty," } else { "" }.to_string() + "setting,segment,metric,value\n";
+    for (d, idx) in groups {
+        for (ri, row) in eval.rows.iter().enumerate() {
+            for span in SEGMENTS.iter().chain(&HORIZONS) {
+                let r = span_result(eval, ri, &idx, *span)?;
+                let prefix = d.as_ref().map_or(String::new(), |d| format!("{d},"));
+                for (m, c) in &r.cells {
+                    let v = match c {
+                        Cell::Value(v) => format!("{v}"),
+                        Cell::NotApplicable => continue,
+                        Cell::Unavailable => "unavailable".into(),
+                        Cell::Infinite => "inf".into(),
+                    };
+                    s += &format!("{prefix}{},{},{},{v}\n", row.kind.key(), span.label, m.key());
+                }
+                s += &format!("{prefix}{},{},clips,{}\n", row.kind.key(), span.label, r.clips);
+            }
+        }
+    }
+    Ok(s)
+}
+
+fn pts(p: &[Point]) -> Value {
+    json!(p.iter().map(|q| [q[0], q[1]]).collect::<Vec<_>>())
+}
+
+fn clip_json(eval: &Evaluation, c: &ClipResult) -> Value {
+    let mut preds = Map::new();
+    for (row, r) in eval.rows.iter().zip(&c.rows) {
+        let mut m = Map::new();
+        match (r, &row.unavailable) {
+            (_, Some(why)) => {
+                m.insert("unavailable".into(), json!(why));
+            }
+            (Some(r), None) => {
+                if let (Some(n), Some(p)) = (&r.points_norm, &r.points_px) {
+                    m.insert("points_norm".into(), pts(n));
+                    m.insert("points_px".into(), pts(p));
+                }
+                if !r.frames.is_empty() {
+                    m.insert("frames".into(), json!(r.frames));
+                }
+            }
+            (None, None) => {}
+        }
+        preds.insert(row.kind.key().into(), Value::Object(m));
+    }
+    json!({
+        "index": c.index,
+        "clip_id": c.clip_id,
+        "difficulty": c.difficulty,
+        "original_size": [c.original_size.0, c.original_size.1],
+        "history": {"points_norm": pts(&c.history_norm), "points_px": pts(&c.history_px),
+                    "frames": c.anchor_frames[..c.history_px.len()].iter().map(|p| p.display().to_string()).collect::<Vec<_>>()},
+        "truth": {"points_norm": pts(&c.truth_norm), "points_px": pts(&c.truth_px),
+                  "frames": c.anchor_frames[c.history_px.len()..].iter().map(|p| p.display().to_string()).collect::<Vec<_>>()},
+        "predictions": preds,
+    })
+}
+
+fn predictions_json(eval: &Evaluation) -> Value {
+    json!({
+        "schema": PREDICTIONS_SCHEMA,
+        "image_size": eval.image_size,
+        "frames_note": "predicted frames are PNG at model resolution, paths relative to this file's directory; \
+                        last_frame and truth frames are the dataset's original files",
+        "clips": eval.clips.iter().map(|c| clip_json(eval, c)).collect::<Vec<_>>(),
+    })
+}

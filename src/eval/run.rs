@@ -1,0 +1,454 @@
+//! The evaluation loop: every clip of the split through every row, scored per predicted step.
+//! Aggregation over steps and clips is in `table`; writing files in `outputs`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{ensure, Context, Result};
+use candle_core::{Device, Tensor};
+
+use super::cli::{EvalArgs, ScoreAt};
+use super::image_metrics::{psnr, ssim, tensor_to_images, ImageF32};
+use super::lpips::{LpipsStatus, DEFAULT_WEIGHTS};
+use super::resize::resize_bicubic;
+use super::trajectory_metrics::Point;
+use crate::data::baselines::{constant_velocity, copy_last};
+use crate::data::layout::{HISTORY, TARGETS};
+use crate::data::{Dataset, LatentCache};
+use crate::model::{rollout::rollout, LatentState, RolloutMode, WorldModel};
+
+/// The message the tables show for LPIPS when no weights were given.
+pub const LPIPS_UNAVAILABLE: &str = "unavailable (no LPIPS weights: pass --lpips FILE; see docs/METRICS.md)";
+/// Frames per LPIPS forward pass (bounds memory at original resolution).
+const LPIPS_BATCH: usize = 5;
+
+/// What a row of the table predicts.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowKind {
+    Model(RolloutMode),
+    /// `p5 + k (p5 - p4)` clipped to the image (the benchmark's baseline); no images.
+    ConstantVelocity,
+    /// `p5` repeated; no images.
+    CopyLast,
+    /// Anchor 5's frame repeated; no trajectory.
+    LastFrame,
+    /// The decoder applied to the step-5 latent state, repeated; no trajectory.
+    DecodedLast,
+}
+
+impl RowKind {
+    pub fn key(self) -> &'static str {
+        match self {
+            RowKind::Model(RolloutMode::Chunked) => "chunked",
+            RowKind::Model(RolloutMode::Oneshot) => "oneshot",
+            RowKind::ConstantVelocity => "constant_velocity",
+            RowKind::CopyLast => "copy_last",
+            RowKind::LastFrame => "last_frame",
+            RowKind::DecodedLast => "decoded_last_latent",
+        }
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            RowKind::Model(RolloutMode::Chunked) => "Chunked rollout",
+            RowKind::Model(RolloutMode::Oneshot) => "Direct one-shot prediction",
+            RowKind::ConstantVelocity => "Constant velocity (clipped)",
+            RowKind::CopyLast => "Copy last point",
+            RowKind::LastFrame => "Last observed frame",
+            RowKind::DecodedLast => "Decoded last latent",
+        }
+    }
+
+    pub fn has_images(self) -> bool {
+        !matches!(self, RowKind::ConstantVelocity | RowKind::CopyLast)
+    }
+
+    pub fn has_trajectory(self) -> bool {
+        !matches!(self, RowKind::LastFrame | RowKind::DecodedLast)
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct Row {
+    pub kind: RowKind,
+    /// Why the row has no numbers (e.g. the bundle lacks that predictor).
+    pub unavailable: Option<String>,
+}
+
+/// One row's output on one clip: per predicted step (15).
+#[derive(Debug, Clone, Default)]
+pub struct ClipRow {
+    pub psnr: Vec<f64>,
+    pub ssim: Vec<f64>,
+    pub lpips: Option<Vec<f64>>,
+    pub points_norm: Option<Vec<Point>>,
+    pub points_px: Option<Vec<Point>>,
+    /// Saved predicted frames (paths relative to the output directory), one per step.
+    pub frames: Vec<String>,
+}
+
+#[derive(Debug, Clone)]
+pub struct ClipResult {
+    pub index: usize,
+    pub clip_id: String,
+    pub difficulty: Option<String>,
+    pub original_size: (u32, u32),
+    pub history_norm: Vec<Point>,
+    pub history_px: Vec<Point>,
+    pub truth_norm: Vec<Point>,
+    pub truth_px: Vec<Point>,
+    /// Anchor frame files 1..=20 of the clip.
+    pub anchor_frames: Vec<PathBuf>,
+    /// Parallel to `Evaluation::rows`; None where the row is unavailable.
+    pub rows: Vec<Option<ClipRow>>,
+}
+
+/// Frames kept in memory for the qualitative figure (model resolution).
+pub struct FigureClip {
+    pub clip: usize,
+    pub truth: Vec<ImageF32>,
+    pub preds: Vec<(RowKind, Option<Vec<ImageF32>>)>,
+}
+
+pub struct Evaluation {
+    pub args: EvalArgs,
+    pub rows: Vec<Row>,
+    pub clips: Vec<ClipResult>,
+    pub figures: Vec<FigureClip>,
+    pub lpips: LpipsStatus,
+    pub image_size: usize,
+    pub preset: String,
+    pub weights_sha256: Vec<(String, String)>,
+    pub dataset_clips: usize,
+    pub cache_dir: Option<PathBuf>,
+    pub wall_s: f64,
+}
+
+impl Evaluation {
+    pub fn lpips_available(&self) -> bool {
+        self.lpips.is_available()
+    }
+}
+
+/// Loads the bundle and the split, then evaluates every clip (see docs/EVALUATION.md).
+pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
+    let start = Instant::now();
+    let dev = Device::Cpu;
+    let model = WorldModel::load(&args.weights, None, &dev)
+        .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
+    let cfg = &model.cfg;
+    ensure!(
+        cfg.rollout.history == HISTORY && cfg.rollout.horizon >= TARGETS && TARGETS % cfg.rollout.chunk == 0,
+        "the protocol needs history {HISTORY} and {TARGETS} predicted steps; the model has history {}, chunk {}, \
+         horizon {}",
+        cfg.rollout.history,
+        cfg.rollout.chunk,
+        cfg.rollout.horizon
+    );
+    let ds = Dataset::open(&args.data, args.split, cfg.encoder.image_size)?;
+    let n = args.max_clips.map_or(ds.len(), |m| m.min(ds.len()));
+    ensure!(
+        n > 0,
+        "the {} split of {} has no clips to evaluate",
+        args.split,
+        args.data.display()
+    );
+    let cache = match &args.cache {
+        Some(root) => {
+            let hash = model
+                .encoder_sha256()
+                .context("the encoder's weights hash is unknown")?
+                .to_string();
+            Some(LatentCache::open_or_build(root, &ds, &model, &hash, &dev)?)
+        }
+        None => None,
+    };
+    let lpips = if args.no_lpips {
+        LpipsStatus::unavailable(LPIPS_UNAVAILABLE)
+    } else {
+        match LpipsStatus::resolve_or_default(args.lpips.as_deref(), &dev)? {
+            LpipsStatus::Unavailable { reason } => {
+                LpipsStatus::unavailable(format!("{LPIPS_UNAVAILABLE}; default {DEFAULT_WEIGHTS}: {reason}"))
+            }
+            ok => ok,
+        }
+    };
+    let rows = rows(&model, &args.modes);
+    let figure_set = figure_clips(&ds, n, args.figure_clips);
+    std::fs::create_dir_all(out_dir.join("frames")).with_context(|| format!("cannot create {}", out_dir.display()))?;
+
+    let bar = progress_bar(n, args.quiet);
+    let mut clips = Vec::with_capacity(n);
+    let mut figures = Vec::new();
+    for i in 0..n {
+        let sample = ds.get(i)?;
+        let info = &sample.info;
+        let (w, h) = info.original_size;
+        let history = match &cache {
+            Some(c) => {
+                let cc = c.get(i)?;
+                LatentState {
+                    mid: cc.mid.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                    last: cc.last.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                    points: sample.history_points()?.unsqueeze(0)?,
+                }
+            }
+            None => model.encode_history(
+                &sample.history_frames()?.unsqueeze(0)?,
+                &sample.history_points()?.unsqueeze(0)?,
+            )?,
+        };
+        let norm = info.points_norm();
+        let (history_px, truth_px) = info.points_px.split_at(HISTORY);
+        let (history_norm, truth_norm) = norm.split_at(HISTORY);
+        // Truth frames (anchors 6-20) and the last observed frame, at the scoring resolution.
+        let model_res = tensor_to_images(&sample.frames)?;
+        let (truth, last_frame) = match args.score_at {
+            ScoreAt::Model => (model_res[HISTORY..].to_vec(), model_res[HISTORY - 1].clone()),
+            ScoreAt::Original => (
+                info.anchor_frames[HISTORY..]
+                    .iter()
+                    .map(|p| load_original(p))
+                    .collect::<Result<Vec<_>>>()?,
+                load_original(&info.anchor_frames[HISTORY - 1])?,
+            ),
+        };
+        let clip_dir = format!("frames/{}", safe_name(&info.clip_id));
+        std::fs::create_dir_all(out_dir.join(&clip_dir))?;
+        let scorer = Scorer {
+            truth: &truth,
+            lpips: &lpips,
+            variant: args.ssim,
+        };
+        let want_figure = figure_set.contains(&i);
+        let mut fig_preds = Vec::new();
+        let mut results = Vec::with_capacity(rows.len());
+        for row in &rows {
+            if row.unavailable.is_some() {
+                results.push(None);
+                if want_figure {
+                    fig_preds.push((row.kind, None));
+                }
+                continue;
+            }
+            let mut r = ClipRow::default();
+            match row.kind {
+                RowKind::Model(mode) => {
+                    let pred = rollout(model.predictor(mode)?, &cfg.rollout, &history, TARGETS)?;
+                    let pts: Vec<Vec<f32>> = pred.points.get(0)?.to_vec2()?;
+                    let pts: Vec<Point> = pts.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+                    r.points_px = Some(to_px(&pts, w, h));
+                    r.points_norm = Some(pts);
+                    let frames = tensor_to_images(&model.decode(&pred)?.get(0)?)?;
+                    for (k, f) in frames.iter().enumerate() {
+                        let rel = format!("{clip_dir}/{}_t+{:02}.png", row.kind.key(), k + 1);
+                        to_rgb(f)
+                            .save(out_dir.join(&rel))
+                            .with_context(|| format!("cannot write {rel}"))?;
+                        r.frames.push(rel);
+                    }
+                    let scored: Vec<ImageF32> =
+                        frames.iter().map(|f| scorer.at_truth_size(f)).collect::<Result<_>>()?;
+                    (r.psnr, r.ssim, r.lpips) = scorer.score(&scored.iter().collect::<Vec<_>>())?;
+                    if want_figure {
+                        fig_preds.push((row.kind, Some(frames)));
+                    }
+                }
+                RowKind::ConstantVelocity | RowKind::CopyLast => {
+                    let px = if row.kind == RowKind::CopyLast {
+                        copy_last(history_px, TARGETS)
+                    } else {
+                        constant_velocity(history_px, TARGETS, (w, h))
+                    };
+                    r.points_norm = Some(px.iter().map(|p| [p[0] / w as f64, p[1] / h as f64]).collect());
+                    r.points_px = Some(px);
+                }
+                RowKind::LastFrame => {
+                    r.frames = vec![info.anchor_frames[HISTORY - 1].display().to_string(); TARGETS];
+                    (r.psnr, r.ssim, r.lpips) = scorer.score(&vec![&last_frame; TARGETS])?;
+                }
+                RowKind::DecodedLast => {
+                    let img =
+                        ImageF32::from_tensor(&model.decode(&history.narrow_steps(HISTORY - 1, 1)?)?.get(0)?.get(0)?)?;
+                    let rel = format!("{clip_dir}/{}.png", row.kind.key());
+                    to_rgb(&img)
+                        .save(out_dir.join(&rel))
+                        .with_context(|| format!("cannot write {rel}"))?;
+                    r.frames = vec![rel; TARGETS];
+                    let scored = scorer.at_truth_size(&img)?;
+                    (r.psnr, r.ssim, r.lpips) = scorer.score(&vec![&scored; TARGETS])?;
+                }
+            }
+            results.push(Some(r));
+        }
+        if want_figure {
+            figures.push(FigureClip {
+                clip: i,
+                truth: model_res[HISTORY..].to_vec(),
+                preds: fig_preds,
+            });
+        }
+        clips.push(ClipResult {
+            index: i,
+            clip_id: info.clip_id.clone(),
+            difficulty: info.difficulty.clone(),
+            original_size: (w, h),
+            history_norm: history_norm.to_vec(),
+            history_px: history_px.to_vec(),
+            truth_norm: truth_norm.to_vec(),
+            truth_px: truth_px.to_vec(),
+            anchor_frames: info.anchor_frames.clone(),
+            rows: results,
+        });
+        if let Some(b) = &bar {
+            b.inc(1);
+        }
+    }
+    if let Some(b) = bar {
+        b.finish_and_clear();
+    }
+    Ok(Evaluation {
+        args: args.clone(),
+        rows,
+        clips,
+        figures,
+        lpips,
+        image_size: cfg.encoder.image_size,
+        preset: cfg.preset.clone(),
+        weights_sha256: model.weights_sha256.clone(),
+        dataset_clips: ds.len(),
+        cache_dir: cache.map(|c| c.dir().to_path_buf()),
+        wall_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The table's rows in order: requested model modes (unavailable when the bundle lacks the predictor),
+/// then the trajectory and image baselines.
+fn rows(model: &WorldModel, modes: &[RolloutMode]) -> Vec<Row> {
+    let mut out = Vec::new();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        if !modes.contains(&mode) {
+            continue;
+        }
+        let unavailable = model
+            .predictor(mode)
+            .is_err()
+            .then(|| format!("the bundle has no {}", crate::model::bundle::predictor(mode)));
+        out.push(Row {
+            kind: RowKind::Model(mode),
+            unavailable,
+        });
+    }
+    for kind in [
+        RowKind::ConstantVelocity,
+        RowKind::CopyLast,
+        RowKind::LastFrame,
+        RowKind::DecodedLast,
+    ] {
+        out.push(Row {
+            kind,
+            unavailable: None,
+        });
+    }
+    out
+}
+
+/// The first `k` of the evaluated clips, high-difficulty clips first, each group in split order.
+pub fn figure_clips(ds: &Dataset, n: usize, k: usize) -> Vec<usize> {
+    let high = |i: &usize| ds.clips()[*i].difficulty.as_deref() == Some("high");
+    let (mut a, b): (Vec<usize>, Vec<usize>) = (0..n).partition(high);
+    a.extend(b);
+    a.truncate(k);
+    a
+}
+
+struct Scorer<'a> {
+    truth: &'a [ImageF32],
+    lpips: &'a LpipsStatus,
+    variant: super::image_metrics::SsimVariant,
+}
+
+type Scores = (Vec<f64>, Vec<f64>, Option<Vec<f64>>);
+
+impl Scorer<'_> {
+    /// The prediction at the truth's size (bicubic upsample for `--score-at original`).
+    fn at_truth_size(&self, img: &ImageF32) -> Result<ImageF32> {
+        let t = &self.truth[0];
+        if (img.height, img.width) == (t.height, t.width) {
+            Ok(img.clone())
+        } else {
+            resize_bicubic(img.view(), t.height, t.width)
+        }
+    }
+
+    /// PSNR, SSIM and LPIPS of each predicted step against its truth frame.
+    fn score(&self, preds: &[&ImageF32]) -> Result<Scores> {
+        let mut p = Vec::with_capacity(preds.len());
+        let mut s = Vec::with_capacity(preds.len());
+        for (a, b) in preds.iter().zip(self.truth) {
+            p.push(psnr(a.view(), b.view())?);
+            s.push(ssim(a.view(), b.view(), self.variant)?);
+        }
+        let lpips = match self.lpips.model() {
+            None => None,
+            Some(m) => {
+                let mut v = Vec::with_capacity(preds.len());
+                for (pa, tb) in preds.chunks(LPIPS_BATCH).zip(self.truth.chunks(LPIPS_BATCH)) {
+                    let a = Tensor::stack(&pa.iter().map(|x| x.to_tensor()).collect::<Result<Vec<_>>>()?, 0)?;
+                    let b = Tensor::stack(&tb.iter().map(|x| x.to_tensor()).collect::<Result<Vec<_>>>()?, 0)?;
+                    v.extend(m.distance(&a, &b)?.into_iter().map(f64::from));
+                }
+                Some(v)
+            }
+        };
+        Ok((p, s, lpips))
+    }
+}
+
+fn to_px(norm: &[Point], w: u32, h: u32) -> Vec<Point> {
+    super::trajectory_metrics::to_pixels(norm, w as f64, h as f64)
+}
+
+/// Reads an original frame file as a planar RGB image in [0, 1] (no resize).
+pub fn load_original(path: &Path) -> Result<ImageF32> {
+    let img = image::open(path)
+        .with_context(|| format!("{}: cannot decode frame", path.display()))?
+        .into_rgb8();
+    let (w, h) = (img.width() as usize, img.height() as usize);
+    let mut data = vec![0f32; 3 * w * h];
+    for (i, px) in img.pixels().enumerate() {
+        for c in 0..3 {
+            data[c * w * h + i] = px.0[c] as f32 / 255.0;
+        }
+    }
+    ImageF32::new(data, 3, h, w)
+}
+
+/// A planar [0, 1] image as 8-bit RGB (rounded).
+pub fn to_rgb(img: &ImageF32) -> image::RgbImage {
+    let (w, h) = (img.width, img.height);
+    image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
+        let i = y as usize * w + x as usize;
+        let v = |c: usize| (img.data[c * w * h + i].clamp(0.0, 1.0) * 255.0).round() as u8;
+        image::Rgb([v(0), v(1), v(2)])
+    })
+}
+
+/// A clip id usable as a directory name ('/' and '\' become '_').
+pub fn safe_name(id: &str) -> String {
+    id.chars()
+        .map(|c| if matches!(c, '/' | '\\') { '_' } else { c })
+        .collect()
+}
+
+fn progress_bar(n: usize, quiet: bool) -> Option<indicatif::ProgressBar> {
+    if quiet {
+        return None;
+    }
+    let bar = indicatif::ProgressBar::new(n as u64);
+    let style = indicatif::ProgressStyle::with_template("eval [{bar:30}] {pos}/{len} clips  {per_sec}  eta {eta}")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> ");
+    bar.set_style(style);
+    Some(bar)
+}

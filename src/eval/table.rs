@@ -1,0 +1,422 @@
+//! Aggregation (per clip over a span's steps, then over clips) and the printed / Markdown tables.
+
+use anyhow::Result;
+
+use super::run::{ClipResult, ClipRow, Evaluation, LPIPS_UNAVAILABLE};
+use super::trajectory_metrics::{ade, discrete_frechet, fde, hausdorff, path_length_error, Point, Span};
+use super::{HORIZONS, SEGMENTS};
+
+/// Every metric of the evaluation, in table order.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Metric {
+    Psnr,
+    Ssim,
+    Lpips,
+    AdePx,
+    FdePx,
+    AdeNorm,
+    FdeNorm,
+    FrechetPx,
+    HausdorffPx,
+    PathLengthErrorPx,
+}
+
+pub const METRICS: [Metric; 10] = [
+    Metric::Psnr,
+    Metric::Ssim,
+    Metric::Lpips,
+    Metric::AdePx,
+    Metric::FdePx,
+    Metric::AdeNorm,
+    Metric::FdeNorm,
+    Metric::FrechetPx,
+    Metric::HausdorffPx,
+    Metric::PathLengthErrorPx,
+];
+
+/// The columns of the paper's Table 1.
+pub const TABLE1: [Metric; 5] = [Metric::Psnr, Metric::Ssim, Metric::Lpips, Metric::AdePx, Metric::FdePx];
+
+impl Metric {
+    pub fn key(self) -> &'static str {
+        match self {
+            Metric::Psnr => "psnr",
+            Metric::Ssim => "ssim",
+            Metric::Lpips => "lpips",
+            Metric::AdePx => "ade_px",
+            Metric::FdePx => "fde_px",
+            Metric::AdeNorm => "ade_norm",
+            Metric::FdeNorm => "fde_norm",
+            Metric::FrechetPx => "frechet_px",
+            Metric::HausdorffPx => "hausdorff_px",
+            Metric::PathLengthErrorPx => "path_length_error_px",
+        }
+    }
+
+    /// Column header, with the better direction.
+    pub fn label(self) -> &'static str {
+        match self {
+            Metric::Psnr => "PSNR ↑",
+            Metric::Ssim => "SSIM ↑",
+            Metric::Lpips => "LPIPS ↓",
+            Metric::AdePx => "ADE ↓",
+            Metric::FdePx => "FDE ↓",
+            Metric::AdeNorm => "ADE norm ↓",
+            Metric::FdeNorm => "FDE norm ↓",
+            Metric::FrechetPx => "Fréchet ↓",
+            Metric::HausdorffPx => "Hausdorff ↓",
+            Metric::PathLengthErrorPx => "PLE ↓",
+        }
+    }
+
+    pub fn is_image(self) -> bool {
+        matches!(self, Metric::Psnr | Metric::Ssim | Metric::Lpips)
+    }
+
+    fn decimals(self) -> usize {
+        match self {
+            Metric::Psnr => 3,
+            Metric::Ssim | Metric::Lpips | Metric::AdeNorm | Metric::FdeNorm => 4,
+            _ => 2,
+        }
+    }
+}
+
+/// One table cell.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Cell {
+    Value(f64),
+    /// The row does not predict this (trajectory baselines have no images and vice versa): "—".
+    NotApplicable,
+    /// The row or the metric could not be computed (missing predictor, no LPIPS weights).
+    Unavailable,
+    /// Every frame of every clip was identical to the truth (PSNR = inf).
+    Infinite,
+}
+
+impl Cell {
+    pub fn value(self) -> Option<f64> {
+        match self {
+            Cell::Value(v) => Some(v),
+            _ => None,
+        }
+    }
+
+    pub fn format(self, m: Metric) -> String {
+        match self {
+            Cell::Value(v) => format!("{v:.*}", m.decimals()),
+            Cell::NotApplicable => "—".into(),
+            Cell::Unavailable => "unavailable".into(),
+            Cell::Infinite => "inf".into(),
+        }
+    }
+}
+
+/// A row's aggregate over a set of clips for one span.
+#[derive(Debug, Clone)]
+pub struct SpanResult {
+    pub cells: Vec<(Metric, Cell)>,
+    pub clips: usize,
+    /// Frames with PSNR = inf (identical to the truth), left out of the PSNR mean.
+    pub psnr_inf_frames: usize,
+}
+
+impl SpanResult {
+    pub fn get(&self, m: Metric) -> Cell {
+        self.cells
+            .iter()
+            .find(|(k, _)| *k == m)
+            .map_or(Cell::NotApplicable, |c| c.1)
+    }
+}
+
+/// One clip's value of `m` on `span`: image metrics averaged over the span's frames (PSNR over its
+/// finite frames; None when all are infinite), trajectory metrics on the span's points.
+fn clip_value(clip: &ClipResult, r: &ClipRow, m: Metric, span: Span) -> Result<Option<f64>> {
+    let mean = |v: &[f64]| -> Result<Option<f64>> {
+        let s: Vec<f64> = span.slice(v)?.iter().copied().filter(|x| x.is_finite()).collect();
+        Ok((!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64))
+    };
+    let traj = |pred: &Option<Vec<Point>>, truth: &[Point], f: fn(&[Point], &[Point]) -> Result<f64>| {
+        pred.as_ref().map(|p| f(span.slice(p)?, span.slice(truth)?)).transpose()
+    };
+    Ok(match m {
+        Metric::Psnr => mean(&r.psnr)?,
+        Metric::Ssim => mean(&r.ssim)?,
+        Metric::Lpips => r.lpips.as_ref().map(|v| mean(v)).transpose()?.flatten(),
+        Metric::AdePx => traj(&r.points_px, &clip.truth_px, ade)?,
+        Metric::FdePx => traj(&r.points_px, &clip.truth_px, fde)?,
+        Metric::AdeNorm => traj(&r.points_norm, &clip.truth_norm, ade)?,
+        Metric::FdeNorm => traj(&r.points_norm, &clip.truth_norm, fde)?,
+        Metric::FrechetPx => traj(&r.points_px, &clip.truth_px, discrete_frechet)?,
+        Metric::HausdorffPx => traj(&r.points_px, &clip.truth_px, hausdorff)?,
+        Metric::PathLengthErrorPx => match &r.points_px {
+            None => None,
+            Some(p) => {
+                // Both paths start from the last observed anchor (docs/METRICS.md).
+                let last = *clip.history_px.last().expect("history");
+                let with = |s: &[Point]| std::iter::once(last).chain(s.iter().copied()).collect::<Vec<_>>();
+                Some(path_length_error(
+                    &with(span.slice(p)?),
+                    &with(span.slice(&clip.truth_px)?),
+                )?)
+            }
+        },
+    })
+}
+
+/// Row `row`'s metrics on `span`, averaged over the clips `clips` (indices into `eval.clips`).
+pub fn span_result(eval: &Evaluation, row: usize, clips: &[usize], span: Span) -> Result<SpanResult> {
+    let spec = &eval.rows[row];
+    let mut cells = Vec::with_capacity(METRICS.len());
+    let mut inf = 0;
+    for m in METRICS {
+        let applicable = if m.is_image() {
+            spec.kind.has_images()
+        } else {
+            spec.kind.has_trajectory()
+        };
+        let cell = if !applicable {
+            Cell::NotApplicable
+        } else if spec.unavailable.is_some() || (m == Metric::Lpips && !eval.lpips_available()) {
+            Cell::Unavailable
+        } else {
+            let (mut sum, mut count) = (0.0, 0usize);
+            for &c in clips {
+                let clip = &eval.clips[c];
+                let r = clip.rows[row].as_ref().expect("available row has results");
+                if m == Metric::Psnr {
+                    inf += span.slice(&r.psnr)?.iter().filter(|x| x.is_infinite()).count();
+                }
+                if let Some(v) = clip_value(clip, r, m, span)? {
+                    sum += v;
+                    count += 1;
+                }
+            }
+            match count {
+                0 if m == Metric::Psnr && inf > 0 => Cell::Infinite,
+                0 => Cell::Unavailable,
+                _ => Cell::Value(sum / count as f64),
+            }
+        };
+        cells.push((m, cell));
+    }
+    Ok(SpanResult {
+        cells,
+        clips: clips.len(),
+        psnr_inf_frames: inf,
+    })
+}
+
+/// `t+1:k`, the metric at horizon k (k = 1..=15), as used by the curves.
+pub fn horizon_span(k: usize) -> Span {
+    Span {
+        label: "",
+        first: 1,
+        last: k,
+    }
+}
+
+/// Difficulty groups present among the evaluated clips: low, medium, high, then "unknown" (no label).
+pub fn difficulty_groups(eval: &Evaluation) -> Vec<(String, Vec<usize>)> {
+    let label = |c: &ClipResult| c.difficulty.clone().unwrap_or_else(|| "unknown".into());
+    let mut names: Vec<String> = ["low", "medium", "high"].map(String::from).to_vec();
+    for c in &eval.clips {
+        if !names.contains(&label(c)) {
+            names.push(label(c));
+        }
+    }
+    names
+        .into_iter()
+        .map(|d| {
+            let idx = eval.clips.iter().filter(|c| label(c) == d).map(|c| c.index).collect();
+            (d, idx)
+        })
+        .filter(|(_, idx): &(String, Vec<usize>)| !idx.is_empty())
+        .collect()
+}
+
+pub fn all_clips(eval: &Evaluation) -> Vec<usize> {
+    (0..eval.clips.len()).collect()
+}
+
+/// Header and body rows of a table in the paper's layout: Setting, Segment, then `metrics`; the
+/// setting's name is written on the first line of its group only.
+pub fn layout(
+    eval: &Evaluation,
+    clips: &[usize],
+    span_header: &str,
+    spans: &[Span],
+    metrics: &[Metric],
+) -> Result<Vec<Vec<String>>> {
+    let mut out = vec![["Setting", span_header]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(metrics.iter().map(|m| m.label().to_string()))
+        .collect()];
+    for row in 0..eval.rows.len() {
+        for (i, span) in spans.iter().enumerate() {
+            let r = span_result(eval, row, clips, *span)?;
+            let name = if i == 0 {
+                eval.rows[row].kind.name().to_string()
+            } else {
+                String::new()
+            };
+            let mut line = vec![name, span.label.to_string()];
+            line.extend(metrics.iter().map(|&m| r.get(m).format(m)));
+            out.push(line);
+        }
+    }
+    Ok(out)
+}
+
+fn width(s: &str) -> usize {
+    s.chars().count()
+}
+
+/// Plain text with aligned columns, a rule under the header and between settings.
+pub fn to_text(t: &[Vec<String>]) -> String {
+    let cols = t[0].len();
+    let w: Vec<usize> = (0..cols)
+        .map(|c| t.iter().map(|r| width(&r[c])).max().unwrap_or(0))
+        .collect();
+    let line = |r: &Vec<String>| {
+        let cells: Vec<String> = r
+            .iter()
+            .enumerate()
+            .map(|(c, s)| {
+                let pad = " ".repeat(w[c] - width(s));
+                if c < 2 {
+                    format!("{s}{pad}")
+                } else {
+                    format!("{pad}{s}")
+                }
+            })
+            .collect();
+        cells.join("  ").trim_end().to_string() + "\n"
+    };
+    let rule = "-".repeat(w.iter().sum::<usize>() + 2 * (cols - 1)) + "\n";
+    let mut s = line(&t[0]) + &rule;
+    for (i, r) in t.iter().enumerate().skip(1) {
+        if i > 1 && !r[0].is_empty() {
+            s += &rule;
+        }
+        s += &line(r);
+    }
+    s
+}
+
+pub fn to_markdown(t: &[Vec<String>]) -> String {
+    let row = |r: &Vec<String>| format!("| {} |\n", r.join(" | "));
+    let mut s = row(&t[0]);
+    s += &format!(
+        "|{}\n",
+        t[0].iter()
+            .enumerate()
+            .map(|(c, _)| if c < 2 { "---|" } else { "---:|" })
+            .collect::<String>()
+    );
+    for r in &t[1..] {
+        s += &row(r);
+    }
+    s
+}
+
+/// Notes printed under the tables: what is unavailable and why, PSNR = inf counts, conventions.
+pub fn notes(eval: &Evaluation) -> Result<Vec<String>> {
+    let mut n = Vec::new();
+    if !eval.lpips_available() {
+        n.push(format!("LPIPS: {LPIPS_UNAVAILABLE}"));
+    }
+    for r in &eval.rows {
+        if let Some(why) = &r.unavailable {
+            n.push(format!("{}: unavailable ({why})", r.kind.name()));
+        }
+    }
+    let all = all_clips(eval);
+    let mut inf = 0;
+    for row in 0..eval.rows.len() {
+        inf += span_result(eval, row, &all, horizon_span(crate::data::layout::TARGETS))?.psnr_inf_frames;
+    }
+    if inf > 0 {
+        n.push(format!(
+            "PSNR: {inf} predicted frames equal their truth exactly (PSNR = inf); means are over finite frames, \
+             counts per cell in results.json"
+        ));
+    }
+    let a = &eval.args;
+    n.push(format!(
+        "{} clips of the {} split; images scored per frame at {} resolution, SSIM variant '{}'; ADE/FDE/Fréchet/\
+         Hausdorff/PLE in original pixels, 'norm' in [x/W, y/H]; — = not predicted by that row (docs/EVALUATION.md)",
+        eval.clips.len(),
+        a.split,
+        match a.score_at {
+            super::cli::ScoreAt::Model => format!("model ({0}x{0})", eval.image_size),
+            super::cli::ScoreAt::Original => "original".to_string(),
+        },
+        a.ssim
+    ));
+    Ok(n)
+}
+
+/// Every table as (title, rows): Table 1, the horizons with every metric, and per difficulty
+/// (`detail`: segments and horizons with Table 1's columns; otherwise only the horizons).
+pub fn tables(eval: &Evaluation, detail: bool) -> Result<Vec<(String, Vec<Vec<String>>)>> {
+    let all = all_clips(eval);
+    let mut out = vec![
+        (
+            "Table 1: segments".to_string(),
+            layout(eval, &all, "Segment", &SEGMENTS, &TABLE1)?,
+        ),
+        (
+            "Horizons (benchmark), every metric".to_string(),
+            layout(eval, &all, "Horizon", &HORIZONS, &METRICS)?,
+        ),
+    ];
+    for (d, idx) in difficulty_groups(eval) {
+        let spans: Vec<_> = if detail {
+            SEGMENTS.iter().chain(&HORIZONS).copied().collect()
+        } else {
+            HORIZONS.to_vec()
+        };
+        out.push((
+            format!("Difficulty {d} ({} clips)", idx.len()),
+            layout(eval, &idx, "Span", &spans, &TABLE1)?,
+        ));
+    }
+    Ok(out)
+}
+
+/// What `surgwam eval` prints.
+pub fn render_text(eval: &Evaluation) -> String {
+    let mut s = String::new();
+    match tables(eval, false) {
+        Ok(ts) => {
+            for (title, t) in ts {
+                s += &format!("\n{title}\n{}", to_text(&t));
+            }
+        }
+        Err(e) => s += &format!("cannot build the tables: {e:#}\n"),
+    }
+    for n in notes(eval).unwrap_or_default() {
+        s += &format!("* {n}\n");
+    }
+    s
+}
+
+/// table.md: every table, with difficulty detail, and the notes.
+pub fn render_markdown(eval: &Evaluation) -> Result<String> {
+    let mut s = format!(
+        "# Evaluation: {} split of {}\n",
+        eval.args.split,
+        eval.args.data.display()
+    );
+    for (title, t) in tables(eval, true)? {
+        s += &format!("\n## {title}\n\n{}", to_markdown(&t));
+    }
+    s += "\n";
+    for n in notes(eval)? {
+        s += &format!("- {n}\n");
+    }
+    Ok(s)
+}
