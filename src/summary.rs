@@ -124,3 +124,49 @@ pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
         total
     ))
 }
+
+/// Times one encoder block alone (randomly initialised) at the config's per-step token count and at
+/// 588 tokens (the count quoted for ViT-L in ../shared/notes/encoder.md), without building the model.
+pub fn time_encoder_block(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
+    let dev = Device::Cpu;
+    let e = &cfg.encoder;
+    let vars = candle_nn::VarMap::new();
+    let new_block = |vb| {
+        crate::model::layers::Block::new(
+            e.hidden_size,
+            e.num_heads,
+            e.mlp_hidden_size,
+            e.qkv_bias,
+            e.layer_norm_eps,
+            vb,
+        )
+    };
+    // Draw seeded weights, then rebuild from them as plain tensors so the fused inference kernels run.
+    new_block(crate::model::init::seeded_var_builder(&vars, 0, &dev))?;
+    let frozen = candle_nn::VarBuilder::from_tensors(
+        vars.data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+            .collect(),
+        candle_core::DType::F32,
+        &dev,
+    );
+    let block = new_block(frozen)?;
+    let g = e.grid_side();
+    let mut lines = vec![format!(
+        "one encoder block (width {}, {} heads), median of {runs}, {} threads:",
+        e.hidden_size,
+        e.num_heads,
+        candle_core::utils::get_num_threads()
+    )];
+    for grid in [(1, g, g), (3, 14, 14)] {
+        let n = grid.0 * grid.1 * grid.2;
+        let x = Tensor::randn(0f32, 1f32, (1, n, e.hidden_size), &dev)?;
+        let rope = crate::model::encoder::rope_3d_tables(e.head_dim(), grid, e.rope_theta, &dev)?;
+        let t = median_secs(runs, || Ok(block.forward(&x, Some(&rope)).map(|_| ())?))?;
+        lines.push(format!("  {n:>4} tokens: {t:.4} s"));
+    }
+    Ok(lines.join("\n"))
+}

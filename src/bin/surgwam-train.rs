@@ -93,6 +93,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         outcome.epochs_completed,
         if outcome.stopped_early {
             "early stop"
+        } else if outcome.paused {
+            "paused as asked"
         } else {
             "epoch limit"
         },

@@ -43,6 +43,18 @@ enum Command {
         /// Print the config as TOML (the format of a bundle's config.toml) instead of the summary.
         #[arg(long)]
         toml: bool,
+        /// With --time: time one encoder block only (cheap even for ViT-L).
+        #[arg(long)]
+        block_only: bool,
+    },
+    /// Copy a model bundle with its weights cast to another dtype (f16 halves the size).
+    Convert {
+        #[arg(long)]
+        weights: PathBuf,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value = "f16", value_parser = ["f16", "bf16", "f32"])]
+        dtype: String,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(surgwam::data::cli::SynthArgs),
@@ -53,6 +65,8 @@ enum Command {
         #[command(subcommand)]
         command: surgwam::data::cli::DataCommand,
     },
+    /// Benchmark harness (timings, GFLOP/s, throughput, memory; PyTorch side by side with --torch).
+    Bench(surgwam::bench::BenchArgs),
 }
 
 fn main() {
@@ -80,6 +94,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             config,
             time,
             toml: print_toml,
+            block_only,
             runs,
         } => {
             let cfg = match config {
@@ -91,13 +106,27 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 return Ok(());
             }
             println!("{}", surgwam::summary::describe(&cfg)?);
-            if time {
+            if time && block_only {
+                println!("{}", surgwam::summary::time_encoder_block(&cfg, runs.max(1))?);
+            } else if time {
                 println!("{}", surgwam::summary::time_forward(&cfg, runs.max(1))?);
+            }
+            Ok(())
+        }
+        Command::Convert { weights, out, dtype } => {
+            let dtype = match dtype.as_str() {
+                "f16" => candle_core::DType::F16,
+                "bf16" => candle_core::DType::BF16,
+                _ => candle_core::DType::F32,
+            };
+            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype)? {
+                println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
             }
             Ok(())
         }
         Command::Synth(args) => surgwam::data::cli::run_synth(args),
         Command::Data { command } => surgwam::data::cli::run_data(command),
         Command::Eval(args) => surgwam::eval::cli::run(args),
+        Command::Bench(args) => surgwam::bench::run(args),
     }
 }

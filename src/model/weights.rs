@@ -272,3 +272,32 @@ pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tenso
     }
     Ok(tensors)
 }
+
+/// Copies a model bundle with every weights file cast to `dtype` (e.g. F16 to halve the shipped size;
+/// loading casts back to F32). Returns the files written.
+pub fn convert_bundle(src: &Path, dst: &Path, dtype: DType) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    std::fs::create_dir_all(dst).with_context(|| format!("cannot create {}", dst.display()))?;
+    let mut written = Vec::new();
+    let mut names: Vec<_> = std::fs::read_dir(src)
+        .with_context(|| format!("cannot read {}", src.display()))?
+        .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+        .collect();
+    names.sort();
+    for name in names {
+        let (from, to) = (src.join(&name), dst.join(&name));
+        if name.ends_with(".safetensors") {
+            let tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
+            let cast: HashMap<String, Tensor> = tensors
+                .into_iter()
+                .map(|(k, t)| Ok((k, t.to_dtype(dtype)?)))
+                .collect::<candle_core::Result<_>>()?;
+            candle_core::safetensors::save(&cast, &to)?;
+        } else if name == super::bundle::CONFIG {
+            std::fs::copy(&from, &to)?;
+        } else {
+            continue;
+        }
+        written.push(to);
+    }
+    Ok(written)
+}

@@ -68,6 +68,8 @@ pub struct Outcome {
     pub best_epoch: Option<usize>,
     pub best_score: Option<f64>,
     pub stopped_early: bool,
+    /// Stopped by `stop_after_epochs` before the epoch limit.
+    pub paused: bool,
     pub seconds_per_epoch: Vec<f64>,
     pub peak_rss_mb: Option<f64>,
 }
@@ -291,6 +293,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         best_epoch: state.best_epoch,
         best_score: state.best_score,
         stopped_early: false,
+        paused: false,
         seconds_per_epoch: Vec::new(),
         peak_rss_mb: None,
     };

@@ -1,0 +1,177 @@
+//! Component timings of the candle model: matmul peak, encoder (with achieved GFLOP/s), predictor,
+//! decoder, end-to-end forecast, and one training step.
+
+use std::time::Instant;
+
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
+use serde_json::{json, Value};
+
+use crate::data::rng::Rng;
+use crate::model::config::EncoderConfig;
+use crate::model::init::seeded_var_builder;
+use crate::model::{LatentState, ModelConfig, Predictor, RolloutMode, WorldModel};
+use crate::train::adamw::AdamW;
+use crate::train::objective::{predictor_loss, training_rollout, Truth};
+use crate::train::TrainConfig;
+
+/// Seconds of each of `runs` calls, after one untimed warm-up call.
+pub fn time_runs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
+    f()?;
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(times)
+}
+
+/// Nearest-rank percentile (q in [0, 1]) of unsorted samples.
+pub fn percentile(samples: &[f64], q: f64) -> f64 {
+    let mut v = samples.to_vec();
+    v.sort_by(|a, b| a.total_cmp(b));
+    let rank = ((q * v.len() as f64).ceil() as usize).clamp(1, v.len());
+    v[rank - 1]
+}
+
+pub fn median(samples: &[f64]) -> f64 {
+    percentile(samples, 0.5)
+}
+
+/// Multiply-add FLOPs (2 per MAC) of encoding one history step: one clip of `tubelet` frames, i.e.
+/// one temporal token position of n = grid^2 tokens. Patch matmul, then per block the qkv, proj,
+/// fc1 and fc2 matmuls and the attention products QK^T and AV (n^2 d each, over all heads).
+/// Norms, softmax, GELU, RoPE and biases are left out (they are O(n d), not O(n d^2)).
+pub fn encoder_flops_per_step(e: &EncoderConfig) -> f64 {
+    let n = e.tokens_per_grid() as f64;
+    let (d, m) = (e.hidden_size as f64, e.mlp_hidden_size as f64);
+    let patch = 2.0 * n * e.patch_dim() as f64 * d;
+    let block = 2.0 * n * d * (3.0 * d) + 2.0 * n * d * d + 2.0 * (2.0 * n * d * m) + 2.0 * (2.0 * n * n * d);
+    patch + e.num_layers as f64 * block
+}
+
+/// Best time of a 1024^3 f32 matmul, as GFLOP/s: this machine's practical peak for candle.
+pub fn matmul_peak(runs: usize) -> anyhow::Result<Value> {
+    let n = 1024;
+    let dev = Device::Cpu;
+    let a = Tensor::randn(0f32, 1f32, (n, n), &dev)?;
+    let b = Tensor::randn(0f32, 1f32, (n, n), &dev)?;
+    let times = time_runs(runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?;
+    let best = percentile(&times, 0.0);
+    let flops = 2.0 * (n as f64).powi(3);
+    Ok(json!({"n": n, "best_s": best, "median_s": median(&times), "gflops": flops / best / 1e9}))
+}
+
+pub struct Inputs {
+    pub frames: Tensor,
+    pub points: Tensor,
+    pub history: LatentState,
+}
+
+pub fn inputs(model: &WorldModel, frames: Tensor, points: Tensor) -> anyhow::Result<Inputs> {
+    let history = model.encode_history(&frames, &points)?;
+    Ok(Inputs {
+        frames,
+        points,
+        history,
+    })
+}
+
+/// Encoder time per history step: the K steps are encoded as the model does (one batch of K clips),
+/// and the time divided by K. `peak_gflops` is the matmul peak of the same run.
+pub fn encoder(model: &WorldModel, x: &Inputs, runs: usize, peak_gflops: Option<f64>) -> anyhow::Result<Value> {
+    let k = model.cfg.rollout.history;
+    let times = time_runs(runs, || {
+        Ok(model
+            .encoder
+            .encode_steps(&x.frames, model.cfg.causal_rule)
+            .map(|_| ())?)
+    })?;
+    let per_step = median(&times) / k as f64;
+    let flops = encoder_flops_per_step(&model.cfg.encoder);
+    let gflops = flops / per_step / 1e9;
+    Ok(json!({
+        "history_steps": k,
+        "history_s": median(&times),
+        "per_step_s": per_step,
+        "gflop_per_step": flops / 1e9,
+        "gflops": gflops,
+        "fraction_of_matmul_peak": peak_gflops.map(|p| gflops / p),
+    }))
+}
+
+pub fn predictor(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
+    let p = model.predictor(RolloutMode::Chunked)?;
+    let times = time_runs(runs, || Ok(p.forward(&x.history).map(|_| ())?))?;
+    Ok(json!({"per_chunk_s": median(&times), "chunk": model.cfg.rollout.chunk}))
+}
+
+/// One frame: the latest history state through the decoder (with the clamp, as `WorldModel::decode`).
+pub fn decoder(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
+    let k = model.cfg.rollout.history;
+    let last = x.history.narrow_steps(k - 1, 1)?;
+    let times = time_runs(runs, || Ok(model.decode(&last).map(|_| ())?))?;
+    Ok(json!({"per_frame_s": median(&times)}))
+}
+
+/// Frames to decoded forecast, chunked, full horizon: what one service request computes.
+pub fn forecast(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
+    let h = model.cfg.rollout.horizon;
+    let times = time_runs(runs, || {
+        model.forecast(&x.frames, &x.points, RolloutMode::Chunked, h, true)?;
+        Ok(())
+    })?;
+    Ok(json!({
+        "mode": "chunked", "horizon": h, "decode": true, "runs": times.len(),
+        "p50_s": percentile(&times, 0.5), "p95_s": percentile(&times, 0.95),
+    }))
+}
+
+/// One optimiser step of the chunked predictor stage on random latents: the scheduled-sampling
+/// rollout, the paper's weighted loss (with its decoded-frame terms), backward and AdamW. The recipe
+/// (batch size, loss weights, decoded steps) is configs/tiny-predictor.toml when that file exists.
+pub fn train_step(model: &WorldModel, runs: usize) -> anyhow::Result<Value> {
+    let cfg: &ModelConfig = &model.cfg;
+    let recipe = std::path::Path::new("configs/tiny-predictor.toml");
+    let (tc, source) = match std::fs::read_to_string(recipe) {
+        Ok(text) => (TrainConfig::from_toml_str(&text)?, recipe.display().to_string()),
+        Err(_) => (TrainConfig::default(), "TrainConfig::default()".to_string()),
+    };
+    let dev = Device::Cpu;
+    let vars = VarMap::new();
+    let predictor = Predictor::new(
+        &cfg.predictor,
+        &cfg.encoder,
+        &cfg.rollout,
+        RolloutMode::Chunked,
+        seeded_var_builder(&vars, 7, &dev),
+    )?;
+    let mut opt = AdamW::new(&vars, tc.optim.clone())?;
+    let (b, k, total) = (
+        tc.batch_size,
+        cfg.rollout.history,
+        cfg.rollout.history + cfg.rollout.horizon,
+    );
+    let (n, d, s) = (
+        cfg.encoder.tokens_per_grid(),
+        cfg.encoder.hidden_size,
+        cfg.encoder.image_size,
+    );
+    let truth = Truth {
+        state: LatentState {
+            mid: Tensor::randn(0f32, 1f32, (b, total, n, d), &dev)?,
+            last: Tensor::randn(0f32, 1f32, (b, total, n, d), &dev)?,
+            points: Tensor::rand(0f32, 1f32, (b, total, 2), &dev)?,
+        },
+        frames: Some(Tensor::rand(0f32, 1f32, (b, total, 3, s, s), &dev)?),
+    };
+    let mut rng = Rng::new(0);
+    let times = time_runs(runs, || {
+        let pred = training_rollout(&predictor, k, &truth.state, tc.sampling.max_prob, &mut rng)?;
+        let (loss, _) = predictor_loss(model, &pred, &truth, k, &tc.loss, &mut rng)?;
+        opt.step(&loss.backward()?, tc.optim.lr)?;
+        Ok(())
+    })?;
+    Ok(json!({"step_s": median(&times), "batch_size": b, "recipe": source, "rho": tc.sampling.max_prob}))
+}

@@ -1,0 +1,320 @@
+//! `surgwam bench`: the performance harness of issue 8, and `surgwam bench export-reference`, the
+//! bundle and input that tools/torch_reference.py checks and times. See docs/PERFORMANCE.md.
+
+pub mod harness;
+pub mod peak;
+pub mod reference;
+pub mod serve;
+mod torch;
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+use candle_core::Device;
+use clap::{Args, Subcommand};
+use serde_json::{json, Value};
+
+use crate::model::ModelConfig;
+
+pub const ITEMS: [&str; 7] = [
+    "encoder",
+    "predictor",
+    "decoder",
+    "forecast",
+    "matmul",
+    "serve",
+    "train",
+];
+
+#[derive(Debug, Clone, Args)]
+#[command(args_conflicts_with_subcommands = true)]
+pub struct BenchArgs {
+    #[command(subcommand)]
+    pub command: Option<BenchCommand>,
+    #[command(flatten)]
+    pub opts: BenchOptions,
+}
+
+#[derive(Debug, Clone, Subcommand)]
+pub enum BenchCommand {
+    /// Write a seeded bundle, a fixed input and candle's outputs for tools/torch_reference.py.
+    ExportReference {
+        /// Directory for bundle/, input.safetensors and candle_outputs.safetensors.
+        #[arg(long)]
+        out: PathBuf,
+        /// Model preset: tiny or surgmotion-vitl.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// Seed of the weights and of the input.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+    },
+}
+
+#[derive(Debug, Clone, Args)]
+pub struct BenchOptions {
+    /// Model preset (random seeded weights): tiny or surgmotion-vitl.
+    #[arg(long, default_value = "tiny")]
+    pub preset: String,
+    /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
+    #[arg(long, default_value_t = 5)]
+    pub runs: usize,
+    /// Comma-separated items: encoder, predictor, decoder, forecast, matmul, serve, train.
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "encoder,predictor,decoder,forecast,matmul,serve,train"
+    )]
+    pub what: Vec<String>,
+    /// Seed of the weights and of the input.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Compute threads for candle (sets RAYON_NUM_THREADS) and PyTorch; default: candle's default.
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Python with torch: also run tools/torch_reference.py on the same bundle and input, check
+    /// parity first, and print candle / PyTorch ratios.
+    #[arg(long)]
+    pub torch: Option<PathBuf>,
+    /// The PyTorch reference script.
+    #[arg(long, default_value = "tools/torch_reference.py")]
+    pub torch_script: PathBuf,
+    /// Client concurrencies of the service throughput item.
+    #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
+    pub concurrency: Vec<usize>,
+    /// Requests each client sends, per (concurrency, batching) setting.
+    #[arg(long, default_value_t = 2)]
+    pub serve_requests: usize,
+    /// frame_1.png .. frame_K.png and points.json: the service payload.
+    #[arg(long, default_value = "examples")]
+    pub examples: PathBuf,
+    /// JSON report; default runs/bench/bench-<preset>.json.
+    #[arg(long)]
+    pub json: Option<PathBuf>,
+}
+
+pub fn run(args: BenchArgs) -> anyhow::Result<()> {
+    match args.command {
+        Some(BenchCommand::ExportReference { out, preset, seed }) => {
+            let cfg = ModelConfig::preset(&preset)?;
+            let bundle = reference::export(&out, &cfg, seed)?;
+            println!(
+                "wrote {} (bundle), {} and {}",
+                bundle.display(),
+                out.join(reference::INPUT).display(),
+                out.join(reference::CANDLE_OUTPUTS).display()
+            );
+            Ok(())
+        }
+        None => bench(args.opts),
+    }
+}
+
+fn bench(o: BenchOptions) -> anyhow::Result<()> {
+    if let Some(n) = o.threads {
+        // Before the first candle op: rayon reads it when its pool starts.
+        std::env::set_var("RAYON_NUM_THREADS", n.to_string());
+    }
+    for w in &o.what {
+        anyhow::ensure!(
+            ITEMS.contains(&w.as_str()),
+            "unknown item '{w}'; known: {}",
+            ITEMS.join(", ")
+        );
+    }
+    let on = |item: &str| o.what.iter().any(|w| w == item);
+    let threads = candle_core::utils::get_num_threads();
+    let cfg = ModelConfig::preset(&o.preset)?;
+    let (cpu, cpus) = peak::machine();
+    let mut report = json!({
+        "preset": cfg.preset, "runs": o.runs, "threads": threads, "seed": o.seed,
+        "machine": {"cpu": cpu, "cpus": cpus},
+        "candle": {}, "memory": {},
+    });
+    let dev = Device::Cpu;
+    eprintln!("building a seeded {} model ...", cfg.preset);
+    let (model, vars) = reference::seeded_model(&cfg, o.seed, &dev)?;
+    let (frames, points) = reference::reference_input(&cfg, o.seed, &dev)?;
+    report["memory"]["rss_model_mb"] = json!(peak::rss_mb());
+    let x = harness::inputs(&model, frames, points)?;
+    let mut put = |key: &str, v: Value| {
+        eprintln!("  {key}: {v}");
+        report["candle"][key] = v;
+    };
+    let mut peak_gflops = None;
+    if on("matmul") {
+        let m = harness::matmul_peak(o.runs)?;
+        peak_gflops = m["gflops"].as_f64();
+        put("matmul", m);
+    }
+    if on("encoder") {
+        put("encoder", harness::encoder(&model, &x, o.runs, peak_gflops)?);
+    }
+    if on("predictor") {
+        put("predictor", harness::predictor(&model, &x, o.runs)?);
+    }
+    if on("decoder") {
+        put("decoder", harness::decoder(&model, &x, o.runs)?);
+    }
+    if on("forecast") {
+        put("forecast", harness::forecast(&model, &x, o.runs)?);
+    }
+    report["memory"]["peak_rss_after_forecast_mb"] = json!(peak::peak_rss_mb());
+    if on("serve") {
+        let v = serve::run(&model, &o.examples, &o.concurrency, o.serve_requests)?;
+        report["candle"]["serve"] = v;
+    }
+    if on("train") {
+        let v = harness::train_step(&model, o.runs)?;
+        eprintln!("  train: {v}");
+        report["candle"]["train"] = v;
+    }
+    report["memory"]["peak_rss_mb"] = json!(peak::peak_rss_mb());
+    if let Some(python) = &o.torch {
+        let t = torch::run(python, &o.torch_script, &cfg, &vars, &model, &x, o.runs, threads)?;
+        report["ratios"] = torch::ratios(&report["candle"], &t["bench"]);
+        report["torch"] = t;
+    }
+    let path = o
+        .json
+        .clone()
+        .unwrap_or_else(|| PathBuf::from(format!("runs/bench/bench-{}.json", cfg.preset)));
+    if let Some(dir) = path.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    }
+    std::fs::write(&path, serde_json::to_string_pretty(&report)?)?;
+    println!("{}", table(&report));
+    println!("JSON report: {}", path.display());
+    Ok(())
+}
+
+fn f(v: &Value) -> String {
+    match v.as_f64() {
+        Some(x) if x.abs() >= 100.0 => format!("{x:.0}"),
+        Some(x) if x.abs() >= 1.0 => format!("{x:.3}"),
+        Some(x) if x == 0.0 || x.abs() >= 1e-3 => format!("{x:.4}"),
+        Some(x) => format!("{x:.2e}"),
+        None => "-".into(),
+    }
+}
+
+/// (label, path in the candle report, key in the PyTorch report, key in the ratios).
+const ROWS: [(&str, &str, &str, &str); 13] = [
+    (
+        "matmul 1024^3 f32 peak, GFLOP/s",
+        "candle.matmul.gflops",
+        "matmul_gflops",
+        "",
+    ),
+    (
+        "encoder per history step, s",
+        "candle.encoder.per_step_s",
+        "encoder_per_step_s",
+        "encoder_per_step",
+    ),
+    (
+        "encoder achieved GFLOP/s",
+        "candle.encoder.gflops",
+        "encoder_gflops",
+        "",
+    ),
+    (
+        "encoder fraction of matmul peak",
+        "candle.encoder.fraction_of_matmul_peak",
+        "",
+        "",
+    ),
+    (
+        "predictor per chunk, s",
+        "candle.predictor.per_chunk_s",
+        "predictor_per_chunk_s",
+        "predictor_per_chunk",
+    ),
+    (
+        "decoder per frame, s",
+        "candle.decoder.per_frame_s",
+        "decoder_per_frame_s",
+        "decoder_per_frame",
+    ),
+    (
+        "forecast p50, s",
+        "candle.forecast.p50_s",
+        "forecast_p50_s",
+        "forecast_p50",
+    ),
+    (
+        "forecast p95, s",
+        "candle.forecast.p95_s",
+        "forecast_p95_s",
+        "forecast_p95",
+    ),
+    ("train step (chunked predictor), s", "candle.train.step_s", "", ""),
+    ("serve", "", "", ""),
+    ("RSS with the model built, MiB", "memory.rss_model_mb", "", ""),
+    (
+        "peak RSS after model + forecast, MiB",
+        "memory.peak_rss_after_forecast_mb",
+        "",
+        "",
+    ),
+    ("peak RSS of the whole run (VmHWM), MiB", "memory.peak_rss_mb", "", ""),
+];
+
+static NONE: Value = Value::Null;
+
+/// The value at a dotted path; an empty path is no value.
+fn at<'a>(v: &'a Value, path: &str) -> &'a Value {
+    if path.is_empty() {
+        return &NONE;
+    }
+    path.split('.').fold(v, |v, k| &v[k])
+}
+
+/// The human table: one row per number, with PyTorch and the ratio where measured.
+pub fn table(r: &Value) -> String {
+    let (t, q) = (&r["torch"]["bench"], &r["ratios"]);
+    let mut out = format!(
+        "surgwam bench: preset {}, {} threads, {} runs, {} ({} CPUs)\n{:<44} {:>12} {:>12} {:>14}\n",
+        r["preset"].as_str().unwrap_or("?"),
+        r["threads"],
+        r["runs"],
+        r["machine"]["cpu"].as_str().unwrap_or("?"),
+        r["machine"]["cpus"],
+        "item",
+        "candle",
+        "pytorch",
+        "candle/pytorch"
+    );
+    let mut line = |name: &str, c: &Value, t: &Value, q: &Value| {
+        if !c.is_null() || !t.is_null() {
+            out.push_str(&format!("{name:<44} {:>12} {:>12} {:>14}\n", f(c), f(t), f(q)));
+        }
+    };
+    for (label, c, tk, qk) in ROWS {
+        if label != "serve" {
+            line(label, at(r, c), at(t, tk), at(q, qk));
+            continue;
+        }
+        for s in r["candle"]["serve"].as_array().into_iter().flatten() {
+            let on = if s["batching"].as_bool() == Some(true) {
+                "on"
+            } else {
+                "off"
+            };
+            let name = format!("serve req/s, batching {on}, concurrency {}", s["concurrency"]);
+            line(&name, &s["throughput_rps"], &NONE, &NONE);
+        }
+    }
+    if let Some(ok) = r["torch"]["parity"]["ok"].as_bool() {
+        out.push_str(&format!(
+            "parity candle vs PyTorch: max abs {} ({})\n",
+            f(&r["torch"]["parity"]["max_abs"]),
+            if ok {
+                "within 1e-4"
+            } else {
+                "NOT within 1e-4: ratios compare different computations"
+            }
+        ));
+    }
+    out
+}

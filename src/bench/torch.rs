@@ -1,0 +1,95 @@
+//! The PyTorch peer: tools/torch_reference.py on the same bundle and input, in the same run. It
+//! checks parity with candle's outputs first, then times the same items.
+
+use std::path::Path;
+use std::process::Command;
+
+use anyhow::Context;
+use serde_json::{json, Value};
+
+use super::harness::Inputs;
+use super::reference;
+use crate::model::{ModelConfig, ModelVars, WorldModel};
+
+#[allow(clippy::too_many_arguments)]
+pub fn run(
+    python: &Path,
+    script: &Path,
+    cfg: &ModelConfig,
+    vars: &ModelVars,
+    model: &WorldModel,
+    x: &Inputs,
+    runs: usize,
+    threads: usize,
+) -> anyhow::Result<Value> {
+    let dir = std::env::temp_dir().join(format!("surgwam-bench-{}", std::process::id()));
+    let bundle = dir.join(reference::BUNDLE_DIR);
+    eprintln!(
+        "writing the bundle, input and candle outputs for PyTorch to {} ...",
+        dir.display()
+    );
+    reference::write_bundle(&bundle, cfg, vars)?;
+    let input = dir.join(reference::INPUT);
+    reference::save_tensors(
+        &input,
+        &[("frames".into(), x.frames.clone()), ("points".into(), x.points.clone())],
+    )?;
+    let expected = dir.join(reference::CANDLE_OUTPUTS);
+    reference::save_tensors(&expected, &reference::outputs(model, &x.frames, &x.points)?)?;
+    let report = dir.join("torch.json");
+    eprintln!("running {} {} --bench ...", python.display(), script.display());
+    let status = Command::new(python)
+        .arg(script)
+        .arg("--bundle")
+        .arg(&bundle)
+        .arg("--check")
+        .arg(&input)
+        .arg(&expected)
+        .arg("--bench")
+        .args(["--runs", &runs.to_string(), "--threads", &threads.to_string()])
+        .arg("--json")
+        .arg(&report)
+        .stdout(std::process::Stdio::null())
+        .status()
+        .with_context(|| format!("cannot run {}", python.display()))?;
+    let text = std::fs::read_to_string(&report);
+    std::fs::remove_dir_all(&dir).ok();
+    let v: Value = serde_json::from_str(&text.with_context(|| {
+        format!(
+            "{} {} wrote no report (exit {status})",
+            python.display(),
+            script.display()
+        )
+    })?)?;
+    Ok(v)
+}
+
+/// candle / PyTorch for each timing both sides measured (below 1: candle is faster).
+pub fn ratios(candle: &Value, torch: &Value) -> Value {
+    let pairs = [
+        (
+            "encoder_per_step",
+            &candle["encoder"]["per_step_s"],
+            "encoder_per_step_s",
+        ),
+        (
+            "predictor_per_chunk",
+            &candle["predictor"]["per_chunk_s"],
+            "predictor_per_chunk_s",
+        ),
+        (
+            "decoder_per_frame",
+            &candle["decoder"]["per_frame_s"],
+            "decoder_per_frame_s",
+        ),
+        ("forecast_p50", &candle["forecast"]["p50_s"], "forecast_p50_s"),
+        ("forecast_p95", &candle["forecast"]["p95_s"], "forecast_p95_s"),
+    ];
+    let mut out = json!({});
+    for (name, c, t) in pairs {
+        if let (Some(c), Some(t)) = (c.as_f64(), torch[t].as_f64()) {
+            out[name] = json!(c / t);
+        }
+    }
+    out
+}
