@@ -9,6 +9,7 @@ pub mod losses;
 pub mod objective;
 pub mod schedule;
 pub mod trainer;
+pub mod validate;
 
 pub use config::{Stage, TrainConfig};
 pub use trainer::{run, Outcome, RunArgs};

@@ -239,10 +239,15 @@ pub fn reconstruction_loss(
     cfg: &TrainConfig,
 ) -> anyhow::Result<(Tensor, LossTerms)> {
     let (recon, target) = reconstruct(model, frames, steps)?;
-    let k = steps.len();
-    let w = Tensor::from_vec(vec![1f32 / k as f32; k], k, frames.device())?;
-    let rgb = losses::rgb_mse(&recon, &target, &w)?;
-    let sobel = losses::sobel_l1(&recon, &target, &w)?;
+    reconstruction_terms(&recon, &target, cfg)
+}
+
+/// The reconstruction loss of [b, k, 3, s, s] frames against their targets.
+pub fn reconstruction_terms(recon: &Tensor, target: &Tensor, cfg: &TrainConfig) -> anyhow::Result<(Tensor, LossTerms)> {
+    let k = recon.dim(1)?;
+    let w = Tensor::from_vec(vec![1f32 / k as f32; k], k, recon.device())?;
+    let rgb = losses::rgb_mse(recon, target, &w)?;
+    let sobel = losses::sobel_l1(recon, target, &w)?;
     let total = (rgb.clone() + (sobel.clone() * cfg.loss.sobel)?)?;
     let terms = LossTerms {
         total: losses::scalar(&total)?,

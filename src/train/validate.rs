@@ -1,0 +1,131 @@
+//! Validation after each epoch: fully closed loop for the predictor, reconstruction for the
+//! autoencoder and decoder stages. The scores drive early stopping and the choice of best weights.
+
+use candle_core::{Device, Tensor};
+use serde::Serialize;
+
+use super::batch::{self, FrameBank};
+use super::config::TrainConfig;
+use super::objective::{self, LossTerms, Truth};
+use crate::data::rng::Rng;
+use crate::data::LatentCache;
+use crate::model::state::LatentState;
+use crate::model::{Predictor, WorldModel};
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Validation {
+    /// Closed-loop weighted loss (predictor) or reconstruction loss (autoencoder, decoder): the
+    /// early-stopping score, lower is better.
+    pub score: f64,
+    pub terms: LossTerms,
+    /// Closed-loop ADE / FDE over the 15 steps, in original pixels (predictor stage).
+    pub ade_px: Option<f64>,
+    pub fde_px: Option<f64>,
+    /// Mean PSNR (dB) of decoded frames against the truth.
+    pub psnr: Option<f64>,
+}
+
+/// Mean PSNR (data range 1) of [b, s, 3, h, w] predictions against the truth, per frame.
+fn psnr(pred: &Tensor, truth: &Tensor) -> anyhow::Result<Vec<f64>> {
+    let (b, s, c, h, w) = pred.dims5()?;
+    crate::eval::psnr_tensor(
+        &pred.clamp(0f32, 1f32)?.reshape((b * s, c, h, w))?,
+        &truth.reshape((b * s, c, h, w))?,
+    )
+}
+
+/// Closed loop over the validation clips: the model sees only its own predictions after the history.
+pub fn validate_predictor(
+    model: &WorldModel,
+    predictor: &Predictor,
+    cache: &LatentCache,
+    frames: &FrameBank,
+    n: usize,
+    cfg: &TrainConfig,
+) -> anyhow::Result<Validation> {
+    let dev = Device::Cpu;
+    let r = &model.cfg.rollout;
+    let mut terms = LossTerms::default();
+    let (mut ade, mut fde, mut psnrs) = (0.0, 0.0, Vec::new());
+    let mut rng = Rng::new(cfg.seed ^ 0x5a5a);
+    let loss_cfg = crate::train::config::LossConfig {
+        rgb_steps_per_sample: 0,
+        ..cfg.loss.clone()
+    };
+    let idx: Vec<usize> = (0..n).collect();
+    for clips in idx.chunks(8) {
+        let (mid, last) = batch::latents(cache, clips)?;
+        let truth = Truth {
+            state: LatentState {
+                mid,
+                last,
+                points: frames.points(clips, &dev)?,
+            },
+            frames: Some(frames.frames(clips, &dev)?),
+        };
+        let history = truth.state.narrow_steps(0, r.history)?;
+        let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?;
+        let (_, t) = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
+        let mut t = t;
+        t.scale(clips.len() as f64);
+        terms.add(&t);
+        let p = pred.points.to_vec3::<f32>()?;
+        let g = truth.state.points.narrow(1, r.history, r.horizon)?.to_vec3::<f32>()?;
+        for (i, &c) in clips.iter().enumerate() {
+            let (w, h) = frames.sizes[c];
+            let d: Vec<f64> = (0..r.horizon)
+                .map(|j| {
+                    (((p[i][j][0] - g[i][j][0]) as f64 * w as f64).powi(2)
+                        + ((p[i][j][1] - g[i][j][1]) as f64 * h as f64).powi(2))
+                    .sqrt()
+                })
+                .collect();
+            ade += d.iter().sum::<f64>() / d.len() as f64;
+            fde += d[d.len() - 1];
+        }
+        let decoded = model.decode(&pred)?;
+        psnrs.extend(psnr(
+            &decoded,
+            &truth.frames.as_ref().unwrap().narrow(1, r.history, r.horizon)?,
+        )?);
+    }
+    terms.scale(1.0 / n as f64);
+    Ok(Validation {
+        score: terms.total,
+        terms,
+        ade_px: Some(ade / n as f64),
+        fde_px: Some(fde / n as f64),
+        psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+    })
+}
+
+pub fn validate_reconstruction(
+    model: &WorldModel,
+    frames: &FrameBank,
+    cfg: &TrainConfig,
+) -> anyhow::Result<Validation> {
+    let dev = Device::Cpu;
+    let mut terms = LossTerms::default();
+    let mut psnrs = Vec::new();
+    let idx: Vec<usize> = (0..frames.len()).collect();
+    for clips in idx.chunks(8) {
+        let f = frames.frames(clips, &dev)?;
+        let steps: Vec<usize> = [0usize, 4, 9, 14, 19]
+            .into_iter()
+            .filter(|&s| s < f.dim(1).unwrap_or(0))
+            .collect();
+        let (recon, target) = objective::reconstruct(model, &f, &steps)?;
+        let (_, mut t) = objective::reconstruction_terms(&recon, &target, cfg)?;
+        t.scale(clips.len() as f64);
+        terms.add(&t);
+        psnrs.extend(psnr(&recon, &target)?);
+    }
+    terms.scale(1.0 / frames.len() as f64);
+    Ok(Validation {
+        score: terms.total,
+        terms,
+        ade_px: None,
+        fde_px: None,
+        psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+    })
+}
