@@ -1,0 +1,115 @@
+//! The shipped default model: its files match the model card's sha256 values, and a deterministic
+//! forecast on the example input matches the stored expected trajectory.
+
+use std::path::Path;
+
+use surgwam::model::{sha256_file, WorldModel};
+use surgwam::server::input::{self, ForecastOptions, InputSpec, OutputSize, RawRequest};
+
+fn root() -> &'static Path {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+}
+
+/// (file, sha256) pairs from the card's table rows: a `.safetensors` or `config.toml` name and a
+/// 64-hex-digit value on one line.
+fn card_hashes() -> Vec<(String, String)> {
+    let card = std::fs::read_to_string(root().join("weights/README.md")).unwrap();
+    card.lines()
+        .filter_map(|line| {
+            let cells: Vec<&str> = line.split('|').map(|c| c.trim().trim_matches('`')).collect();
+            let file = cells
+                .iter()
+                .find(|c| c.ends_with(".safetensors") || **c == "config.toml")?;
+            let hash = cells
+                .iter()
+                .find(|c| c.len() == 64 && c.chars().all(|ch| ch.is_ascii_hexdigit()))?;
+            Some((file.to_string(), hash.to_string()))
+        })
+        .collect()
+}
+
+#[test]
+fn shipped_weights_match_the_model_card() {
+    let hashes = card_hashes();
+    for required in [
+        "config.toml",
+        "encoder.safetensors",
+        "decoder.safetensors",
+        "predictor_chunked.safetensors",
+        "predictor_oneshot.safetensors",
+    ] {
+        assert!(
+            hashes.iter().any(|(f, _)| f == required),
+            "the card lists no sha256 for {required}"
+        );
+    }
+    let mut total = 0;
+    for (file, want) in &hashes {
+        let path = root().join("weights").join(file);
+        assert!(path.exists(), "weights/{file} is listed in the card but missing");
+        assert_eq!(
+            &sha256_file(&path).unwrap(),
+            want,
+            "weights/{file} does not match the card"
+        );
+        total += std::fs::metadata(&path).unwrap().len();
+    }
+    assert!(
+        total < 20 * 1024 * 1024,
+        "the shipped weights take {total} bytes, over 20 MB"
+    );
+}
+
+#[test]
+fn example_forecast_matches_the_stored_trajectory() {
+    let model = WorldModel::load(&root().join("weights"), None, &candle_core::Device::Cpu).unwrap();
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("tests/fixtures/shipped_forecast.json")).unwrap())
+            .unwrap();
+    let points: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("examples/points.json")).unwrap()).unwrap();
+    let frames: Vec<Vec<u8>> = (1..=5)
+        .map(|i| std::fs::read(root().join(format!("examples/frame_{i}.png"))).unwrap())
+        .collect();
+    let cfg = &model.cfg;
+    let spec = InputSpec {
+        history: cfg.rollout.history,
+        side: cfg.encoder.image_size,
+        chunk: cfg.rollout.chunk,
+        max_horizon: cfg.rollout.horizon,
+    };
+    for mode in [
+        surgwam::model::RolloutMode::Chunked,
+        surgwam::model::RolloutMode::Oneshot,
+    ] {
+        let options = ForecastOptions {
+            mode,
+            horizon: 15,
+            return_frames: false,
+            output_size: OutputSize::Model,
+        };
+        let raw = RawRequest {
+            frames: frames.clone(),
+            points: points.clone(),
+            options,
+        };
+        let input = input::build(&spec, raw).unwrap();
+        let out = surgwam::server::worker::run_batch(&model, &[&input])
+            .unwrap()
+            .pop()
+            .unwrap();
+        let want = expected[mode.as_str()]
+            .as_array()
+            .unwrap_or_else(|| panic!("no expected {}", mode.as_str()));
+        assert_eq!(want.len(), out.points.len());
+        for (j, (p, w)) in out.points.iter().zip(want).enumerate() {
+            let (wx, wy) = (w[0].as_f64().unwrap(), w[1].as_f64().unwrap());
+            assert!(
+                (p[0] as f64 - wx).abs() < 1e-4 && (p[1] as f64 - wy).abs() < 1e-4,
+                "{} step {}: {p:?} vs [{wx}, {wy}]",
+                mode.as_str(),
+                j + 1
+            );
+        }
+    }
+}
