@@ -77,7 +77,7 @@ fn median_secs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow
 /// Rough forward timings of a randomly initialised model (the benchmark harness is the real tool).
 pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
     let dev = Device::Cpu;
-    let (model, _vars) = crate::model::WorldModel::random(cfg, &dev)?;
+    let model = crate::model::WorldModel::random_frozen(cfg, 0, &dev)?;
     let e = &cfg.encoder;
     let k = cfg.rollout.history;
     let frames = Tensor::rand(0f32, 1f32, (1, k, 3, e.image_size, e.image_size), &dev)?;
@@ -106,7 +106,7 @@ pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
             .map(|_| ())?)
     })?;
     Ok(format!(
-        "median of {runs} runs, {} rayon threads, random weights:\n\
+        "median of {runs} runs, {} rayon threads, seeded random weights (fused inference kernels):\n\
          encoder, one block at {} tokens:        {:.4} s\n\
          encoder, one history step (1 clip):     {:.4} s\n\
          encoder, {k} history steps (one batch):  {:.4} s\n\

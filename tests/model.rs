@@ -316,3 +316,35 @@ fn bundle_round_trip_and_missing_predictor() {
     assert!(format!("{err:#}").contains("no oneshot predictor"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn random_models_are_seeded() {
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let (a, _) = WorldModel::random(&cfg, &dev).unwrap();
+    let (b, _) = WorldModel::random(&cfg, &dev).unwrap();
+    let c = WorldModel::random_frozen(&cfg, 0, &dev).unwrap();
+    let (d, _) = WorldModel::random_seeded(&cfg, 1, &dev).unwrap();
+    let (frames, points) = history(&cfg, 1);
+    let run = |m: &WorldModel| {
+        m.forecast(&frames, &points, RolloutMode::Chunked, 3, false)
+            .unwrap()
+            .latents
+            .grids()
+            .unwrap()
+    };
+    let diff = |x: &Tensor, y: &Tensor| {
+        x.sub(y)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+    };
+    let (ra, rb, rc, rd) = (run(&a), run(&b), run(&c), run(&d));
+    assert_eq!(diff(&ra, &rb), 0.0, "same seed, same weights");
+    assert!(diff(&ra, &rc) < 1e-4, "frozen copy of the same weights");
+    assert!(diff(&ra, &rd) > 1e-3, "another seed differs");
+}

@@ -87,6 +87,12 @@ impl WorldModel {
 
     /// A randomly initialised model with trainable variables (tests, training from scratch).
     pub fn random(cfg: &ModelConfig, device: &Device) -> anyhow::Result<(Self, ModelVars)> {
+        Self::random_seeded(cfg, 0, device)
+    }
+
+    /// A randomly initialised model with trainable variables drawn from `seed` (the same weights in
+    /// every process; candle's own CPU generator cannot be seeded).
+    pub fn random_seeded(cfg: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<(Self, ModelVars)> {
         cfg.validate()?;
         let vars = ModelVars {
             encoder: VarMap::new(),
@@ -94,15 +100,41 @@ impl WorldModel {
             chunked: VarMap::new(),
             oneshot: VarMap::new(),
         };
-        let vb = |m: &VarMap| VarBuilder::from_varmap(m, DType::F32, device);
+        // One stream per component, so same-named layers of different components differ.
+        let vb = |m: &VarMap, component: u64| {
+            init::seeded_var_builder(m, seed.wrapping_mul(4).wrapping_add(component), device)
+        };
         let model = Self::build(
             cfg,
-            vb(&vars.encoder),
-            vb(&vars.decoder),
-            Some(vb(&vars.chunked)),
-            Some(vb(&vars.oneshot)),
+            vb(&vars.encoder, 0),
+            vb(&vars.decoder, 1),
+            Some(vb(&vars.chunked, 2)),
+            Some(vb(&vars.oneshot, 3)),
         )?;
         Ok((model, vars))
+    }
+
+    /// A seeded random model whose weights are plain tensors, as a loaded bundle's are: inference takes
+    /// the fused kernels (the untrained fallback of the service, timings).
+    pub fn random_frozen(cfg: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
+        let (_, vars) = Self::random_seeded(cfg, seed, device)?;
+        let plain = |m: &VarMap| {
+            let tensors = m
+                .data()
+                .lock()
+                .unwrap()
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+                .collect();
+            VarBuilder::from_tensors(tensors, DType::F32, device)
+        };
+        Ok(Self::build(
+            cfg,
+            plain(&vars.encoder),
+            plain(&vars.decoder),
+            Some(plain(&vars.chunked)),
+            Some(plain(&vars.oneshot)),
+        )?)
     }
 
     /// Loads a bundle directory: config.toml, encoder, decoder, and whichever predictors exist

@@ -66,7 +66,7 @@ pub fn load_model(args: &ServeArgs) -> anyhow::Result<(WorldModel, bool)> {
         "no trained weights found: serving a RANDOMLY INITIALISED {} model; its forecasts are meaningless",
         cfg.preset
     );
-    Ok((WorldModel::random(&cfg, &Device::Cpu)?.0, false))
+    Ok((WorldModel::random_frozen(&cfg, 0, &Device::Cpu)?, false))
 }
 
 pub fn identity(model: &WorldModel, trained: bool) -> ModelIdentity {
