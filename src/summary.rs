@@ -143,16 +143,7 @@ pub fn time_encoder_block(cfg: &ModelConfig, runs: usize) -> anyhow::Result<Stri
     };
     // Draw seeded weights, then rebuild from them as plain tensors so the fused inference kernels run.
     new_block(crate::model::init::seeded_var_builder(&vars, 0, &dev))?;
-    let frozen = candle_nn::VarBuilder::from_tensors(
-        vars.data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect(),
-        candle_core::DType::F32,
-        &dev,
-    );
+    let frozen = crate::model::init::frozen_var_builder(&vars, &dev);
     let block = new_block(frozen)?;
     let g = e.grid_side();
     let mut lines = vec![format!(

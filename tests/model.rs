@@ -1,7 +1,7 @@
 //! Model-level behaviour: rollout window rule, residual priors, gradient flow, fused vs
 //! differentiable kernels, and the closed latent state.
 
-use candle_core::{DType, Device, Tensor, Var};
+use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
 use surgwam::model::state::{slide_window, LatentState};
 use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
@@ -230,16 +230,7 @@ fn fused_inference_kernels_agree_with_differentiable_ones() {
     let cfg = ModelConfig::tiny();
     let dev = Device::Cpu;
     let (tracked, vars) = WorldModel::random(&cfg, &dev).unwrap();
-    let plain = |m: &VarMap| {
-        let ts = m
-            .data()
-            .lock()
-            .unwrap()
-            .iter()
-            .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-            .collect();
-        candle_nn::VarBuilder::from_tensors(ts, DType::F32, &dev)
-    };
+    let plain = |m: &VarMap| surgwam::model::init::frozen_var_builder(m, &dev);
     let frozen = WorldModel::build(
         &cfg,
         plain(&vars.encoder),

@@ -11,8 +11,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
-use candle_nn::{VarBuilder, VarMap};
+use candle_core::{Device, Tensor};
+use candle_nn::VarMap;
 
 use crate::data::rng::Rng;
 use crate::model::init::seeded_var_builder;
@@ -49,17 +49,7 @@ fn randomise_constants(vars: &VarMap, seed: u64, component: u64) -> candle_core:
     Ok(())
 }
 
-/// Plain (untracked) tensors sharing the variables' storage.
-pub fn frozen_var_builder(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
-    let tensors: HashMap<String, Tensor> = vars
-        .data()
-        .lock()
-        .unwrap()
-        .iter()
-        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-        .collect();
-    VarBuilder::from_tensors(tensors, DType::F32, device)
-}
+pub use crate::model::init::frozen_var_builder;
 
 /// A seeded model with both predictors; see the module doc.
 pub fn seeded_model(cfg: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<(WorldModel, ModelVars)> {

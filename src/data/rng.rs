@@ -78,6 +78,18 @@ impl Rng {
     }
 }
 
+impl Rng {
+    /// The whole generator state, for checkpoints.
+    pub fn state(&self) -> u64 {
+        self.state
+    }
+
+    /// A generator that continues exactly where the one with this `state()` stopped.
+    pub fn from_state(state: u64) -> Self {
+        Self { state }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -93,17 +105,5 @@ mod tests {
             assert!((0.0..1.0).contains(&x));
             assert!(r.below(7) < 7);
         }
-    }
-}
-
-impl Rng {
-    /// The whole generator state, for checkpoints.
-    pub fn state(&self) -> u64 {
-        self.state
-    }
-
-    /// A generator that continues exactly where the one with this `state()` stopped.
-    pub fn from_state(state: u64) -> Self {
-        Self { state }
     }
 }

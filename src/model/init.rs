@@ -75,6 +75,19 @@ pub fn seeded_var_builder(vars: &VarMap, seed: u64, device: &Device) -> VarBuild
     VarBuilder::from_backend(backend, DType::F32, device.clone())
 }
 
+/// A VarBuilder over plain (untracked) tensors sharing `vars`' storage: modules built from it take the
+/// fused inference kernels, as modules loaded from files do.
+pub fn frozen_var_builder(vars: &VarMap, device: &Device) -> VarBuilder<'static> {
+    let tensors: std::collections::HashMap<String, Tensor> = vars
+        .data()
+        .lock()
+        .unwrap()
+        .iter()
+        .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
+        .collect();
+    VarBuilder::from_tensors(tensors, DType::F32, device)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -13,7 +13,7 @@ pub mod weights;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
-use candle_core::{DType, Device, Tensor};
+use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
 pub use config::{ModelConfig, RolloutMode};
@@ -118,16 +118,7 @@ impl WorldModel {
     /// the fused kernels (the untrained fallback of the service, timings).
     pub fn random_frozen(cfg: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<Self> {
         let (_, vars) = Self::random_seeded(cfg, seed, device)?;
-        let plain = |m: &VarMap| {
-            let tensors = m
-                .data()
-                .lock()
-                .unwrap()
-                .iter()
-                .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
-                .collect();
-            VarBuilder::from_tensors(tensors, DType::F32, device)
-        };
+        let plain = |m: &VarMap| init::frozen_var_builder(m, device);
         Ok(Self::build(
             cfg,
             plain(&vars.encoder),
