@@ -1,9 +1,8 @@
 //! `surgwam summary`: what a model config builds, its parameter counts, and optional timings.
 
-use std::time::Instant;
-
 use candle_core::{Device, Tensor};
 
+use crate::bench::harness::{median, time_runs};
 use crate::model::{param_count, Decoder, Encoder, ModelConfig, Predictor, RolloutMode};
 
 pub struct ParamCounts {
@@ -62,71 +61,9 @@ pub fn describe(cfg: &ModelConfig) -> anyhow::Result<String> {
     ))
 }
 
-fn median_secs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<f64> {
-    f()?; // warm-up
-    let mut times = Vec::with_capacity(runs);
-    for _ in 0..runs {
-        let t = Instant::now();
-        f()?;
-        times.push(t.elapsed().as_secs_f64());
-    }
-    times.sort_by(|a, b| a.total_cmp(b));
-    Ok(times[runs / 2])
-}
-
-/// Rough forward timings of a randomly initialised model (the benchmark harness is the real tool).
-pub fn time_forward(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
-    let dev = Device::Cpu;
-    let model = crate::model::WorldModel::random_frozen(cfg, 0, &dev)?;
-    let e = &cfg.encoder;
-    let k = cfg.rollout.history;
-    let frames = Tensor::rand(0f32, 1f32, (1, k, 3, e.image_size, e.image_size), &dev)?;
-    let points = Tensor::rand(0f32, 1f32, (1, k, 2), &dev)?;
-    let clip = Tensor::randn(0f32, 1f32, (1, 3, e.tubelet_size, e.image_size, e.image_size), &dev)?;
-    let g = e.grid_side();
-    let tokens = Tensor::randn(0f32, 1f32, (1, g * g, e.hidden_size), &dev)?;
-    let block = median_secs(runs, || {
-        Ok(model.encoder.run_block(0, &tokens, (1, g, g)).map(|_| ())?)
-    })?;
-    let one_step = median_secs(runs, || Ok(model.encoder.forward(&clip).map(|_| ())?))?;
-    let history = median_secs(runs, || Ok(model.encode_history(&frames, &points).map(|_| ())?))?;
-    let state = model.encode_history(&frames, &points)?;
-    let chunk = median_secs(runs, || {
-        Ok(model.predictor(RolloutMode::Chunked)?.forward(&state).map(|_| ())?)
-    })?;
-    let decode = median_secs(runs, || {
-        Ok(model
-            .decoder
-            .forward(&state.narrow_steps(k - 1, 1)?.grids()?.squeeze(1)?)
-            .map(|_| ())?)
-    })?;
-    let total = median_secs(runs, || {
-        Ok(model
-            .forecast(&frames, &points, RolloutMode::Chunked, cfg.rollout.horizon, true)
-            .map(|_| ())?)
-    })?;
-    Ok(format!(
-        "median of {runs} runs, {} rayon threads, seeded random weights (fused inference kernels):\n\
-         encoder, one block at {} tokens:        {:.4} s\n\
-         encoder, one history step (1 clip):     {:.4} s\n\
-         encoder, {k} history steps (one batch):  {:.4} s\n\
-         predictor, one chunk:                   {:.4} s\n\
-         decoder, one frame:                     {:.4} s\n\
-         forecast, {} steps chunked + decode:    {:.4} s",
-        candle_core::utils::get_num_threads(),
-        g * g,
-        block,
-        one_step,
-        history,
-        chunk,
-        decode,
-        cfg.rollout.horizon,
-        total
-    ))
-}
-
 /// Times one encoder block alone (randomly initialised) at the config's per-step token count and at
 /// 588 tokens (the count quoted for ViT-L in ../shared/notes/encoder.md), without building the model.
+/// Whole-model timings, against PyTorch, are `surgwam bench`.
 pub fn time_encoder_block(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
     let dev = Device::Cpu;
     let e = &cfg.encoder;
@@ -156,7 +93,7 @@ pub fn time_encoder_block(cfg: &ModelConfig, runs: usize) -> anyhow::Result<Stri
         let n = grid.0 * grid.1 * grid.2;
         let x = Tensor::randn(0f32, 1f32, (1, n, e.hidden_size), &dev)?;
         let rope = crate::model::encoder::rope_3d_tables(e.head_dim(), grid, e.rope_theta, &dev)?;
-        let t = median_secs(runs, || Ok(block.forward(&x, Some(&rope)).map(|_| ())?))?;
+        let t = median(&time_runs(runs, || Ok(block.forward(&x, Some(&rope)).map(|_| ())?))?);
         lines.push(format!("  {n:>4} tokens: {t:.4} s"));
     }
     Ok(lines.join("\n"))

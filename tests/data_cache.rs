@@ -1,8 +1,10 @@
 //! The latent cache: built once, read back equal to direct encoding, never used when stale.
 
+mod common;
+use common::max_abs_diff;
 use std::path::PathBuf;
 
-use candle_core::{Device, Tensor};
+use candle_core::Device;
 use surgwam::data::cache::LatentCache;
 use surgwam::data::layout::Split;
 use surgwam::data::synth::{self, SynthConfig};
@@ -13,19 +15,6 @@ fn temp_dir(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("surgwam-{name}-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&d);
     d
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    (a - b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar()
-        .unwrap()
 }
 
 #[test]

@@ -1,5 +1,7 @@
 //! `surgwam data check` finds each kind of problem, with its file and field, and passes clean data.
 
+mod common;
+use common::copy_dir;
 use std::path::{Path, PathBuf};
 
 use surgwam::data::check::check_dataset;
@@ -7,19 +9,6 @@ use surgwam::data::check::check_dataset;
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/surgwmbench");
 const ANN_A: &str = "clips/video_01/traj_01/annotation.json";
 const ANN_B: &str = "clips/video_02/traj_02*a/annotation.json";
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            std::fs::copy(e.path(), dst).unwrap();
-        }
-    }
-}
 
 fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();

@@ -1,25 +1,14 @@
 //! The hand-written fixture (tests/fixtures/surgwmbench) reads, including the U+F021 clip, and broken
 //! variants of it are rejected with a message that names the file, the field and the reason.
 
+mod common;
+use common::copy_dir;
 use std::path::{Path, PathBuf};
 
 use surgwam::data::layout::{Split, STAR_ALIAS};
 use surgwam::data::Dataset;
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/surgwmbench");
-
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap() {
-        let e = e.unwrap();
-        let dst = to.join(e.file_name());
-        if e.file_type().unwrap().is_dir() {
-            copy_dir(&e.path(), &dst);
-        } else {
-            std::fs::copy(e.path(), dst).unwrap();
-        }
-    }
-}
 
 fn fixture_copy(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("surgwam-fixture-{name}-{}", std::process::id()));

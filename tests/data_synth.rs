@@ -181,12 +181,13 @@ fn there_is_something_to_learn() {
             })
             .collect();
         let (hist, truth) = pts.split_at(HISTORY);
-        knn.add(&pred, truth);
+        knn.add(&pred, truth).unwrap();
         cv.add(
             &constant_velocity(hist, TARGETS, (cfg.width as u32, cfg.height as u32)),
             truth,
-        );
-        last.add(&copy_last(hist, TARGETS), truth);
+        )
+        .unwrap();
+        last.add(&copy_last(hist, TARGETS), truth).unwrap();
     }
     let (knn, cv, last) = (knn.mean(), cv.mean(), last.mean());
     let table = surgwam::data::baselines::format_table(&[("knn", &knn), ("cv", &cv), ("copy last", &last)]);

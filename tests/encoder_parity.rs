@@ -1,6 +1,8 @@
 //! Encoder parity with the Hugging Face `transformers` V-JEPA 2 implementation, and weight loading in
 //! every supported layout. Fixture: tests/fixtures/encoder_parity (made by tools/make_encoder_fixture.py).
 
+mod common;
+use common::max_abs_diff;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -41,20 +43,6 @@ fn load_encoder(file: &str) -> anyhow::Result<Encoder> {
     load_component("encoder", &path, read_encoder_tensors(&path)?, &Device::Cpu, |vb| {
         Encoder::new(&cfg, vb)
     })
-}
-
-fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
-    assert_eq!(a.dims(), b.dims());
-    a.sub(b)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .flatten_all()
-        .unwrap()
-        .max(0)
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap()
 }
 
 fn check_parity(file: &str) {

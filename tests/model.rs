@@ -1,8 +1,10 @@
 //! Model-level behaviour: rollout window rule, residual priors, gradient flow, fused vs
 //! differentiable kernels, and the closed latent state.
 
+mod common;
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
+use common::max_abs_diff;
 use surgwam::model::state::{slide_window, LatentState};
 use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
 
@@ -87,16 +89,8 @@ fn zero_residuals_give_latest_latent_and_constant_velocity_over_the_whole_rollou
         }
         for j in 0..15 {
             let step = f.latents.narrow_steps(j, 1).unwrap();
-            let d = step
-                .grids()
-                .unwrap()
-                .sub(&latest.grids().unwrap())
-                .unwrap()
-                .abs()
-                .unwrap()
-                .max_all()
-                .unwrap();
-            assert!(d.to_scalar::<f32>().unwrap() < 1e-6, "{mode:?}: step {j} latent moved");
+            let d = max_abs_diff(&step.grids().unwrap(), &latest.grids().unwrap());
+            assert!(d < 1e-6, "{mode:?}: step {j} latent moved");
         }
     }
 }
@@ -140,16 +134,8 @@ fn chunked_rollout_feeds_predictions_back() {
     let first = p.forward(&h).unwrap();
     let second = p.forward(&slide_window(&h, &first).unwrap()).unwrap();
     let manual = LatentState::cat_steps(&[&first, &second]).unwrap();
-    let d = full
-        .grids()
-        .unwrap()
-        .sub(&manual.grids().unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert!(d.to_scalar::<f32>().unwrap() < 1e-5);
+    let d = max_abs_diff(&full.grids().unwrap(), &manual.grids().unwrap());
+    assert!(d < 1e-5);
     let dp = full
         .points
         .sub(&manual.points)

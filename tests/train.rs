@@ -1,6 +1,8 @@
 //! Training: loss falls, resume is exact, a killed run loses nothing, corrupt checkpoints are refused.
 //! All on a micro model and a small generated set, so each test takes seconds.
 
+mod common;
+use common::max_abs_diff;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
@@ -176,15 +178,7 @@ fn resume_after_a_stop_equals_an_uninterrupted_run() {
     let wb =
         candle_core::safetensors::load(b2.join("predictor_chunked.safetensors"), &candle_core::Device::Cpu).unwrap();
     for (k, t) in &wa {
-        let d = t
-            .sub(&wb[k])
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let d = max_abs_diff(t, &wb[k]);
         assert!(d < 1e-4, "{k} differs by {d}");
     }
 }
@@ -217,11 +211,9 @@ fn corrupt_or_truncated_checkpoints_are_refused_whole() {
     assert!(msg.contains("latest.ckpt.safetensors"), "{msg}");
 
     let mut flipped = good.clone();
-    let n = flipped.len();
     flipped[8..16].copy_from_slice(b"garbage!");
     std::fs::write(&latest, &flipped).unwrap();
     assert!(checkpoint::load(&latest).is_err(), "a damaged header must be refused");
-    let _ = n;
 
     // Written with another config: refused rather than silently mixed.
     std::fs::write(&latest, &good).unwrap();
@@ -248,8 +240,7 @@ fn a_killed_training_process_leaves_a_loadable_checkpoint_and_resumes() {
     let dir = tmp("kill");
     let bundle = dir.join("bundle");
     let run = dir.join("ae");
-    let mut c = config(Stage::Autoencoder, &dir, 40);
-    c.model_config = Some(dir.join("model.toml"));
+    let c = config(Stage::Autoencoder, &dir, 40);
     let cfg_path = dir.join("train.toml");
     std::fs::write(&cfg_path, toml::to_string(&c).unwrap()).unwrap();
     let bin = env!("CARGO_BIN_EXE_surgwam-train");

@@ -169,7 +169,7 @@ pub fn train_step(model: &WorldModel, runs: usize) -> anyhow::Result<Value> {
     let mut rng = Rng::new(0);
     let times = time_runs(runs, || {
         let pred = training_rollout(&predictor, k, &truth.state, tc.sampling.max_prob, &mut rng)?;
-        let (loss, _) = predictor_loss(model, &pred, &truth, k, &tc.loss, &mut rng)?;
+        let loss = predictor_loss(model, &pred, &truth, k, &tc.loss, &mut rng)?.total;
         opt.step(&loss.backward()?, tc.optim.lr)?;
         Ok(())
     })?;

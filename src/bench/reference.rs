@@ -15,19 +15,12 @@ use candle_core::{Device, Tensor};
 use candle_nn::VarMap;
 
 use crate::data::rng::Rng;
-use crate::model::init::seeded_var_builder;
 use crate::model::{bundle, rollout, ModelConfig, ModelVars, RolloutMode, WorldModel};
 
 /// Files that `export` writes into its directory.
 pub const BUNDLE_DIR: &str = "bundle";
 pub const INPUT: &str = "input.safetensors";
 pub const CANDLE_OUTPUTS: &str = "candle_outputs.safetensors";
-
-fn fnv1a(name: &str) -> u64 {
-    name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
-        (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)
-    })
-}
 
 /// Redraws biases (0.02 N(0, 1)) and LayerNorm gains (1 + 0.1 N(0, 1)) and shifts from the seed.
 fn randomise_constants(vars: &VarMap, seed: u64, component: u64) -> candle_core::Result<()> {
@@ -40,7 +33,7 @@ fn randomise_constants(vars: &VarMap, seed: u64, component: u64) -> candle_core:
             (true, "weight") => (1.0, 0.1),
             _ => continue,
         };
-        let mut rng = Rng::derive(seed, &[0xb1a5, component, fnv1a(name)]);
+        let mut rng = Rng::derive(seed, &[0xb1a5, component, crate::model::init::name_hash(name)]);
         let values: Vec<f32> = (0..var.elem_count())
             .map(|_| (base + scale * rng.normal()) as f32)
             .collect();
@@ -53,16 +46,8 @@ pub use crate::model::init::frozen_var_builder;
 
 /// A seeded model with both predictors; see the module doc.
 pub fn seeded_model(cfg: &ModelConfig, seed: u64, device: &Device) -> anyhow::Result<(WorldModel, ModelVars)> {
-    cfg.validate()?;
-    let vars = ModelVars {
-        encoder: VarMap::new(),
-        decoder: VarMap::new(),
-        chunked: VarMap::new(),
-        oneshot: VarMap::new(),
-    };
+    let (_, vars) = WorldModel::random_seeded(cfg, seed, device)?;
     let maps = [&vars.encoder, &vars.decoder, &vars.chunked, &vars.oneshot];
-    let vb = |i: usize| seeded_var_builder(maps[i], seed.wrapping_mul(4).wrapping_add(i as u64), device);
-    drop(WorldModel::build(cfg, vb(0), vb(1), Some(vb(2)), Some(vb(3)))?);
     for (i, m) in maps.iter().enumerate() {
         randomise_constants(m, seed, i as u64)?;
     }

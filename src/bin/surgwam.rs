@@ -27,7 +27,7 @@ enum Command {
     Serve(ServeArgs),
     /// Forecast offline from image files: writes the PNGs, trajectory.json and overlay.png.
     Forecast(surgwam::server::offline::ForecastArgs),
-    /// Print a model configuration, its parameter counts and, with --time, forward timings.
+    /// Print a model configuration, its parameter counts and, with --time, one encoder block's timing.
     Summary {
         /// Preset name (tiny, surgmotion-vitl).
         #[arg(long, default_value = "tiny", conflicts_with = "config")]
@@ -43,9 +43,6 @@ enum Command {
         /// Print the config as TOML (the format of a bundle's config.toml) instead of the summary.
         #[arg(long)]
         toml: bool,
-        /// With --time: time one encoder block only (cheap even for ViT-L).
-        #[arg(long)]
-        block_only: bool,
     },
     /// Copy a model bundle with its weights cast to another dtype (f16 halves the size).
     Convert {
@@ -94,7 +91,6 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             config,
             time,
             toml: print_toml,
-            block_only,
             runs,
         } => {
             let cfg = match config {
@@ -106,10 +102,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 return Ok(());
             }
             println!("{}", surgwam::summary::describe(&cfg)?);
-            if time && block_only {
+            if time {
                 println!("{}", surgwam::summary::time_encoder_block(&cfg, runs.max(1))?);
-            } else if time {
-                println!("{}", surgwam::summary::time_forward(&cfg, runs.max(1))?);
             }
             Ok(())
         }

@@ -2,9 +2,7 @@
 //! ADE / FDE in original pixels.
 
 use super::layout::{HISTORY, TARGETS};
-
-/// The paper's five segments of the 15 predicted steps, 1-based inclusive: t+1:3 ... t+13:15.
-pub const SEGMENTS: [(usize, usize); 5] = [(1, 3), (4, 6), (7, 9), (10, 12), (13, 15)];
+use crate::eval::trajectory_metrics::{ade, fde, SEGMENTS};
 
 /// `p[-1] + k (p[-1] - p[-2])` for k = 1..=steps, clipped to the image, as the benchmark does.
 pub fn constant_velocity(history: &[[f64; 2]], steps: usize, size: (u32, u32)) -> Vec<[f64; 2]> {
@@ -30,10 +28,6 @@ pub fn copy_last(history: &[[f64; 2]], steps: usize) -> Vec<[f64; 2]> {
     vec![history[history.len() - 1]; steps]
 }
 
-fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
-    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
-}
-
 /// Mean over clips of per-segment ADE and FDE, in the units of the points given.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct SegmentErrors {
@@ -43,15 +37,15 @@ pub struct SegmentErrors {
 }
 
 impl SegmentErrors {
-    /// Adds one clip: `pred` and `truth` are the 15 future points.
-    pub fn add(&mut self, pred: &[[f64; 2]], truth: &[[f64; 2]]) {
-        assert_eq!(pred.len(), truth.len(), "prediction and truth differ in length");
-        for (s, &(a, b)) in SEGMENTS.iter().enumerate() {
-            let errs: Vec<f64> = (a - 1..b).map(|i| dist(pred[i], truth[i])).collect();
-            self.ade[s] += errs.iter().sum::<f64>() / errs.len() as f64;
-            self.fde[s] += errs[errs.len() - 1];
+    /// Adds one clip: `pred` and `truth` are the 15 future points (the eval metrics' ADE and FDE).
+    pub fn add(&mut self, pred: &[[f64; 2]], truth: &[[f64; 2]]) -> anyhow::Result<()> {
+        for (s, span) in SEGMENTS.iter().enumerate() {
+            let (p, t) = (span.slice(pred)?, span.slice(truth)?);
+            self.ade[s] += ade(p, t)?;
+            self.fde[s] += fde(p, t)?;
         }
         self.clips += 1;
+        Ok(())
     }
 
     /// The means (the sums divided by the clip count).
@@ -68,21 +62,27 @@ impl SegmentErrors {
 /// Constant-velocity and copy-last errors of a set of clips' 20 anchors in pixels.
 pub fn baseline_errors<'a>(
     clips: impl IntoIterator<Item = (&'a [[f64; 2]], (u32, u32))>,
-) -> (SegmentErrors, SegmentErrors) {
+) -> anyhow::Result<(SegmentErrors, SegmentErrors)> {
     let (mut cv, mut last) = (SegmentErrors::default(), SegmentErrors::default());
     for (pts, size) in clips {
+        anyhow::ensure!(
+            pts.len() == HISTORY + TARGETS,
+            "a clip has {} anchors, expected {}",
+            pts.len(),
+            HISTORY + TARGETS
+        );
         let (hist, truth) = pts.split_at(HISTORY);
-        cv.add(&constant_velocity(hist, TARGETS, size), truth);
-        last.add(&copy_last(hist, TARGETS), truth);
+        cv.add(&constant_velocity(hist, TARGETS, size), truth)?;
+        last.add(&copy_last(hist, TARGETS), truth)?;
     }
-    (cv.mean(), last.mean())
+    Ok((cv.mean(), last.mean()))
 }
 
 /// A table of ADE / FDE per segment, one row per method.
 pub fn format_table(rows: &[(&str, &SegmentErrors)]) -> String {
     let mut s = format!("{:<18}", "method");
-    for (a, b) in SEGMENTS {
-        s += &format!(" {:>17}", format!("t+{a}:{b} ADE/FDE"));
+    for span in SEGMENTS {
+        s += &format!(" {:>17}", format!("{} ADE/FDE", span.label));
     }
     s.push('\n');
     for (name, e) in rows {

@@ -104,7 +104,10 @@ impl LatentCache {
     ) -> anyhow::Result<Self> {
         match Self::open(root, dataset, model, weights_sha256, device) {
             Ok(c) => Ok(c),
-            Err(_) => Self::build(root, dataset, model, weights_sha256, device),
+            Err(why) => {
+                tracing::info!(split = %dataset.split, "encoding the latent cache: {why:#}");
+                Self::build(root, dataset, model, weights_sha256, device)
+            }
         }
     }
 

@@ -124,7 +124,8 @@ pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
                 println!("  difficulty {d}: {n}");
             }
             anyhow::ensure!(!ds.is_empty(), "no clips to score");
-            let (cv, last) = baselines::baseline_errors(ds.clips().iter().map(|c| (&c.points_px[..], c.original_size)));
+            let (cv, last) =
+                baselines::baseline_errors(ds.clips().iter().map(|c| (&c.points_px[..], c.original_size)))?;
             println!(
                 "\ntrajectory baselines from anchors 1-{HISTORY}, original pixels, mean over {} clips:",
                 cv.clips

@@ -68,12 +68,6 @@ impl Encoder {
         &self.cfg
     }
 
-    /// Runs block `i` alone on tokens [batch, n, hidden] of a (t, rows, cols) grid (for timing).
-    pub fn run_block(&self, i: usize, x: &Tensor, grid: (usize, usize, usize)) -> Result<Tensor> {
-        let rope = rope_3d_tables(self.cfg.head_dim(), grid, self.cfg.rope_theta, x.device())?;
-        self.blocks[i].forward(x, Some(&rope))
-    }
-
     /// The tubelet Conv3d (kernel = stride) as one matmul: cut the clip into
     /// (channels, tubelet, patch, patch) cubes ordered time, row, column, then project.
     /// video: [batch, channels, frames, height, width], already normalised.

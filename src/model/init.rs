@@ -14,7 +14,8 @@ struct Seeded {
     seed: u64,
 }
 
-fn name_hash(name: &str) -> u64 {
+/// FNV-1a of a variable name: the per-variable stream label.
+pub fn name_hash(name: &str) -> u64 {
     // FNV-1a: stable across Rust versions, unlike std's hasher.
     name.bytes().fold(0xcbf2_9ce4_8422_2325u64, |h, b| {
         (h ^ b as u64).wrapping_mul(0x0100_0000_01b3)

@@ -190,7 +190,8 @@ async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Respo
     let input = tokio::task::spawn_blocking(move || input::build(&spec, raw))
         .await
         .map_err(|_| ApiError::backend("input decoding task failed"))??;
-    let rx = st.queue.submit(input.clone())?;
+    let (input_size, options) = (input.input_size, input.options.clone());
+    let rx = st.queue.submit(input)?;
     let out = match tokio::time::timeout(st.request_timeout.saturating_sub(arrived.elapsed()), rx).await {
         Err(_) => return Err(ApiError::timeout(st.request_timeout.as_secs_f64())),
         Ok(Err(_)) => return Err(ApiError::backend("the model worker dropped the request")),
@@ -198,7 +199,7 @@ async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Respo
     };
     let identity = st.info.model.clone();
     let (out, mut response) = tokio::task::spawn_blocking(move || {
-        let r = output::build_response(&identity, &input, &out);
+        let r = output::build_response(&identity, input_size, &options, &out);
         (out, r)
     })
     .await

@@ -80,7 +80,12 @@ pub fn run(args: ForecastArgs) -> anyhow::Result<()> {
     };
     let input = input::build(&spec, raw).map_err(|e| anyhow::anyhow!("{}", e.message))?;
     let out = run_batch(&model, &[&input])?.pop().context("no forecast")?;
-    let response = output::build_response(&super::identity(&model, trained), &input, &out)?;
+    let response = output::build_response(
+        &super::identity(&model, trained),
+        input.input_size,
+        &input.options,
+        &out,
+    )?;
 
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
     let mut written = Vec::new();
@@ -92,7 +97,10 @@ pub fn run(args: ForecastArgs) -> anyhow::Result<()> {
     let mut json = serde_json::to_value(&response)?;
     if let Some(frames) = json.get_mut("frames").and_then(|f| f.as_array_mut()) {
         for (f, path) in frames.iter_mut().zip(&written) {
-            f["png_base64"] = serde_json::Value::Null;
+            // The PNG is written beside the JSON; the path replaces the inline copy.
+            if let Some(obj) = f.as_object_mut() {
+                obj.remove("png_base64");
+            }
             f["path"] = serde_json::json!(path.file_name().map(|n| n.to_string_lossy().into_owned()));
         }
     }

@@ -3,7 +3,7 @@
 use base64::Engine;
 use serde::Serialize;
 
-use super::input::{ForecastInput, OutputSize};
+use super::input::{ForecastOptions, OutputSize};
 use super::worker::{ForecastOutput, StageTimings};
 
 #[derive(Debug, Clone, Serialize)]
@@ -82,12 +82,15 @@ pub fn timings_ms(t: &StageTimings, total_ms: f64) -> TimingsMs {
 }
 
 /// Builds the response; PNG encoding happens here, off the model thread.
+/// `input_size` and `options` are the request's: all the response needs of it, so the request's
+/// decoded frames can move into the queue instead of being copied.
 pub fn build_response(
     model: &ModelIdentity,
-    input: &ForecastInput,
+    input_size: (u32, u32),
+    options: &ForecastOptions,
     out: &ForecastOutput,
 ) -> anyhow::Result<ForecastResponse> {
-    let (w, h) = input.input_size;
+    let (w, h) = input_size;
     let trajectory = out
         .points
         .iter()
@@ -108,7 +111,7 @@ pub fn build_response(
                 let side = out.side as u32;
                 let img = image::RgbImage::from_raw(side, side, rgb.clone())
                     .ok_or_else(|| anyhow::anyhow!("frame buffer has the wrong size"))?;
-                let img = match input.options.output_size {
+                let img = match options.output_size {
                     OutputSize::Model => img,
                     OutputSize::Input => image::imageops::resize(&img, w, h, image::imageops::FilterType::CatmullRom),
                 };
@@ -124,8 +127,8 @@ pub fn build_response(
     };
     Ok(ForecastResponse {
         model: model.clone(),
-        mode: input.options.mode.as_str().to_string(),
-        horizon: input.options.horizon,
+        mode: options.mode.as_str().to_string(),
+        horizon: options.horizon,
         input_size: Size { width: w, height: h },
         trajectory,
         frames,

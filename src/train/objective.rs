@@ -125,6 +125,14 @@ pub fn training_rollout(
     }
 }
 
+/// The weighted loss of a batch, its terms, and the frames decoded for the image terms.
+pub struct PredictorLoss {
+    pub total: Tensor,
+    pub terms: LossTerms,
+    /// (first 0-based future step, decoded frames [b, n, 3, s, s]) when an image term was computed.
+    pub decoded: Option<(usize, Tensor)>,
+}
+
 /// The paper's weighted loss of predicted future states against the truth.
 pub fn predictor_loss(
     model: &WorldModel,
@@ -133,7 +141,7 @@ pub fn predictor_loss(
     history: usize,
     loss: &LossConfig,
     rng: &mut Rng,
-) -> anyhow::Result<(Tensor, LossTerms)> {
+) -> anyhow::Result<PredictorLoss> {
     let dev = pred.points.device().clone();
     let h = pred.steps()?;
     let steps: Vec<usize> = (1..=h).collect();
@@ -173,6 +181,7 @@ pub fn predictor_loss(
         &mut terms.endpoint,
     )?;
 
+    let mut decoded_run = None;
     let image_terms = loss.rgb != 0.0 || loss.sobel != 0.0 || loss.temporal_diff != 0.0;
     if let (true, Some(frames)) = (image_terms, &truth.frames) {
         // A random contiguous run of decoded steps (all of them by default, as the paper).
@@ -197,9 +206,14 @@ pub fn predictor_loss(
                 &mut terms.temporal_diff,
             )?;
         }
+        decoded_run = Some((start, decoded));
     }
     terms.total = losses::scalar(&total)?;
-    Ok((total, terms))
+    Ok(PredictorLoss {
+        total,
+        terms,
+        decoded: decoded_run,
+    })
 }
 
 /// Reconstructs each chosen step's frame from its causal latent grid (the same (frame t-1, frame t)

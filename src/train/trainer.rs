@@ -322,7 +322,8 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
                         frames: train_frames.as_ref().map(|b| b.frames(clips, &device)).transpose()?,
                     };
                     let pred = objective::training_rollout(p, history, &truth.state, rho, &mut rng)?;
-                    objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?
+                    let l = objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?;
+                    (l.total, l.terms)
                 }
                 _ => {
                     let frames = train_frames

@@ -9,6 +9,7 @@ use super::config::TrainConfig;
 use super::objective::{self, LossTerms, Truth};
 use crate::data::rng::Rng;
 use crate::data::LatentCache;
+use crate::eval::trajectory_metrics::to_pixels;
 use crate::model::state::LatentState;
 use crate::model::{Predictor, WorldModel};
 
@@ -65,25 +66,24 @@ pub fn validate_predictor(
         };
         let history = truth.state.narrow_steps(0, r.history)?;
         let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?;
-        let (_, t) = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
-        let mut t = t;
+        let loss = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
+        let mut t = loss.terms;
         t.scale(clips.len() as f64);
         terms.add(&t);
         let p = pred.points.to_vec3::<f32>()?;
         let g = truth.state.points.narrow(1, r.history, r.horizon)?.to_vec3::<f32>()?;
+        let as_points = |steps: &[Vec<f32>]| steps.iter().map(|q| [q[0] as f64, q[1] as f64]).collect::<Vec<_>>();
         for (i, &c) in clips.iter().enumerate() {
-            let (w, h) = frames.sizes[c];
-            let d: Vec<f64> = (0..r.horizon)
-                .map(|j| {
-                    (((p[i][j][0] - g[i][j][0]) as f64 * w as f64).powi(2)
-                        + ((p[i][j][1] - g[i][j][1]) as f64 * h as f64).powi(2))
-                    .sqrt()
-                })
-                .collect();
-            ade += d.iter().sum::<f64>() / d.len() as f64;
-            fde += d[d.len() - 1];
+            let (w, h) = (frames.sizes[c].0 as f64, frames.sizes[c].1 as f64);
+            let (pp, gp) = (to_pixels(&as_points(&p[i]), w, h), to_pixels(&as_points(&g[i]), w, h));
+            ade += crate::eval::trajectory_metrics::ade(&pp, &gp)?;
+            fde += crate::eval::trajectory_metrics::fde(&pp, &gp)?;
         }
-        let decoded = model.decode(&pred)?;
+        // The loss decoded every step already (rgb_steps_per_sample 0) unless no image term has weight.
+        let decoded = match loss.decoded {
+            Some((0, d)) if d.dim(1)? == r.horizon => d,
+            _ => model.decoder.decode_steps(&pred.grids()?)?,
+        };
         psnrs.extend(psnr(
             &decoded,
             &truth.frames.as_ref().unwrap().narrow(1, r.history, r.horizon)?,
