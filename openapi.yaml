@@ -211,7 +211,7 @@ components:
         total: {type: number}
     ForecastResponse:
       type: object
-      required: [model, mode, horizon, input_size, trajectory, batch_size, timings_ms]
+      required: [model, mode, horizon, input_size, trajectory, batch_size, history_steps, timings_ms]
       properties:
         model: {$ref: '#/components/schemas/ModelIdentity'}
         mode: {type: string, enum: [chunked, oneshot]}
@@ -225,6 +225,15 @@ components:
           description: Absent when return_frames is false.
           items: {$ref: '#/components/schemas/FrameOut'}
         batch_size: {type: integer}
+        history_steps:
+          type: object
+          description: >-
+            History steps of this request's batch encoded now, and taken from the step cache (clips seen
+            in earlier requests, e.g. a sliding window; see --step-cache).
+          required: [encoded, reused]
+          properties:
+            encoded: {type: integer}
+            reused: {type: integer}
         timings_ms: {$ref: '#/components/schemas/TimingsMs'}
     ModelInfo:
       type: object

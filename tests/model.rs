@@ -325,3 +325,53 @@ fn random_models_are_seeded() {
     assert!(diff(&ra, &rc) < 1e-4, "frozen copy of the same weights");
     assert!(diff(&ra, &rd) > 1e-3, "another seed differs");
 }
+
+/// The step cache: a sliding window re-encodes only its two new clips, the result equals a full
+/// encoding, a repeated request encodes nothing, capacity 0 keeps nothing and old clips are evicted.
+#[test]
+fn step_cache_encodes_only_new_clips_and_changes_nothing() {
+    use surgwam::model::step_cache::{StepCache, StepCounts};
+    let cfg = ModelConfig::tiny();
+    let dev = Device::Cpu;
+    let model = WorldModel::random_frozen(&cfg, 5, &dev).unwrap();
+    let e = &cfg.encoder;
+    let k = cfg.rollout.history;
+    // A stream of 7 frames; windows start at frame 0, 1, 2.
+    let stream = Tensor::rand(0f32, 1f32, (1, k + 2, 3, e.image_size, e.image_size), &dev).unwrap();
+    let window = |s: usize| stream.narrow(1, s, k).unwrap().contiguous().unwrap();
+    let points = Tensor::zeros((1, k, 2), candle_core::DType::F32, &dev).unwrap();
+    let mut cache = StepCache::new(64);
+    let counts = |encoded, reused| StepCounts { encoded, reused };
+    for (s, want) in [
+        (0, counts(k, 0)),
+        (1, counts(2, k - 2)),
+        (1, counts(0, k)),
+        (2, counts(2, k - 2)),
+    ] {
+        let (cached, got) = model.encode_history_cached(&window(s), &points, &mut cache).unwrap();
+        assert_eq!(got, want, "window starting at frame {s}");
+        let full = model.encode_history(&window(s), &points).unwrap();
+        let d = max_abs_diff(&cached.grids().unwrap(), &full.grids().unwrap());
+        assert!(d < 1e-5, "cached encoding of window {s} differs by {d}");
+    }
+    // Two requests in one batch sharing clips: each distinct clip encoded once.
+    let batch = Tensor::cat(&[&window(0), &window(1)], 0).unwrap();
+    let pts2 = Tensor::zeros((2, k, 2), candle_core::DType::F32, &dev).unwrap();
+    let (_, got) = model
+        .encode_history_cached(&batch, &pts2, &mut StepCache::new(64))
+        .unwrap();
+    assert_eq!(got, counts(k + 2, k - 2));
+    // Capacity 0: nothing kept.
+    let mut off = StepCache::new(0);
+    for _ in 0..2 {
+        let (_, got) = model.encode_history_cached(&window(0), &points, &mut off).unwrap();
+        assert_eq!(got, counts(k, 0));
+    }
+    assert!(off.is_empty());
+    // Capacity 3: the oldest clips go first, so window 0 again finds only the 3 most recent.
+    let mut small = StepCache::new(3);
+    model.encode_history_cached(&window(0), &points, &mut small).unwrap();
+    assert_eq!(small.len(), 3);
+    let (_, got) = model.encode_history_cached(&window(0), &points, &mut small).unwrap();
+    assert_eq!(got.reused, 3, "the last three clips of window 0 were kept");
+}

@@ -20,6 +20,7 @@ fn args() -> ServeArgs {
         queue_capacity: 32,
         request_timeout_s: 60.0,
         max_body_bytes: 4 * 1024 * 1024,
+        step_cache: 64,
         api_key: None,
     }
 }
@@ -481,6 +482,7 @@ async fn batched_results_equal_the_same_requests_run_one_by_one() {
     let mut a = args();
     a.max_batch_size = 4;
     a.max_batch_wait_ms = 300;
+    a.step_cache = 0; // the batched run must encode its own history, not reuse the lone runs'
     let (s, url) = start(a).await;
     let c = reqwest::Client::new();
     let bodies: Vec<Value> = (0..4)
@@ -544,6 +546,55 @@ async fn batched_results_equal_the_same_requests_run_one_by_one() {
     }
     assert!(max_batch > 1, "the concurrent requests were never batched");
     s.stop().await.unwrap();
+}
+
+/// A client sliding its window by one frame pays for two new clips; the answer is the one a server
+/// without the cache gives.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_sliding_window_reuses_the_encoded_history() {
+    let c = reqwest::Client::new();
+    let stream: Vec<[f32; 2]> = (0..6).map(|t| [40.0 + 6.0 * t as f32, 50.0 - 3.0 * t as f32]).collect();
+    let window = |s: usize| {
+        let pts = &stream[s..s + 5];
+        let frames: Vec<String> = pts
+            .iter()
+            .map(|p| base64::engine::general_purpose::STANDARD.encode(frame(p[0], p[1], false, 160, 90)))
+            .collect();
+        json!({"frames": frames, "points": pts, "return_frames": false})
+    };
+    let (cached, url) = start(args()).await;
+    let mut answers = Vec::new();
+    for (s, encoded, reused) in [(0, 5, 0), (1, 2, 3), (1, 0, 5)] {
+        let (status, v) = post_json(&c, &url, &window(s)).await;
+        assert_eq!(status, 200, "{v}");
+        assert_eq!(
+            v["history_steps"],
+            json!({"encoded": encoded, "reused": reused}),
+            "window {s}"
+        );
+        answers.push(v);
+    }
+    cached.stop().await.unwrap();
+    let mut a = args();
+    a.step_cache = 0;
+    let (plain, url) = start(a).await;
+    let (status, v) = post_json(&c, &url, &window(1)).await;
+    assert_eq!(status, 200);
+    assert_eq!(v["history_steps"], json!({"encoded": 5, "reused": 0}));
+    for answer in &answers[1..] {
+        for (pa, pb) in answer["trajectory"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .zip(v["trajectory"].as_array().unwrap())
+        {
+            for key in ["x_norm", "y_norm"] {
+                let d = (pa[key].as_f64().unwrap() - pb[key].as_f64().unwrap()).abs();
+                assert!(d < 1e-5, "{key} differs by {d} with the cache");
+            }
+        }
+    }
+    plain.stop().await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -94,7 +94,7 @@ fn example_forecast_matches_the_stored_trajectory() {
             options,
         };
         let input = input::build(&spec, raw).unwrap();
-        let out = surgwam::server::worker::run_batch(&model, &[&input])
+        let out = surgwam::server::worker::run_batch(&model, &[&input], None)
             .unwrap()
             .pop()
             .unwrap();

@@ -67,6 +67,7 @@ enum Command {
 }
 
 fn main() {
+    surgwam::alloc::tune_for_tensors();
     let cli = Cli::parse();
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into());
     let logs = tracing_subscriber::fmt()

@@ -57,6 +57,16 @@ pub enum CausalRule {
     RepeatCurrent,
 }
 
+impl CausalRule {
+    /// The frames (0-based history indices) of step t's clip, in clip order.
+    pub fn clip_frames(self, t: usize, tubelet: usize) -> Vec<usize> {
+        match self {
+            CausalRule::PreviousAndCurrent => vec![t.saturating_sub(1), t],
+            CausalRule::RepeatCurrent => vec![t; tubelet],
+        }
+    }
+}
+
 /// The joint predictor of equations (3)-(7).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]

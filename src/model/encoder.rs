@@ -128,14 +128,20 @@ impl Encoder {
     /// frames: [batch, steps, channels, height, width] in RGB [0, 1].
     /// Returns (mid, last), each [batch, steps, tokens, hidden].
     pub fn encode_steps(&self, frames: &Tensor, rule: CausalRule) -> Result<(Tensor, Tensor)> {
-        let (b, k, c, h, w) = frames.dims5()?;
-        let x = self.normalize(frames)?;
-        let clips = causal_step_clips(&x, rule, self.cfg.tubelet_size)?; // [b, k, c, kt, h, w]
-        let clips = clips.reshape((b * k, c, self.cfg.tubelet_size, h, w))?;
-        let out = self.forward(&clips)?;
+        let (b, k, _, _, _) = frames.dims5()?;
+        let out = self.forward(&self.step_clips(frames, rule)?)?;
         let n = out.last.dim(1)?;
         let d = self.cfg.hidden_size;
         Ok((out.mid.reshape((b, k, n, d))?, out.last.reshape((b, k, n, d))?))
+    }
+
+    /// The normalised clips of every step, [batch * steps, channels, tubelet, height, width], ready
+    /// for `forward`. frames: [batch, steps, channels, height, width] in RGB [0, 1].
+    pub fn step_clips(&self, frames: &Tensor, rule: CausalRule) -> Result<Tensor> {
+        let (b, k, c, h, w) = frames.dims5()?;
+        let clips = causal_step_clips(&self.normalize(frames)?, rule, self.cfg.tubelet_size)?;
+        let kt = clips.dim(3)?;
+        clips.reshape((b * k, c, kt, h, w))
     }
 
     /// RGB in [0, 1] -> (x - mean) / std, on the channel dim (dim 2 of [batch, steps, c, h, w]).
@@ -147,20 +153,17 @@ impl Encoder {
     }
 }
 
-/// Builds the per-step clips of `Encoder::encode_steps`: [b, k, c, h, w] -> [b, k, c, tubelet, h, w].
+/// Builds the per-step clips of `Encoder::encode_steps`: [b, k, c, h, w] -> [b, k, c, tubelet, h, w],
+/// clip t holding the frames `rule.clip_frames(t)`.
 pub fn causal_step_clips(frames: &Tensor, rule: CausalRule, tubelet: usize) -> Result<Tensor> {
     let k = frames.dim(1)?;
-    let dev = frames.device();
-    let parts: Vec<Tensor> = match rule {
-        CausalRule::PreviousAndCurrent => {
-            let prev: Vec<u32> = (0..k as u32).map(|t| t.saturating_sub(1)).collect();
-            vec![
-                frames.index_select(&Tensor::new(prev.as_slice(), dev)?, 1)?,
-                frames.clone(),
-            ]
-        }
-        CausalRule::RepeatCurrent => vec![frames.clone(); tubelet],
-    };
+    let per_step: Vec<Vec<usize>> = (0..k).map(|t| rule.clip_frames(t, tubelet)).collect();
+    let parts = (0..per_step[0].len())
+        .map(|slot| {
+            let idx: Vec<u32> = per_step.iter().map(|f| f[slot] as u32).collect();
+            frames.index_select(&Tensor::new(idx.as_slice(), frames.device())?, 1)
+        })
+        .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&parts, 3)
 }
 

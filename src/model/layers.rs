@@ -8,6 +8,8 @@
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
+use super::kernels;
+
 /// Standard deviation of weight initialisation for trainable layers (ViT convention).
 pub const INIT_STD: f64 = 0.02;
 
@@ -76,20 +78,27 @@ impl Linear {
     }
 }
 
-impl Module for Linear {
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+impl Linear {
+    /// x W^T without the bias, for callers that fuse the bias into the next op.
+    fn forward_without_bias(&self, x: &Tensor) -> Result<Tensor> {
         // Flatten leading dims so the product is one large GEMM rather than a batched one.
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim;
-        let flat = x.reshape((rows, in_dim))?;
-        let mut out = flat.matmul(&self.weight.t()?)?;
-        if let Some(b) = &self.bias {
-            out = out.broadcast_add(b)?;
-        }
+        let out = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
         let mut out_dims = dims.to_vec();
         *out_dims.last_mut().unwrap() = self.weight.dim(0)?;
         out.reshape(out_dims)
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let out = self.forward_without_bias(x)?;
+        match &self.bias {
+            Some(b) => out.broadcast_add(b),
+            None => Ok(out),
+        }
     }
 }
 
@@ -118,7 +127,13 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        let h = self.fc1.forward_without_bias(x)?;
+        let h = match &self.fc1.bias {
+            Some(b) if kernels::applies(&h) && kernels::applies(b) => kernels::bias_gelu_erf(&h, b)?,
+            Some(b) => h.broadcast_add(b)?.gelu_erf()?,
+            None => h.gelu_erf()?,
+        };
+        self.fc2.forward(&h)
     }
 }
 
@@ -167,13 +182,21 @@ impl Attention {
 
     /// x: [batch, tokens, dim].
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
-        let (b, n, c) = x.dims3()?;
+        let qkv = self.qkv.forward(x)?;
+        if kernels::applies(&qkv) && rope.is_none_or(|r| kernels::applies(&r.cos) && kernels::applies(&r.sin)) {
+            let tables = rope.map(|r| (&r.cos, &r.sin));
+            let out = kernels::attention(&qkv, self.num_heads, self.scale as f32, tables)?;
+            return self.proj.forward(&out);
+        }
+        self.forward_composed(qkv, rope)
+    }
+
+    /// The differentiable composition (training, or tensors the fused kernel does not take).
+    fn forward_composed(&self, qkv: Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        let (b, n, c3) = qkv.dims3()?;
+        let c = c3 / 3;
         let hd = c / self.num_heads;
-        let qkv = self
-            .qkv
-            .forward(x)?
-            .reshape((b, n, 3, self.num_heads, hd))?
-            .permute((2, 0, 3, 1, 4))?;
+        let qkv = qkv.reshape((b, n, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let mut q = qkv.get(0)?.contiguous()?;
         let mut k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
@@ -239,4 +262,63 @@ pub fn mse(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 
 pub fn to_f32_vec(t: &Tensor) -> Result<Vec<f32>> {
     t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    }
+
+    /// The fused kernels (attention with and without RoPE, bias + GELU) against the composition that
+    /// training uses, at shapes with several batches and heads and rows that are not multiples of the
+    /// SIMD width.
+    #[test]
+    fn fused_attention_and_mlp_match_the_composition() {
+        let dev = Device::Cpu;
+        let vars = candle_nn::VarMap::new();
+        let vb = crate::model::init::seeded_var_builder(&vars, 3, &dev);
+        let (dim, heads, n) = (48, 3, 21);
+        Attention::new(dim, heads, true, vb.pp("a")).unwrap();
+        Mlp::new(dim, 80, dim, vb.pp("m")).unwrap();
+        let frozen = crate::model::init::frozen_var_builder(&vars, &dev);
+        let attn = Attention::new(dim, heads, true, frozen.pp("a")).unwrap();
+        let mlp = Mlp::new(dim, 80, dim, frozen.pp("m")).unwrap();
+        let x = (Tensor::randn(0f32, 1., (2, n, dim), &dev).unwrap() * 3.0).unwrap();
+        let rope = crate::model::encoder::rope_3d_tables(dim / heads, (1, 3, 7), 10_000.0, &dev).unwrap();
+        for rope in [None, Some(&rope)] {
+            let qkv = attn.qkv.forward(&x).unwrap();
+            let fused = attn.forward(&x, rope).unwrap();
+            let composed = attn.forward_composed(qkv, rope).unwrap();
+            assert_eq!(fused.dims(), composed.dims());
+            let d = max_diff(&fused, &composed);
+            assert!(d < 1e-5, "attention (rope {}) differs by {d}", rope.is_some());
+        }
+        let fused = mlp.forward(&x).unwrap();
+        let composed = mlp
+            .fc2
+            .forward(&mlp.fc1.forward(&x).unwrap().gelu_erf().unwrap())
+            .unwrap();
+        let d = max_diff(&fused, &composed);
+        assert!(d < 1e-5, "mlp differs by {d}");
+    }
+
+    #[test]
+    fn fused_attention_refuses_bad_shapes() {
+        let dev = Device::Cpu;
+        let qkv = Tensor::zeros((1, 4, 10), DType::F32, &dev).unwrap();
+        assert!(
+            kernels::attention(&qkv, 3, 1.0, None).is_err(),
+            "10 is not 3 x 3 heads x head_dim"
+        );
+        let qkv = Tensor::zeros((1, 4, 18), DType::F32, &dev).unwrap();
+        let wrong = Tensor::zeros((5, 6), DType::F32, &dev).unwrap();
+        assert!(
+            kernels::attention(&qkv, 1, 1.0, Some((&wrong, &wrong))).is_err(),
+            "tables for 5 tokens, not 4"
+        );
+    }
 }

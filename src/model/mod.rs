@@ -4,10 +4,12 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod init;
+pub mod kernels;
 pub mod layers;
 pub mod predictor;
 pub mod rollout;
 pub mod state;
+pub mod step_cache;
 pub mod weights;
 
 use std::path::{Path, PathBuf};

@@ -38,6 +38,10 @@ pub struct ServeArgs {
     /// Largest accepted request body, in bytes.
     #[arg(long, env = "SURGWAM_MAX_BODY_BYTES", default_value_t = 32 * 1024 * 1024)]
     pub max_body_bytes: usize,
+    /// History clips whose encodings are kept across requests, so that a client sending a sliding
+    /// window pays for its new frames only (ViT-L: 2 MB per clip). 0 turns the cache off.
+    #[arg(long, env = "SURGWAM_STEP_CACHE", default_value_t = 64)]
+    pub step_cache: usize,
     /// Require `Authorization: Bearer <key>` on every route but /health.
     #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,

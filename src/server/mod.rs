@@ -135,7 +135,7 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         Duration::from_millis(args.max_batch_wait_ms),
     );
     let worker_alive = Arc::new(AtomicBool::new(true));
-    worker::spawn(model, batches, worker_alive.clone())?;
+    worker::spawn(model, batches, worker_alive.clone(), args.step_cache)?;
     let state = Arc::new(http::AppState {
         queue,
         spec: input::InputSpec {

@@ -79,7 +79,7 @@ pub fn run(args: ForecastArgs) -> anyhow::Result<()> {
         options,
     };
     let input = input::build(&spec, raw).map_err(|e| anyhow::anyhow!("{}", e.message))?;
-    let out = run_batch(&model, &[&input])?.pop().context("no forecast")?;
+    let out = run_batch(&model, &[&input], None)?.pop().context("no forecast")?;
     let response = output::build_response(
         &super::identity(&model, trained),
         input.input_size,

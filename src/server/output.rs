@@ -68,6 +68,8 @@ pub struct ForecastResponse {
     #[serde(skip_serializing_if = "Option::is_none")]
     pub frames: Option<Vec<FrameOut>>,
     pub batch_size: usize,
+    /// History steps of this request's batch encoded now and taken from the step cache.
+    pub history_steps: crate::model::step_cache::StepCounts,
     pub timings_ms: TimingsMs,
 }
 
@@ -133,6 +135,7 @@ pub fn build_response(
         trajectory,
         frames,
         batch_size: out.batch_size,
+        history_steps: out.steps,
         timings_ms: timings_ms(&out.timings, 0.0),
     })
 }

@@ -13,6 +13,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use super::error::ApiError;
 use super::input::ForecastInput;
+use crate::model::step_cache::{StepCache, StepCounts};
 use crate::model::{RolloutMode, WorldModel};
 
 /// Seconds spent in each stage of a batch.
@@ -33,6 +34,8 @@ pub struct ForecastOutput {
     pub side: usize,
     pub timings: StageTimings,
     pub batch_size: usize,
+    /// History steps of the whole batch encoded now / taken from the step cache.
+    pub steps: StepCounts,
 }
 
 pub struct Job {
@@ -43,17 +46,24 @@ pub struct Job {
 
 pub type Batch = Vec<Job>;
 
-/// Starts the worker thread. `alive` turns false if the thread ever ends.
+/// Starts the worker thread. `alive` turns false if the thread ever ends. `step_cache` clips are
+/// remembered across requests (`model::step_cache`; 0 turns it off).
 pub fn spawn(
     model: WorldModel,
     mut batches: mpsc::Receiver<Batch>,
     alive: Arc<AtomicBool>,
+    step_cache: usize,
 ) -> std::io::Result<std::thread::JoinHandle<()>> {
     std::thread::Builder::new().name("surgwam-model".into()).spawn(move || {
+        let mut cache = StepCache::new(step_cache);
         while let Some(batch) = batches.blocking_recv() {
             let started = Instant::now();
             let inputs: Vec<&ForecastInput> = batch.iter().map(|j| &j.input).collect();
-            let result = std::panic::catch_unwind(AssertUnwindSafe(|| run_batch(&model, &inputs)));
+            let result = std::panic::catch_unwind(AssertUnwindSafe(|| run_batch(&model, &inputs, Some(&mut cache))));
+            if result.is_err() {
+                // A panic may have left the cache half-updated; start clean.
+                cache = StepCache::new(step_cache);
+            }
             let result = match result {
                 Ok(Ok(outs)) => Ok(outs),
                 Ok(Err(e)) => Err(ApiError::backend(format!("model failed: {e:#}"))),
@@ -81,8 +91,13 @@ pub fn spawn(
 }
 
 /// Runs requests of one mode as one batch: the longest horizon asked for, each request then keeping
-/// its own prefix (a chunked rollout's first steps do not depend on how far it goes on).
-pub fn run_batch(model: &WorldModel, inputs: &[&ForecastInput]) -> anyhow::Result<Vec<ForecastOutput>> {
+/// its own prefix (a chunked rollout's first steps do not depend on how far it goes on). With a
+/// cache, history clips seen in earlier requests are not encoded again.
+pub fn run_batch(
+    model: &WorldModel,
+    inputs: &[&ForecastInput],
+    cache: Option<&mut StepCache>,
+) -> anyhow::Result<Vec<ForecastOutput>> {
     let dev = Device::Cpu;
     let cfg = &model.cfg;
     let (k, side) = (cfg.rollout.history, cfg.encoder.image_size);
@@ -104,7 +119,18 @@ pub fn run_batch(model: &WorldModel, inputs: &[&ForecastInput]) -> anyhow::Resul
     let points = Tensor::from_vec(points, (b, k, 2), &dev)?;
 
     let t0 = Instant::now();
-    let history = model.encode_history(&frames, &points)?;
+    let (history, steps) = match cache {
+        Some(cache) => model.encode_history_cached(&frames, &points, cache)?,
+        None => (
+            model.encode_history(&frames, &points)?,
+            StepCounts {
+                encoded: b * k,
+                reused: 0,
+            },
+        ),
+    };
+    metrics::counter!("surgwam_history_steps_total", "source" => "encoded").increment(steps.encoded as u64);
+    metrics::counter!("surgwam_history_steps_total", "source" => "cache").increment(steps.reused as u64);
     let t1 = Instant::now();
     let future = crate::model::rollout::rollout(model.predictor(mode)?, &cfg.rollout, &history, horizon)?;
     let pred_points = future.points.to_vec3::<f32>()?;
@@ -146,6 +172,7 @@ pub fn run_batch(model: &WorldModel, inputs: &[&ForecastInput]) -> anyhow::Resul
             side,
             timings,
             batch_size: b,
+            steps,
         });
     }
     Ok(outs)
