@@ -9,9 +9,12 @@
 /// Blocks up to this size come from the heap and are reused; larger ones still use mmap.
 pub const MMAP_THRESHOLD: usize = 32 << 20;
 
-/// Applies the settings; a no-op off glibc. Environment variables (MALLOC_MMAP_THRESHOLD_,
-/// MALLOC_TRIM_THRESHOLD_) set by the user win.
+/// Applies the settings; a no-op off glibc, or with SURGWAM_MALLOC_TUNING=0 (for before/after
+/// figures). Environment variables (MALLOC_MMAP_THRESHOLD_, MALLOC_TRIM_THRESHOLD_) set by the user win.
 pub fn tune_for_tensors() {
+    if std::env::var("SURGWAM_MALLOC_TUNING").is_ok_and(|v| v == "0") {
+        return;
+    }
     #[cfg(all(target_os = "linux", target_env = "gnu"))]
     {
         let user_set = |k: &str| std::env::var_os(k).is_some();

@@ -128,6 +128,61 @@ pub fn forecast(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<V
     }))
 }
 
+/// A client streaming video through the service's step cache: request r forecasts (chunked, full
+/// horizon, decoded) from frames r..r+K of one seeded sequence, so each request brings one new frame.
+/// Request 0 fills the cache and is the warm-up; requests 1..=runs are timed. The last request's
+/// forecast is compared with a cold `forecast` of the same window.
+pub fn stream(model: &WorldModel, seed: u64, runs: usize) -> anyhow::Result<Value> {
+    let cfg = &model.cfg;
+    let (k, s, h) = (cfg.rollout.history, cfg.encoder.image_size, cfg.rollout.horizon);
+    let runs = runs.max(1);
+    let dev = Device::Cpu;
+    let mut rng = Rng::derive(seed, &[0x57e4u64]);
+    let n = k + runs;
+    let pixels: Vec<f32> = (0..n * 3 * s * s).map(|_| rng.f64() as f32).collect();
+    let sequence = Tensor::from_vec(pixels, (1, n, 3, s, s), &dev)?;
+    let track: Vec<f32> = (0..n)
+        .flat_map(|t| [0.3 + 0.01 * t as f32, 0.6 - 0.005 * t as f32])
+        .collect();
+    let track = Tensor::from_vec(track, (1, n, 2), &dev)?;
+    let window = |r: usize| -> candle_core::Result<(Tensor, Tensor)> {
+        Ok((
+            sequence.narrow(1, r, k)?.contiguous()?,
+            track.narrow(1, r, k)?.contiguous()?,
+        ))
+    };
+    let mut cache = crate::model::step_cache::StepCache::new(64);
+    let mut times = Vec::with_capacity(runs);
+    let mut encoded = 0;
+    let mut last = None;
+    for r in 0..=runs {
+        let (frames, points) = window(r)?;
+        let t = Instant::now();
+        let (history, counts) = model.encode_history_cached(&frames, &points, &mut cache)?;
+        let out = model.forecast_from(&history, RolloutMode::Chunked, h, true)?;
+        if r > 0 {
+            times.push(t.elapsed().as_secs_f64());
+            encoded += counts.encoded;
+        }
+        last = Some(out);
+    }
+    let (frames, points) = window(runs)?;
+    let cold = model.forecast(&frames, &points, RolloutMode::Chunked, h, true)?;
+    let streamed = last.expect("at least one request");
+    let diff = |a: &Tensor, b: &Tensor| -> candle_core::Result<f32> { a.sub(b)?.abs()?.max_all()?.to_scalar::<f32>() };
+    let max_abs = diff(&streamed.latents.grids()?, &cold.latents.grids()?)?
+        .max(diff(&streamed.latents.points, &cold.latents.points)?)
+        .max(match (&streamed.frames, &cold.frames) {
+            (Some(a), Some(b)) => diff(a, b)?,
+            _ => 0.0,
+        });
+    Ok(json!({
+        "p50_s": percentile(&times, 0.5), "p95_s": percentile(&times, 0.95), "requests": times.len(),
+        "encoded_steps_per_request": encoded as f64 / times.len() as f64,
+        "max_abs_vs_cold_forecast": max_abs,
+    }))
+}
+
 /// One optimiser step of the chunked predictor stage on random latents: the scheduled-sampling
 /// rollout, the paper's weighted loss (with its decoded-frame terms), backward and AdamW. The recipe
 /// (batch size, loss weights, decoded steps) is configs/tiny-predictor.toml when that file exists.

@@ -16,11 +16,12 @@ use serde_json::{json, Value};
 
 use crate::model::ModelConfig;
 
-pub const ITEMS: [&str; 7] = [
+pub const ITEMS: [&str; 8] = [
     "encoder",
     "predictor",
     "decoder",
     "forecast",
+    "stream",
     "matmul",
     "serve",
     "train",
@@ -59,11 +60,11 @@ pub struct BenchOptions {
     /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
-    /// Comma-separated items: encoder, predictor, decoder, forecast, matmul, serve, train.
+    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train.
     #[arg(
         long,
         value_delimiter = ',',
-        default_value = "encoder,predictor,decoder,forecast,matmul,serve,train"
+        default_value = "encoder,predictor,decoder,forecast,stream,matmul,serve,train"
     )]
     pub what: Vec<String>,
     /// Seed of the weights and of the input.
@@ -159,6 +160,9 @@ fn bench(o: BenchOptions) -> anyhow::Result<()> {
     if on("forecast") {
         put("forecast", harness::forecast(&model, &x, o.runs)?);
     }
+    if on("stream") {
+        put("stream", harness::stream(&model, o.seed, o.runs)?);
+    }
     report["memory"]["peak_rss_after_forecast_mb"] = json!(peak::peak_rss_mb());
     if on("serve") {
         let v = serve::run(&model, &o.examples, &o.concurrency, o.serve_requests)?;
@@ -199,7 +203,7 @@ fn f(v: &Value) -> String {
 }
 
 /// (label, path in the candle report, key in the PyTorch report, key in the ratios).
-const ROWS: [(&str, &str, &str, &str); 13] = [
+const ROWS: [(&str, &str, &str, &str); 16] = [
     (
         "matmul 1024^3 f32 peak, GFLOP/s",
         "candle.matmul.gflops",
@@ -247,6 +251,24 @@ const ROWS: [(&str, &str, &str, &str); 13] = [
         "candle.forecast.p95_s",
         "forecast_p95_s",
         "forecast_p95",
+    ),
+    (
+        "forecast, sliding window (step cache) p50, s",
+        "candle.stream.p50_s",
+        "forecast_p50_s",
+        "stream_p50_vs_forecast_p50",
+    ),
+    (
+        "forecast, sliding window p95, s",
+        "candle.stream.p95_s",
+        "forecast_p95_s",
+        "stream_p95_vs_forecast_p95",
+    ),
+    (
+        "sliding window vs cold forecast, max abs",
+        "candle.stream.max_abs_vs_cold_forecast",
+        "",
+        "",
     ),
     ("train step (chunked predictor), s", "candle.train.step_s", "", ""),
     ("serve", "", "", ""),

@@ -84,6 +84,17 @@ pub fn ratios(candle: &Value, torch: &Value) -> Value {
         ),
         ("forecast_p50", &candle["forecast"]["p50_s"], "forecast_p50_s"),
         ("forecast_p95", &candle["forecast"]["p95_s"], "forecast_p95_s"),
+        // PyTorch has no step cache: its full forecast is what a streaming client of it pays.
+        (
+            "stream_p50_vs_forecast_p50",
+            &candle["stream"]["p50_s"],
+            "forecast_p50_s",
+        ),
+        (
+            "stream_p95_vs_forecast_p95",
+            &candle["stream"]["p95_s"],
+            "forecast_p95_s",
+        ),
     ];
     let mut out = json!({});
     for (name, c, t) in pairs {

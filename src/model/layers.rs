@@ -44,6 +44,12 @@ impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if tracked(&[x, &self.weight, &self.bias]) {
             candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
+        } else if kernels::enabled(kernels::Kernel::LayerNorm)
+            && kernels::applies(x)
+            && kernels::applies(&self.weight)
+            && kernels::applies(&self.bias)
+        {
+            kernels::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         } else {
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         }
@@ -70,35 +76,75 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias })
+        Self::from_tensors(weight, bias)
     }
 
-    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+    /// Frozen (untracked) f32 CPU weights are stored transposed, [in, out] row-major, and kept as
+    /// the [out, in] view of that: the GEMM then reads them without repacking them on every call,
+    /// which is most of the cost of the small products (docs/PERFORMANCE.md). Trainable weights stay
+    /// as they are.
+    pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
+        let weight =
+            if kernels::applies(&weight) && weight.rank() == 2 && kernels::enabled(kernels::Kernel::WeightLayout) {
+                weight.t()?.contiguous()?.t()?
+            } else {
+                weight
+            };
+        Ok(Self { weight, bias })
     }
 }
 
 impl Linear {
-    /// x W^T without the bias, for callers that fuse the bias into the next op.
-    fn forward_without_bias(&self, x: &Tensor) -> Result<Tensor> {
+    /// gelu_erf(x W^T + b), the GELU fused into the GEMM's output at inference.
+    fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        self.forward_with(x, true, None)
+    }
+
+    /// x W^T + b + residual (residual shaped like the output), in one fused GEMM at inference.
+    pub fn forward_residual(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
+        self.forward_with(x, false, residual)
+    }
+
+    fn forward_with(&self, x: &Tensor, gelu: bool, residual: Option<&Tensor>) -> Result<Tensor> {
         // Flatten leading dims so the product is one large GEMM rather than a batched one.
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim;
-        let out = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let out_dim = self.weight.dim(0)?;
         let mut out_dims = dims.to_vec();
-        *out_dims.last_mut().unwrap() = self.weight.dim(0)?;
+        *out_dims.last_mut().unwrap() = out_dim;
+        let flat = x.reshape((rows, in_dim))?;
+        let bias = self.bias.as_ref();
+        let residual = residual.map(|r| r.reshape((rows, out_dim))).transpose()?;
+        let fused = kernels::enabled(kernels::Kernel::Linear)
+            && kernels::applies(&flat)
+            && kernels::applies(&self.weight)
+            && bias.is_none_or(kernels::applies)
+            && residual.as_ref().is_none_or(kernels::applies);
+        let out = match (fused, gelu) {
+            (true, true) => kernels::linear_gelu(&flat, &self.weight, bias)?,
+            (true, false) => kernels::linear(&flat, &self.weight, bias, residual.as_ref())?,
+            (false, _) => {
+                let mut out = flat.matmul(&self.weight.t()?)?;
+                if let Some(b) = bias {
+                    out = out.broadcast_add(b)?;
+                }
+                if gelu {
+                    out = out.gelu_erf()?;
+                }
+                if let Some(r) = &residual {
+                    out = out.add(r)?;
+                }
+                out
+            }
+        };
         out.reshape(out_dims)
     }
 }
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let out = self.forward_without_bias(x)?;
-        match &self.bias {
-            Some(b) => out.broadcast_add(b),
-            None => Ok(out),
-        }
+        self.forward_residual(x, None)
     }
 }
 
@@ -125,15 +171,16 @@ impl Mlp {
     }
 }
 
+impl Mlp {
+    /// residual + mlp(x).
+    pub fn forward_residual(&self, x: &Tensor, residual: Option<&Tensor>) -> Result<Tensor> {
+        self.fc2.forward_residual(&self.fc1.forward_gelu(x)?, residual)
+    }
+}
+
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let h = self.fc1.forward_without_bias(x)?;
-        let h = match &self.fc1.bias {
-            Some(b) if kernels::applies(&h) && kernels::applies(b) => kernels::bias_gelu_erf(&h, b)?,
-            Some(b) => h.broadcast_add(b)?.gelu_erf()?,
-            None => h.gelu_erf()?,
-        };
-        self.fc2.forward(&h)
+        self.forward_residual(x, None)
     }
 }
 
@@ -182,17 +229,32 @@ impl Attention {
 
     /// x: [batch, tokens, dim].
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        self.forward_residual(x, rope, None)
+    }
+
+    /// residual + attention(x), the residual added inside the output projection.
+    pub fn forward_residual(&self, x: &Tensor, rope: Option<&RopeTables>, residual: Option<&Tensor>) -> Result<Tensor> {
         let qkv = self.qkv.forward(x)?;
-        if kernels::applies(&qkv) && rope.is_none_or(|r| kernels::applies(&r.cos) && kernels::applies(&r.sin)) {
+        let out = if kernels::enabled(kernels::Kernel::Attention)
+            && kernels::applies(&qkv)
+            && rope.is_none_or(|r| kernels::applies(&r.cos) && kernels::applies(&r.sin))
+        {
             let tables = rope.map(|r| (&r.cos, &r.sin));
-            let out = kernels::attention(&qkv, self.num_heads, self.scale as f32, tables)?;
-            return self.proj.forward(&out);
-        }
-        self.forward_composed(qkv, rope)
+            kernels::attention(&qkv, self.num_heads, self.scale as f32, tables)?
+        } else {
+            self.heads_composed(qkv, rope)?
+        };
+        self.proj.forward_residual(&out, residual)
     }
 
     /// The differentiable composition (training, or tensors the fused kernel does not take).
+    #[cfg(test)]
     fn forward_composed(&self, qkv: Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
+        self.proj.forward(&self.heads_composed(qkv, rope)?)
+    }
+
+    /// softmax(scale q k^T) v of every head, [batch, tokens, dim], differentiable.
+    fn heads_composed(&self, qkv: Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
         let (b, n, c3) = qkv.dims3()?;
         let c = c3 / 3;
         let hd = c / self.num_heads;
@@ -206,8 +268,7 @@ impl Attention {
         }
         let attn = (q.matmul(&k.t()?)? * self.scale)?;
         let attn = softmax_last_dim(&attn)?;
-        let out = attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))?;
-        self.proj.forward(&out)
+        attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))
     }
 }
 
@@ -238,8 +299,8 @@ impl Block {
     }
 
     pub fn forward(&self, x: &Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
-        let x = (x + self.attn.forward(&self.norm1.forward(x)?, rope)?)?;
-        &x + self.mlp.forward(&self.norm2.forward(&x)?)?
+        let x = self.attn.forward_residual(&self.norm1.forward(x)?, rope, Some(x))?;
+        self.mlp.forward_residual(&self.norm2.forward(&x)?, Some(&x))
     }
 }
 
@@ -273,7 +334,7 @@ mod tests {
         a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
     }
 
-    /// The fused kernels (attention with and without RoPE, bias + GELU) against the composition that
+    /// The fused kernels (attention with and without RoPE, LayerNorm, bias + GELU) against the composition that
     /// training uses, at shapes with several batches and heads and rows that are not multiples of the
     /// SIMD width.
     #[test]
@@ -297,6 +358,15 @@ mod tests {
             let d = max_diff(&fused, &composed);
             assert!(d < 1e-5, "attention (rope {}) differs by {d}", rope.is_some());
         }
+        let (w, b) = (
+            Tensor::randn(1f32, 0.3, dim, &dev).unwrap(),
+            Tensor::randn(0f32, 0.3, dim, &dev).unwrap(),
+        );
+        let shifted = (&x + 50.0).unwrap(); // a large mean: the variance must not cancel
+        let fused = kernels::layer_norm(&shifted, &w, &b, 1e-6).unwrap();
+        let composed = candle_nn::ops::layer_norm_slow(&shifted, &w, &b, 1e-6).unwrap();
+        let d = max_diff(&fused, &composed);
+        assert!(d < 2e-5, "layer norm differs by {d}");
         let fused = mlp.forward(&x).unwrap();
         let composed = mlp
             .fc2

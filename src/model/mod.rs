@@ -237,8 +237,18 @@ impl WorldModel {
         horizon: usize,
         decode: bool,
     ) -> anyhow::Result<Forecast> {
-        let history = self.encode_history(frames, points)?;
-        let latents = rollout::rollout(self.predictor(mode)?, &self.cfg.rollout, &history, horizon)?;
+        self.forecast_from(&self.encode_history(frames, points)?, mode, horizon, decode)
+    }
+
+    /// `forecast` from an already encoded history (e.g. `encode_history_cached`).
+    pub fn forecast_from(
+        &self,
+        history: &LatentState,
+        mode: RolloutMode,
+        horizon: usize,
+        decode: bool,
+    ) -> anyhow::Result<Forecast> {
+        let latents = rollout::rollout(self.predictor(mode)?, &self.cfg.rollout, history, horizon)?;
         let frames = if decode { Some(self.decode(&latents)?) } else { None };
         Ok(Forecast { latents, frames })
     }

@@ -1,0 +1,201 @@
+//! Multi-head attention as one op: one task per (batch, head) gathers its q/k/v rows with RoPE and
+//! the scale applied, runs two single-threaded GEMMs with a softmax in between, and writes straight
+//! into the [batch, tokens, dim] output. Tasks run in parallel on rayon.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+use super::{contiguous_f32, simd, GemmOutput};
+
+/// qkv: [batch, tokens, 3 * heads * head_dim] as the fused projection lays it out (q, k, v, each
+/// heads x head_dim). rope: optional [tokens, head_dim] cos and sin tables, applied to q and k as
+/// `layers::RopeTables::apply` does. Returns softmax(scale q k^T) v as [batch, tokens, heads * head_dim].
+pub fn attention(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
+    let (_, n, three_c) = qkv.dims3()?;
+    if heads == 0 || three_c % (3 * heads) != 0 {
+        candle_core::bail!("attention: last dim {three_c} is not 3 x {heads} heads");
+    }
+    let op = FusedAttention {
+        heads,
+        head_dim: three_c / (3 * heads),
+        scale,
+    };
+    match rope {
+        None => qkv.apply_op1_no_bwd(&op),
+        Some((cos, sin)) => {
+            if cos.dims() != [n, op.head_dim] || sin.dims() != [n, op.head_dim] || op.head_dim % 2 != 0 {
+                candle_core::bail!(
+                    "attention: rope tables {:?} do not fit {n} tokens x {}",
+                    cos.dims(),
+                    op.head_dim
+                );
+            }
+            qkv.apply_op3_no_bwd(cos, sin, &op)
+        }
+    }
+}
+
+struct FusedAttention {
+    heads: usize,
+    head_dim: usize,
+    scale: f32,
+}
+
+impl FusedAttention {
+    fn run(&self, qkv: &CpuStorage, l: &Layout, rope: Option<(&[f32], &[f32])>) -> Result<(CpuStorage, Shape)> {
+        let qkv = contiguous_f32(qkv, l, "attention")?;
+        let (b, n, three_c) = l.shape().dims3()?;
+        let out = attention_f32(qkv, b, n, self.heads, three_c / 3 / self.heads, self.scale, rope);
+        Ok((CpuStorage::F32(out), Shape::from((b, n, three_c / 3))))
+    }
+}
+
+impl CustomOp1 for FusedAttention {
+    fn name(&self) -> &'static str {
+        "fused-attention"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.run(s, l, None)
+    }
+}
+
+impl CustomOp3 for FusedAttention {
+    fn name(&self) -> &'static str {
+        "fused-attention-rope"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s: &CpuStorage,
+        l: &Layout,
+        cos: &CpuStorage,
+        cos_l: &Layout,
+        sin: &CpuStorage,
+        sin_l: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let cos = contiguous_f32(cos, cos_l, "rope cos")?;
+        let sin = contiguous_f32(sin, sin_l, "rope sin")?;
+        self.run(s, l, Some((cos, sin)))
+    }
+}
+
+struct Scratch {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    scores: Vec<f32>,
+    inv_sum: Vec<f32>,
+}
+
+fn attention_f32(
+    qkv: &[f32],
+    b: usize,
+    n: usize,
+    heads: usize,
+    hd: usize,
+    scale: f32,
+    rope: Option<(&[f32], &[f32])>,
+) -> Vec<f32> {
+    let c = heads * hd;
+    let mut out = GemmOutput::new(b * n * c);
+    let out_ptr = out.ptr();
+    let new_scratch = || Scratch {
+        q: vec![0.0; n * hd],
+        k: vec![0.0; n * hd],
+        v: vec![0.0; n * hd],
+        scores: vec![0.0; n * n],
+        inv_sum: vec![0.0; n],
+    };
+    (0..b * heads).into_par_iter().for_each_init(new_scratch, |s, task| {
+        let (bi, hi) = (task / heads, task % heads);
+        for t in 0..n {
+            let row = (bi * n + t) * 3 * c + hi * hd;
+            let (q, k, v) = (
+                &qkv[row..row + hd],
+                &qkv[row + c..row + c + hd],
+                &qkv[row + 2 * c..row + 2 * c + hd],
+            );
+            let dst = t * hd..(t + 1) * hd;
+            match rope {
+                Some((cos, sin)) => {
+                    let (cos, sin) = (&cos[dst.clone()], &sin[dst.clone()]);
+                    rotate(&mut s.q[dst.clone()], q, cos, sin, scale);
+                    rotate(&mut s.k[dst.clone()], k, cos, sin, 1.0);
+                }
+                None => {
+                    s.q[dst.clone()].iter_mut().zip(q).for_each(|(o, x)| *o = x * scale);
+                    s.k[dst.clone()].copy_from_slice(k);
+                }
+            }
+            s.v[dst].copy_from_slice(v);
+        }
+        // scores = q k^T, [n, n] row-major; k^T is read through strides.
+        unsafe {
+            gemm::gemm(
+                n,
+                n,
+                hd,
+                s.scores.as_mut_ptr(),
+                1,
+                n as isize,
+                false,
+                s.q.as_ptr(),
+                1,
+                hd as isize,
+                s.k.as_ptr(),
+                hd as isize,
+                1,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+        }
+        for (row, inv) in s.scores.chunks_exact_mut(n).zip(s.inv_sum.iter_mut()) {
+            *inv = 1.0 / simd::softmax_unnormalised(row);
+        }
+        // out block = p v, written in place with the row stride of the full output.
+        let dst = out_ptr.at(bi * n * c + hi * hd);
+        unsafe {
+            gemm::gemm(
+                n,
+                hd,
+                n,
+                dst,
+                1,
+                c as isize,
+                false,
+                s.scores.as_ptr(),
+                1,
+                n as isize,
+                s.v.as_ptr(),
+                1,
+                hd as isize,
+                0.0,
+                1.0,
+                false,
+                false,
+                false,
+                gemm::Parallelism::None,
+            );
+            for (t, inv) in s.inv_sum.iter().enumerate() {
+                std::slice::from_raw_parts_mut(dst.add(t * c), hd)
+                    .iter_mut()
+                    .for_each(|o| *o *= inv);
+            }
+        }
+    });
+    // SAFETY: the (batch, head) blocks tile the output and each task's second GEMM wrote its block.
+    unsafe { out.assume_init() }
+}
+
+/// out = (x * cos + pair_swap(x) * sin) * scale, pairs (x0, x1) -> (-x1, x0).
+fn rotate(out: &mut [f32], x: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
+    for i in (0..x.len()).step_by(2) {
+        out[i] = (x[i] * cos[i] - x[i + 1] * sin[i]) * scale;
+        out[i + 1] = (x[i + 1] * cos[i + 1] + x[i] * sin[i + 1]) * scale;
+    }
+}

@@ -1,0 +1,184 @@
+//! Inference-only CPU kernels: linear layers with their bias, residual and GELU fused into the GEMM's
+//! output, multi-head attention as one op, and LayerNorm.
+//!
+//! candle runs each of these as a chain of ops, each a full pass over memory with a freshly zeroed
+//! output: a linear layer is a GEMM then a bias pass then a residual pass; attention is a split, three
+//! copies, RoPE as cat/neg/mul/add, a batched matmul (slow for many small per-head products), scale,
+//! softmax, a second batched matmul and a transpose. docs/PERFORMANCE.md has the figures.
+//!
+//! These ops have no backward. `layers.rs` calls them only when nothing is tracked for autograd and
+//! the tensors are f32 on the CPU; training keeps the differentiable composition, and
+//! `layers::tests` checks that the two agree.
+
+mod attention;
+mod linear;
+pub mod simd;
+
+pub use attention::attention;
+pub use linear::{linear, linear_gelu};
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Tensor};
+use rayon::prelude::*;
+
+/// The kernels that `SURGWAM_DISABLE_KERNELS` (a comma-separated list of these names, or `all`) can
+/// switch off, falling back to candle's ops: to rule a kernel out when chasing a numerical
+/// difference, and for the before/after figures of docs/PERFORMANCE.md.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Kernel {
+    Attention,
+    Linear,
+    LayerNorm,
+    /// Frozen linear weights stored [in, out] (see `layers::Linear::from_tensors`).
+    WeightLayout,
+}
+
+impl Kernel {
+    const ALL: [Kernel; 4] = [
+        Kernel::Attention,
+        Kernel::Linear,
+        Kernel::LayerNorm,
+        Kernel::WeightLayout,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Kernel::Attention => "attention",
+            Kernel::Linear => "linear",
+            Kernel::LayerNorm => "layer_norm",
+            Kernel::WeightLayout => "weight_layout",
+        }
+    }
+}
+
+/// Whether `kernel` is on (the default) or listed in SURGWAM_DISABLE_KERNELS; read once.
+pub fn enabled(kernel: Kernel) -> bool {
+    static DISABLED: std::sync::OnceLock<Vec<Kernel>> = std::sync::OnceLock::new();
+    let disabled = DISABLED.get_or_init(|| {
+        let list = std::env::var("SURGWAM_DISABLE_KERNELS").unwrap_or_default();
+        let names: Vec<&str> = list.split(',').map(str::trim).filter(|s| !s.is_empty()).collect();
+        let off: Vec<Kernel> = Kernel::ALL
+            .into_iter()
+            .filter(|k| names.iter().any(|n| *n == "all" || *n == k.name()))
+            .collect();
+        for n in &names {
+            if *n != "all" && !Kernel::ALL.iter().any(|k| k.name() == *n) {
+                tracing::warn!(name = %n, "SURGWAM_DISABLE_KERNELS: unknown kernel, ignored");
+            }
+        }
+        if !off.is_empty() {
+            tracing::info!(disabled = ?off, "inference kernels switched off by SURGWAM_DISABLE_KERNELS");
+        }
+        off
+    });
+    !disabled.contains(&kernel)
+}
+
+/// True when `t` can go through these kernels: f32 on the CPU and not tracked for autograd.
+pub fn applies(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
+}
+
+/// LayerNorm over the last dim (biased variance, as PyTorch). x: [..., cols], weight and bias: [cols].
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    x.apply_op3_no_bwd(weight, bias, &LayerNormOp { eps })
+}
+
+fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [f32]> {
+    let data = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((start, end)) => Ok(&data[start..end]),
+        None => candle_core::bail!("{what}: input must be contiguous"),
+    }
+}
+
+/// The f32 CPU data of a contiguous tensor, for ops that take more inputs than CustomOp3 carries.
+fn with_cpu_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<T>) -> Result<T> {
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(s) => f(contiguous_f32(s, layout, what)?),
+        _ => candle_core::bail!("{what}: not on the CPU"),
+    }
+}
+
+/// An output buffer that a GEMM (`read_dst = false`) writes in full, so zeroing it first would be a
+/// wasted pass over memory.
+struct GemmOutput(Vec<std::mem::MaybeUninit<f32>>);
+
+impl GemmOutput {
+    fn new(len: usize) -> Self {
+        let mut v = Vec::with_capacity(len);
+        // SAFETY: MaybeUninit needs no initialisation.
+        unsafe { v.set_len(len) };
+        Self(v)
+    }
+
+    fn ptr(&mut self) -> OutPtr {
+        OutPtr(self.0.as_mut_ptr().cast())
+    }
+
+    /// SAFETY: every element must have been written.
+    unsafe fn assume_init(self) -> Vec<f32> {
+        let mut v = std::mem::ManuallyDrop::new(self.0);
+        Vec::from_raw_parts(v.as_mut_ptr().cast(), v.len(), v.capacity())
+    }
+}
+
+/// A pointer into an output that parallel tasks write disjoint parts of.
+#[derive(Clone, Copy)]
+struct OutPtr(*mut f32);
+unsafe impl Send for OutPtr {}
+unsafe impl Sync for OutPtr {}
+
+impl OutPtr {
+    /// A method, not a field access, so that closures capture the whole (Sync) wrapper.
+    fn at(self, offset: usize) -> *mut f32 {
+        unsafe { self.0.add(offset) }
+    }
+}
+
+/// Rows per parallel task of the row-wise kernels: about 64k elements, enough work to amortise a
+/// task and small enough to balance.
+fn rows_per_task(cols: usize) -> usize {
+    (65_536 / cols.max(1)).max(1)
+}
+
+struct LayerNormOp {
+    eps: f32,
+}
+
+impl CustomOp3 for LayerNormOp {
+    fn name(&self) -> &'static str {
+        "layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(x, xl, "layer_norm")?;
+        let (w, b) = (
+            contiguous_f32(w, wl, "layer_norm weight")?,
+            contiguous_f32(b, bl, "layer_norm bias")?,
+        );
+        let cols = w.len();
+        if b.len() != cols || xl.shape().dims().last() != Some(&cols) {
+            candle_core::bail!(
+                "layer_norm: weight {:?} / bias {:?} do not match x {:?}",
+                wl.shape(),
+                bl.shape(),
+                xl.shape()
+            );
+        }
+        let mut out = vec![0f32; x.len()];
+        let chunk = rows_per_task(cols) * cols;
+        out.par_chunks_mut(chunk)
+            .zip(x.par_chunks(chunk))
+            .for_each(|(o, x)| simd::layer_norm_rows(o, x, w, b, self.eps));
+        Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+}
