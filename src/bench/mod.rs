@@ -2,6 +2,7 @@
 //! bundle and input that tools/torch_reference.py checks and times. See docs/PERFORMANCE.md.
 
 pub mod harness;
+pub mod ops;
 pub mod peak;
 pub mod reference;
 pub mod serve;
@@ -16,7 +17,8 @@ use serde_json::{json, Value};
 
 use crate::model::ModelConfig;
 
-pub const ITEMS: [&str; 8] = [
+pub const ITEMS: [&str; 9] = [
+    "ops",
     "encoder",
     "predictor",
     "decoder",
@@ -60,7 +62,8 @@ pub struct BenchOptions {
     /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
     #[arg(long, default_value_t = 5)]
     pub runs: usize,
-    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train.
+    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and
+    /// ops (the pieces of one encoder block, candle's ops against the kernels; not in the default).
     #[arg(
         long,
         value_delimiter = ',',
@@ -159,6 +162,9 @@ fn bench(o: BenchOptions) -> anyhow::Result<()> {
     }
     if on("forecast") {
         put("forecast", harness::forecast(&model, &x, o.runs)?);
+    }
+    if on("ops") {
+        put("ops", ops::block_ops(&cfg.encoder, cfg.rollout.history, o.runs)?);
     }
     if on("stream") {
         put("stream", harness::stream(&model, o.seed, o.runs)?);
@@ -326,6 +332,24 @@ pub fn table(r: &Value) -> String {
             let name = format!("serve req/s, batching {on}, concurrency {}", s["concurrency"]);
             line(&name, &s["throughput_rps"], &NONE, &NONE);
         }
+    }
+    for op in r["candle"]["ops"]["items"].as_array().into_iter().flatten() {
+        let name = format!("ops: {}, s", op["op"].as_str().unwrap_or("?"));
+        out.push_str(&format!(
+            "{name:<44} {:>12} {:>12} {:>14}\n",
+            f(&op["candle_s"]),
+            "kernel",
+            f(&op["kernel_s"])
+        ));
+    }
+    if !r["candle"]["ops"].is_null() {
+        out.push_str(&format!(
+            "{:<44} {:>12} {:>12} {:>14}\n",
+            "ops: one block (sum of the pieces), s",
+            f(&r["candle"]["ops"]["block_candle_s"]),
+            "kernel",
+            f(&r["candle"]["ops"]["block_kernels_s"])
+        ));
     }
     if let Some(ok) = r["torch"]["parity"]["ok"].as_bool() {
         out.push_str(&format!(

@@ -84,12 +84,13 @@ impl Linear {
     /// which is most of the cost of the small products (docs/PERFORMANCE.md). Trainable weights stay
     /// as they are.
     pub fn from_tensors(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
-        let weight =
-            if kernels::applies(&weight) && weight.rank() == 2 && kernels::enabled(kernels::Kernel::WeightLayout) {
-                weight.t()?.contiguous()?.t()?
-            } else {
-                weight
-            };
+        // Not for views: the shape probe of `weights::expected_shapes` hands out broadcast zeros.
+        let relayout = weight.rank() == 2 && weight.is_contiguous() && kernels::applies(&weight);
+        let weight = if relayout && kernels::enabled(kernels::Kernel::WeightLayout) {
+            kernels::transpose_2d(&weight)?.t()?
+        } else {
+            weight
+        };
         Ok(Self { weight, bias })
     }
 }
@@ -242,7 +243,7 @@ impl Attention {
             let tables = rope.map(|r| (&r.cos, &r.sin));
             kernels::attention(&qkv, self.num_heads, self.scale as f32, tables)?
         } else {
-            self.heads_composed(qkv, rope)?
+            attention_composed(&qkv, self.num_heads, self.scale, rope)?
         };
         self.proj.forward_residual(&out, residual)
     }
@@ -250,26 +251,28 @@ impl Attention {
     /// The differentiable composition (training, or tensors the fused kernel does not take).
     #[cfg(test)]
     fn forward_composed(&self, qkv: Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
-        self.proj.forward(&self.heads_composed(qkv, rope)?)
+        self.proj
+            .forward(&attention_composed(&qkv, self.num_heads, self.scale, rope)?)
     }
+}
 
-    /// softmax(scale q k^T) v of every head, [batch, tokens, dim], differentiable.
-    fn heads_composed(&self, qkv: Tensor, rope: Option<&RopeTables>) -> Result<Tensor> {
-        let (b, n, c3) = qkv.dims3()?;
-        let c = c3 / 3;
-        let hd = c / self.num_heads;
-        let qkv = qkv.reshape((b, n, 3, self.num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
-        let mut q = qkv.get(0)?.contiguous()?;
-        let mut k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        if let Some(rope) = rope {
-            q = rope.apply(&q)?;
-            k = rope.apply(&k)?;
-        }
-        let attn = (q.matmul(&k.t()?)? * self.scale)?;
-        let attn = softmax_last_dim(&attn)?;
-        attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))
+/// softmax(scale q k^T) v of every head from a fused qkv [batch, tokens, 3 dim], as [batch, tokens,
+/// dim], composed from candle ops (differentiable): what `kernels::attention` replaces at inference.
+pub fn attention_composed(qkv: &Tensor, num_heads: usize, scale: f64, rope: Option<&RopeTables>) -> Result<Tensor> {
+    let (b, n, c3) = qkv.dims3()?;
+    let c = c3 / 3;
+    let hd = c / num_heads;
+    let qkv = qkv.reshape((b, n, 3, num_heads, hd))?.permute((2, 0, 3, 1, 4))?;
+    let mut q = qkv.get(0)?.contiguous()?;
+    let mut k = qkv.get(1)?.contiguous()?;
+    let v = qkv.get(2)?.contiguous()?;
+    if let Some(rope) = rope {
+        q = rope.apply(&q)?;
+        k = rope.apply(&k)?;
     }
+    let attn = (q.matmul(&k.t()?)? * scale)?;
+    let attn = softmax_last_dim(&attn)?;
+    attn.matmul(&v)?.transpose(1, 2)?.reshape((b, n, c))
 }
 
 /// Pre-norm transformer block: x + attn(norm1(x)), then x + mlp(norm2(x)).
@@ -374,6 +377,17 @@ mod tests {
             .unwrap();
         let d = max_diff(&fused, &composed);
         assert!(d < 1e-5, "mlp differs by {d}");
+    }
+
+    #[test]
+    fn transpose_matches_candle_on_ragged_shapes() {
+        let dev = Device::Cpu;
+        for (r, c) in [(1, 1), (3, 70), (65, 33), (100, 7)] {
+            let t = Tensor::randn(0f32, 1., (r, c), &dev).unwrap();
+            let ours = kernels::transpose_2d(&t).unwrap();
+            assert_eq!(ours.dims(), &[c, r]);
+            assert_eq!(max_diff(&ours, &t.t().unwrap()), 0.0, "{r} x {c}");
+        }
     }
 
     #[test]

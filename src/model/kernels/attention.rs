@@ -5,7 +5,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{contiguous_f32, simd, GemmOutput};
+use super::{contiguous_f32, gemm_f32, simd, GemmOutput, MatRef};
 
 /// qkv: [batch, tokens, 3 * heads * head_dim] as the fused projection lays it out (q, k, v, each
 /// heads x head_dim). rope: optional [tokens, head_dim] cos and sin tables, applied to q and k as
@@ -23,7 +23,7 @@ pub fn attention(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, 
     match rope {
         None => qkv.apply_op1_no_bwd(&op),
         Some((cos, sin)) => {
-            if cos.dims() != [n, op.head_dim] || sin.dims() != [n, op.head_dim] || op.head_dim % 2 != 0 {
+            if cos.dims() != [n, op.head_dim] || sin.dims() != [n, op.head_dim] || !op.head_dim.is_multiple_of(2) {
                 candle_core::bail!(
                     "attention: rope tables {:?} do not fit {n} tokens x {}",
                     cos.dims(),
@@ -130,57 +130,24 @@ fn attention_f32(
             }
             s.v[dst].copy_from_slice(v);
         }
-        // scores = q k^T, [n, n] row-major; k^T is read through strides.
-        unsafe {
-            gemm::gemm(
-                n,
-                n,
-                hd,
-                s.scores.as_mut_ptr(),
-                1,
-                n as isize,
-                false,
-                s.q.as_ptr(),
-                1,
-                hd as isize,
-                s.k.as_ptr(),
-                hd as isize,
-                1,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+        // scores = q k^T, [n, n] row-major; k^T is k read with swapped strides.
+        let k_t = MatRef {
+            ptr: s.k.as_ptr(),
+            rs: 1,
+            cs: hd as isize,
+        };
+        let (q, scores) = (MatRef::row_major(&s.q, hd), s.scores.as_mut_ptr());
+        // SAFETY: q, k: n x hd and scores: n x n, all task-local.
+        unsafe { gemm_f32(n, n, hd, scores, n, false, q, k_t, gemm::Parallelism::None) };
         for (row, inv) in s.scores.chunks_exact_mut(n).zip(s.inv_sum.iter_mut()) {
             *inv = 1.0 / simd::softmax_unnormalised(row);
         }
         // out block = p v, written in place with the row stride of the full output.
         let dst = out_ptr.at(bi * n * c + hi * hd);
+        let (p, v) = (MatRef::row_major(&s.scores, n), MatRef::row_major(&s.v, hd));
+        // SAFETY: this task's block of the output is rows bi*n.. (n of them) x columns hi*hd.. (hd).
         unsafe {
-            gemm::gemm(
-                n,
-                hd,
-                n,
-                dst,
-                1,
-                c as isize,
-                false,
-                s.scores.as_ptr(),
-                1,
-                n as isize,
-                s.v.as_ptr(),
-                1,
-                hd as isize,
-                0.0,
-                1.0,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
+            gemm_f32(n, hd, n, dst, c, false, p, v, gemm::Parallelism::None);
             for (t, inv) in s.inv_sum.iter().enumerate() {
                 std::slice::from_raw_parts_mut(dst.add(t * c), hd)
                     .iter_mut()

@@ -5,7 +5,7 @@
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
-use super::{contiguous_f32, rows_per_task, simd, with_cpu_f32, GemmOutput, OutPtr};
+use super::{contiguous_f32, gemm_f32, rows_per_task, simd, with_cpu_f32, GemmOutput, MatRef, OutPtr};
 
 /// x W^T + bias + residual. x: [rows, in], weight: [out, in] (PyTorch layout), bias: [out],
 /// residual: [rows, out].
@@ -188,25 +188,11 @@ unsafe fn gemm_rows(
     if r.is_empty() {
         return;
     }
-    gemm::gemm(
-        r.len(),
-        n,
-        k,
-        dst.at(r.start * n),
-        1,
-        n as isize,
-        accumulate,
-        x[r.start * k..].as_ptr(),
-        1,
-        k as isize,
-        w.data.as_ptr(),
-        w.cs,
-        w.rs,
-        1.0,
-        1.0,
-        false,
-        false,
-        false,
-        parallelism,
-    );
+    let b = MatRef {
+        ptr: w.data.as_ptr(),
+        rs: w.rs,
+        cs: w.cs,
+    };
+    let a = MatRef::row_major(&x[r.start * k..], k);
+    gemm_f32(r.len(), n, k, dst.at(r.start * n), n, accumulate, a, b, parallelism);
 }

@@ -78,6 +78,31 @@ pub fn applies(t: &Tensor) -> bool {
     t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && !t.track_op()
 }
 
+/// A contiguous copy of the transpose of a 2-D f32 CPU tensor, by cache-sized tiles on all threads
+/// (candle's strided copy walks the source column by column: seconds for the ViT-L weights).
+pub fn transpose_2d(t: &Tensor) -> Result<Tensor> {
+    const TILE: usize = 32;
+    let (r, c) = t.dims2()?;
+    let t = t.contiguous()?;
+    let out = with_cpu_f32(&t, "transpose", |src| {
+        let mut out = vec![0f32; r * c];
+        // Each task owns TILE output rows (source columns j0..j0+TILE) and walks the source in tiles.
+        out.par_chunks_mut(TILE * r).enumerate().for_each(|(tile, dst)| {
+            let j0 = tile * TILE;
+            let cols = dst.len() / r;
+            for i0 in (0..r).step_by(TILE) {
+                for i in i0..(i0 + TILE).min(r) {
+                    for dj in 0..cols {
+                        dst[dj * r + i] = src[i * c + j0 + dj];
+                    }
+                }
+            }
+        });
+        Ok(out)
+    })?;
+    Tensor::from_vec(out, (c, r), t.device())
+}
+
 /// LayerNorm over the last dim (biased variance, as PyTorch). x: [..., cols], weight and bias: [cols].
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
     x.apply_op3_no_bwd(weight, bias, &LayerNormOp { eps })
@@ -134,6 +159,62 @@ impl OutPtr {
     fn at(self, offset: usize) -> *mut f32 {
         unsafe { self.0.add(offset) }
     }
+}
+
+/// A matrix operand of `gemm_f32`: where it starts and its row and column strides, in elements.
+#[derive(Clone, Copy)]
+struct MatRef {
+    ptr: *const f32,
+    rs: isize,
+    cs: isize,
+}
+
+impl MatRef {
+    fn row_major(data: &[f32], cols: usize) -> Self {
+        Self {
+            ptr: data.as_ptr(),
+            rs: cols as isize,
+            cs: 1,
+        }
+    }
+}
+
+/// dst[m, n] = a[m, k] b[k, n], or += with `accumulate`; dst is row-major with row stride `dst_rs`.
+///
+/// SAFETY: every operand must cover its shape with its strides, and dst must not alias a or b.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_f32(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut f32,
+    dst_rs: usize,
+    accumulate: bool,
+    a: MatRef,
+    b: MatRef,
+    parallelism: gemm::Parallelism,
+) {
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        dst_rs as isize,
+        accumulate,
+        a.ptr,
+        a.cs,
+        a.rs,
+        b.ptr,
+        b.cs,
+        b.rs,
+        1.0,
+        1.0,
+        false,
+        false,
+        false,
+        parallelism,
+    );
 }
 
 /// Rows per parallel task of the row-wise kernels: about 64k elements, enough work to amortise a
