@@ -3,9 +3,8 @@
 //! into the [batch, tokens, dim] output. Tasks run in parallel on rayon.
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp3, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
-use super::{contiguous_f32, gemm_f32, simd, GemmOutput, MatRef};
+use super::{contiguous_f32, for_each_range, gemm_f32, simd, GemmOutput, MatRef, OutPtr};
 
 /// qkv: [batch, tokens, 3 * heads * head_dim] as the fused projection lays it out (q, k, v, each
 /// heads x head_dim). rope: optional [tokens, head_dim] cos and sin tables, applied to q and k as
@@ -100,14 +99,62 @@ fn attention_f32(
     let c = heads * hd;
     let mut out = GemmOutput::new(b * n * c);
     let out_ptr = out.ptr();
-    let new_scratch = || Scratch {
-        q: vec![0.0; n * hd],
-        k: vec![0.0; n * hd],
-        v: vec![0.0; n * hd],
-        scores: vec![0.0; n * n],
-        inv_sum: vec![0.0; n],
-    };
-    (0..b * heads).into_par_iter().for_each_init(new_scratch, |s, task| {
+    for_each_range(b * heads, |tasks| {
+        SCRATCH.with_borrow_mut(|s| {
+            s.fit(n, hd);
+            for task in tasks {
+                one_head(s, qkv, out_ptr, task, n, heads, hd, scale, rope);
+            }
+        })
+    });
+    // SAFETY: the (batch, head) blocks tile the output and each task's second GEMM wrote its block.
+    unsafe { out.assume_init() }
+}
+
+thread_local! {
+    /// Per-thread buffers of one (batch, head) task, kept across calls.
+    static SCRATCH: std::cell::RefCell<Scratch> = const { std::cell::RefCell::new(Scratch::empty()) };
+}
+
+impl Scratch {
+    const fn empty() -> Self {
+        Self {
+            q: Vec::new(),
+            k: Vec::new(),
+            v: Vec::new(),
+            scores: Vec::new(),
+            inv_sum: Vec::new(),
+        }
+    }
+
+    fn fit(&mut self, n: usize, hd: usize) {
+        for (v, len) in [
+            (&mut self.q, n * hd),
+            (&mut self.k, n * hd),
+            (&mut self.v, n * hd),
+            (&mut self.scores, n * n),
+            (&mut self.inv_sum, n),
+        ] {
+            v.resize(len, 0.0);
+        }
+    }
+}
+
+/// softmax(q k^T) v of one (batch, head) into its block of the output.
+#[allow(clippy::too_many_arguments)]
+fn one_head(
+    s: &mut Scratch,
+    qkv: &[f32],
+    out_ptr: OutPtr,
+    task: usize,
+    n: usize,
+    heads: usize,
+    hd: usize,
+    scale: f32,
+    rope: Option<(&[f32], &[f32])>,
+) {
+    let c = heads * hd;
+    {
         let (bi, hi) = (task / heads, task % heads);
         for t in 0..n {
             let row = (bi * n + t) * 3 * c + hi * hd;
@@ -154,9 +201,7 @@ fn attention_f32(
                     .for_each(|o| *o *= inv);
             }
         }
-    });
-    // SAFETY: the (batch, head) blocks tile the output and each task's second GEMM wrote its block.
-    unsafe { out.assume_init() }
+    }
 }
 
 /// out = (x * cos + pair_swap(x) * sin) * scale, pairs (x0, x1) -> (-x1, x0).

@@ -3,9 +3,11 @@
 //! place, while it is the most recently written memory.
 
 use candle_core::{CpuStorage, CustomOp2, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
-use super::{contiguous_f32, gemm_f32, rows_per_task, simd, with_cpu_f32, GemmOutput, MatRef, OutPtr};
+use super::{
+    contiguous_f32, enabled, for_each_chunk_mut, for_each_range, gemm_f32, rows_per_task, simd, with_cpu_f32,
+    GemmOutput, Kernel, MatRef, OutPtr,
+};
 
 /// x W^T + bias + residual. x: [rows, in], weight: [out, in] (PyTorch layout), bias: [out],
 /// residual: [rows, out].
@@ -84,7 +86,7 @@ impl LinearOp {
             None => return Ok(None),
         };
         if let Some(b) = bias {
-            out.par_chunks_mut(rows_per_task(n) * n).for_each(|rows| {
+            for_each_chunk_mut(&mut out, rows_per_task(n) * n, |_, rows| {
                 for row in rows.chunks_exact_mut(n) {
                     row.iter_mut().zip(b).for_each(|(o, b)| *o += b);
                 }
@@ -113,8 +115,9 @@ impl CustomOp2 for LinearOp {
             // SAFETY: the GEMM wrote every element.
             let mut out = unsafe { out.assume_init() };
             let bias = bias.unwrap_or_else(|| vec![0.0; n]);
-            out.par_chunks_mut(rows_per_task(n) * n)
-                .for_each(|rows| simd::bias_gelu_in_place(rows, &bias));
+            for_each_chunk_mut(&mut out, rows_per_task(n) * n, |_, rows| {
+                simd::bias_gelu_in_place(rows, &bias)
+            });
             out
         } else {
             match self.prefill(rows, n, bias.as_deref())? {
@@ -134,10 +137,9 @@ impl CustomOp2 for LinearOp {
     }
 }
 
-/// Below this many multiply-adds a GEMM runs as one single-threaded GEMM per thread on its share of
-/// the rows: for small products the splitting and synchronisation inside a multi-threaded GEMM cost
-/// more than they save (docs/PERFORMANCE.md, "linear layers").
-const SPLIT_ROWS_BELOW_MACS: usize = 256 << 20;
+/// With the spin pool switched off (`SURGWAM_DISABLE_KERNELS=spin_pool`), products from this many
+/// multiply-adds use the GEMM's own rayon threading, smaller ones the row split on rayon.
+const RAYON_GEMM_FROM_MACS: usize = 256 << 20;
 
 /// dst[rows, n] (+)= x[rows, k] w[n, k]^T on candle's thread count.
 fn gemm_into(
@@ -154,8 +156,10 @@ fn gemm_into(
     }
     let threads = candle_core::utils::get_num_threads().max(1);
     let dst = OutPtr(dst);
-    if threads == 1 || rows < 2 * threads || rows * n * k >= SPLIT_ROWS_BELOW_MACS {
-        let parallelism = if threads > 1 {
+    let spin_pool = enabled(Kernel::SpinPool);
+    let own_threading = !spin_pool && rows * n * k >= RAYON_GEMM_FROM_MACS;
+    if threads == 1 || rows < 2 * threads || own_threading {
+        let parallelism = if threads > 1 && !spin_pool {
             gemm::Parallelism::Rayon(threads)
         } else {
             gemm::Parallelism::None
@@ -164,11 +168,14 @@ fn gemm_into(
         unsafe { gemm_rows(dst, accumulate, x, w, 0..rows, k, n, parallelism) };
         return Ok(());
     }
+    // One single-threaded GEMM per thread on its share of the rows.
     let share = rows.div_ceil(threads);
-    (0..threads).into_par_iter().for_each(|t| {
-        let r = (t * share).min(rows)..((t + 1) * share).min(rows);
-        // SAFETY: as above; the row ranges are disjoint.
-        unsafe { gemm_rows(dst, accumulate, x, w, r, k, n, gemm::Parallelism::None) };
+    for_each_range(threads, |ts| {
+        for t in ts {
+            let r = (t * share).min(rows)..((t + 1) * share).min(rows);
+            // SAFETY: as above; the row ranges are disjoint.
+            unsafe { gemm_rows(dst, accumulate, x, w, r, k, n, gemm::Parallelism::None) };
+        }
     });
     Ok(())
 }

@@ -30,6 +30,9 @@ pub enum Kernel {
     LayerNorm,
     /// Frozen linear weights stored [in, out] (see `layers::Linear::from_tensors`).
     WeightLayout,
+    /// The kernels' parallel loops, and every GEMM split by rows, on candle's spinning worker pool;
+    /// off: rayon, with the GEMM's own threading for large products.
+    SpinPool,
 }
 
 impl Kernel {
@@ -46,6 +49,7 @@ impl Kernel {
             Kernel::Linear => "linear",
             Kernel::LayerNorm => "layer_norm",
             Kernel::WeightLayout => "weight_layout",
+            Kernel::SpinPool => "spin_pool",
         }
     }
 }
@@ -87,7 +91,7 @@ pub fn transpose_2d(t: &Tensor) -> Result<Tensor> {
     let out = with_cpu_f32(&t, "transpose", |src| {
         let mut out = vec![0f32; r * c];
         // Each task owns TILE output rows (source columns j0..j0+TILE) and walks the source in tiles.
-        out.par_chunks_mut(TILE * r).enumerate().for_each(|(tile, dst)| {
+        for_each_chunk_mut(&mut out, TILE * r, |tile, dst| {
             let j0 = tile * TILE;
             let cols = dst.len() / r;
             for i0 in (0..r).step_by(TILE) {
@@ -217,6 +221,34 @@ unsafe fn gemm_f32(
     );
 }
 
+/// Runs `f` on the ranges of 0..n split across the threads. On candle's barrier pool, whose workers
+/// spin a while before they sleep: the many short parallel regions of a forward pass then start in
+/// microseconds, where rayon's sleeping workers take a wake-up each (docs/PERFORMANCE.md: this halved
+/// the tiny forecast). The calling thread takes a share, so no thread waits idle.
+fn for_each_range(n: usize, f: impl Fn(std::ops::Range<usize>) + Sync + Send) {
+    if enabled(Kernel::SpinPool) {
+        candle_core::utils::barrier_pool().execute_chunked(n, f);
+    } else {
+        let chunk = n.div_ceil(candle_core::utils::get_num_threads().max(1) * 8).max(1);
+        (0..n.div_ceil(chunk))
+            .into_par_iter()
+            .for_each(|c| f(c * chunk..((c + 1) * chunk).min(n)));
+    }
+}
+
+/// Runs `f(i, chunk)` on each `chunk`-element piece of `out` (the last may be shorter), in parallel.
+fn for_each_chunk_mut(out: &mut [f32], chunk: usize, f: impl Fn(usize, &mut [f32]) + Sync + Send) {
+    let (len, ptr) = (out.len(), OutPtr(out.as_mut_ptr()));
+    let chunk = chunk.max(1);
+    for_each_range(len.div_ceil(chunk), |range| {
+        for i in range {
+            let n = chunk.min(len - i * chunk);
+            // SAFETY: the pieces are disjoint and inside `out`, which outlives this call.
+            f(i, unsafe { std::slice::from_raw_parts_mut(ptr.at(i * chunk), n) });
+        }
+    });
+}
+
 /// Rows per parallel task of the row-wise kernels: about 64k elements, enough work to amortise a
 /// task and small enough to balance.
 fn rows_per_task(cols: usize) -> usize {
@@ -257,9 +289,9 @@ impl CustomOp3 for LayerNormOp {
         }
         let mut out = vec![0f32; x.len()];
         let chunk = rows_per_task(cols) * cols;
-        out.par_chunks_mut(chunk)
-            .zip(x.par_chunks(chunk))
-            .for_each(|(o, x)| simd::layer_norm_rows(o, x, w, b, self.eps));
+        for_each_chunk_mut(&mut out, chunk, |i, o| {
+            simd::layer_norm_rows(o, &x[i * chunk..i * chunk + o.len()], w, b, self.eps)
+        });
         Ok((CpuStorage::F32(out), xl.shape().clone()))
     }
 }
