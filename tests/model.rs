@@ -136,15 +136,8 @@ fn chunked_rollout_feeds_predictions_back() {
     let manual = LatentState::cat_steps(&[&first, &second]).unwrap();
     let d = max_abs_diff(&full.grids().unwrap(), &manual.grids().unwrap());
     assert!(d < 1e-5);
-    let dp = full
-        .points
-        .sub(&manual.points)
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert!(dp.to_scalar::<f32>().unwrap() < 1e-6);
+    let dp = max_abs_diff(&full.points, &manual.points);
+    assert!(dp < 1e-6);
 }
 
 fn assert_all_grads_nonzero(label: &str, vars: &VarMap, grads: &candle_core::backprop::GradStore) {
@@ -233,27 +226,10 @@ fn fused_inference_kernels_agree_with_differentiable_ones() {
         .forecast(&frames, &points, RolloutMode::Chunked, 6, true)
         .unwrap();
     assert!(a.latents.mid.track_op() && !b.latents.mid.track_op());
-    let d = a
-        .latents
-        .grids()
-        .unwrap()
-        .sub(&b.latents.grids().unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert!(d.to_scalar::<f32>().unwrap() < 1e-4, "latents differ by {d}");
-    let di = a
-        .frames
-        .unwrap()
-        .sub(&b.frames.unwrap())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap();
-    assert!(di.to_scalar::<f32>().unwrap() < 1e-4, "frames differ by {di}");
+    let d = max_abs_diff(&a.latents.grids().unwrap(), &b.latents.grids().unwrap());
+    assert!(d < 1e-4, "latents differ by {d}");
+    let di = max_abs_diff(&a.frames.unwrap(), &b.frames.unwrap());
+    assert!(di < 1e-4, "frames differ by {di}");
 }
 
 #[test]
@@ -276,16 +252,7 @@ fn bundle_round_trip_and_missing_predictor() {
     let b = loaded
         .forecast(&frames, &points, RolloutMode::Chunked, 3, false)
         .unwrap();
-    let d = a
-        .points()
-        .sub(b.points())
-        .unwrap()
-        .abs()
-        .unwrap()
-        .max_all()
-        .unwrap()
-        .to_scalar::<f32>()
-        .unwrap();
+    let d = max_abs_diff(a.points(), b.points());
     assert!(d < 1e-5);
     let err = loaded
         .forecast(&frames, &points, RolloutMode::Oneshot, 3, false)
@@ -310,16 +277,7 @@ fn random_models_are_seeded() {
             .grids()
             .unwrap()
     };
-    let diff = |x: &Tensor, y: &Tensor| {
-        x.sub(y)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap()
-    };
+    let diff = max_abs_diff;
     let (ra, rb, rc, rd) = (run(&a), run(&b), run(&c), run(&d));
     assert_eq!(diff(&ra, &rb), 0.0, "same seed, same weights");
     assert!(diff(&ra, &rc) < 1e-4, "frozen copy of the same weights");

@@ -129,19 +129,18 @@ impl Encoder {
     /// Returns (mid, last), each [batch, steps, tokens, hidden].
     pub fn encode_steps(&self, frames: &Tensor, rule: CausalRule) -> Result<(Tensor, Tensor)> {
         let (b, k, _, _, _) = frames.dims5()?;
-        let out = self.forward(&self.step_clips(frames, rule)?)?;
+        let all: Vec<usize> = (0..b * k).collect();
+        let out = self.forward(&self.step_clips(frames, rule, &all)?)?;
         let n = out.last.dim(1)?;
         let d = self.cfg.hidden_size;
         Ok((out.mid.reshape((b, k, n, d))?, out.last.reshape((b, k, n, d))?))
     }
 
-    /// The normalised clips of every step, [batch * steps, channels, tubelet, height, width], ready
-    /// for `forward`. frames: [batch, steps, channels, height, width] in RGB [0, 1].
-    pub fn step_clips(&self, frames: &Tensor, rule: CausalRule) -> Result<Tensor> {
-        let (b, k, c, h, w) = frames.dims5()?;
-        let clips = causal_step_clips(&self.normalize(frames)?, rule, self.cfg.tubelet_size)?;
-        let kt = clips.dim(3)?;
-        clips.reshape((b * k, c, kt, h, w))
+    /// The normalised clips of the given steps (flat index batch * steps + step), [steps, channels,
+    /// tubelet, height, width], ready for `forward`. frames: [batch, steps, channels, height, width]
+    /// in RGB [0, 1].
+    pub fn step_clips(&self, frames: &Tensor, rule: CausalRule, steps: &[usize]) -> Result<Tensor> {
+        causal_step_clips(&self.normalize(frames)?, rule, self.cfg.tubelet_size, steps)
     }
 
     /// RGB in [0, 1] -> (x - mean) / std, on the channel dim (dim 2 of [batch, steps, c, h, w]).
@@ -153,18 +152,24 @@ impl Encoder {
     }
 }
 
-/// Builds the per-step clips of `Encoder::encode_steps`: [b, k, c, h, w] -> [b, k, c, tubelet, h, w],
-/// clip t holding the frames `rule.clip_frames(t)`.
-pub fn causal_step_clips(frames: &Tensor, rule: CausalRule, tubelet: usize) -> Result<Tensor> {
-    let k = frames.dim(1)?;
-    let per_step: Vec<Vec<usize>> = (0..k).map(|t| rule.clip_frames(t, tubelet)).collect();
-    let parts = (0..per_step[0].len())
+/// The clips of the given steps of `frames` [b, k, c, h, w], each step named by its flat index
+/// batch * k + t: [steps, c, tubelet, h, w], clip t holding the frames `rule.clip_frames(t)`.
+pub fn causal_step_clips(frames: &Tensor, rule: CausalRule, tubelet: usize, steps: &[usize]) -> Result<Tensor> {
+    let (b, k, c, h, w) = frames.dims5()?;
+    if let Some(bad) = steps.iter().find(|&&s| s >= b * k) {
+        candle_core::bail!("step {bad} is beyond {b} x {k} history steps");
+    }
+    let flat = frames.reshape((b * k, c, h, w))?;
+    let parts = (0..rule.clip_frames(0, tubelet).len())
         .map(|slot| {
-            let idx: Vec<u32> = per_step.iter().map(|f| f[slot] as u32).collect();
-            frames.index_select(&Tensor::new(idx.as_slice(), frames.device())?, 1)
+            let idx: Vec<u32> = steps
+                .iter()
+                .map(|&s| ((s / k) * k + rule.clip_frames(s % k, tubelet)[slot]) as u32)
+                .collect();
+            flat.index_select(&Tensor::new(idx.as_slice(), frames.device())?, 0)
         })
         .collect::<Result<Vec<_>>>()?;
-    Tensor::stack(&parts, 3)
+    Tensor::stack(&parts, 2)
 }
 
 /// The V-JEPA 2 3D RoPE tables for a (time, rows, columns) token grid, tokens ordered t, row, col.
@@ -292,8 +297,11 @@ mod tests {
             .unwrap()
             .reshape((1, 3, 1, 1, 1))
             .unwrap();
-        let clips = causal_step_clips(&f, CausalRule::PreviousAndCurrent, 2).unwrap();
+        let clips = causal_step_clips(&f, CausalRule::PreviousAndCurrent, 2, &[0, 1, 2]).unwrap();
         let v: Vec<f32> = clips.flatten_all().unwrap().to_vec1().unwrap();
         assert_eq!(v, vec![0., 0., 0., 1., 1., 2.]);
+        let some = causal_step_clips(&f, CausalRule::PreviousAndCurrent, 2, &[2]).unwrap();
+        assert_eq!(some.flatten_all().unwrap().to_vec1::<f32>().unwrap(), vec![1., 2.]);
+        assert!(causal_step_clips(&f, CausalRule::PreviousAndCurrent, 2, &[3]).is_err());
     }
 }

@@ -348,6 +348,12 @@ mod tests {
         let (dim, heads, n) = (48, 3, 21);
         Attention::new(dim, heads, true, vb.pp("a")).unwrap();
         Mlp::new(dim, 80, dim, vb.pp("m")).unwrap();
+        // Biases and norm gains start constant; redraw them so that the kernels' epilogues matter.
+        for (name, var) in vars.data().lock().unwrap().iter() {
+            if name.ends_with("bias") || name.ends_with("weight") && var.rank() == 1 {
+                var.set(&Tensor::randn(0f32, 0.5, var.shape(), &dev).unwrap()).unwrap();
+            }
+        }
         let frozen = crate::model::init::frozen_var_builder(&vars, &dev);
         let attn = Attention::new(dim, heads, true, frozen.pp("a")).unwrap();
         let mlp = Mlp::new(dim, 80, dim, frozen.pp("m")).unwrap();
@@ -370,13 +376,21 @@ mod tests {
         let composed = candle_nn::ops::layer_norm_slow(&shifted, &w, &b, 1e-6).unwrap();
         let d = max_diff(&fused, &composed);
         assert!(d < 2e-5, "layer norm differs by {d}");
+        // The reference uses candle's matmul, not the linear kernels under test.
+        let candle_linear = |l: &Linear, x: &Tensor| {
+            x.broadcast_matmul(&l.weight.t().unwrap())
+                .unwrap()
+                .broadcast_add(l.bias.as_ref().unwrap())
+                .unwrap()
+        };
+        let hidden = candle_linear(&mlp.fc1, &x).gelu_erf().unwrap();
         let fused = mlp.forward(&x).unwrap();
-        let composed = mlp
-            .fc2
-            .forward(&mlp.fc1.forward(&x).unwrap().gelu_erf().unwrap())
-            .unwrap();
+        let composed = candle_linear(&mlp.fc2, &hidden);
         let d = max_diff(&fused, &composed);
         assert!(d < 1e-5, "mlp differs by {d}");
+        let fused = mlp.forward_residual(&x, Some(&shifted)).unwrap();
+        let d = max_diff(&fused, &(composed + &shifted).unwrap());
+        assert!(d < 1e-4, "mlp + residual differs by {d}");
     }
 
     #[test]

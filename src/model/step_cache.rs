@@ -104,7 +104,7 @@ impl WorldModel {
         let mut steps: Vec<Option<(Tensor, Tensor)>> = Vec::with_capacity(b * k);
         let mut keys = Vec::with_capacity(b * k);
         // Misses by key, so that a clip repeated within the batch is encoded once.
-        let mut missing: Vec<(Key, u32)> = Vec::new();
+        let mut missing: Vec<(Key, usize)> = Vec::new();
         for i in 0..b {
             for t in 0..k {
                 let mut h = Sha256::new();
@@ -114,7 +114,7 @@ impl WorldModel {
                 let key: Key = h.finalize().into();
                 let hit = cache.get(&key);
                 if hit.is_none() && !missing.iter().any(|(m, _)| *m == key) {
-                    missing.push((key, (i * k + t) as u32));
+                    missing.push((key, i * k + t));
                 }
                 steps.push(hit);
                 keys.push(key);
@@ -125,10 +125,8 @@ impl WorldModel {
             reused: b * k - missing.len(),
         };
         if !missing.is_empty() {
-            let clips = self.encoder.step_clips(frames, rule)?; // [b * k, c, kt, h, w]
-            let rows: Vec<u32> = missing.iter().map(|(_, r)| *r).collect();
-            let rows = Tensor::new(rows.as_slice(), frames.device())?;
-            let out = self.encoder.forward(&clips.index_select(&rows, 0)?.contiguous()?)?;
+            let rows: Vec<usize> = missing.iter().map(|(_, r)| *r as usize).collect();
+            let out = self.encoder.forward(&self.encoder.step_clips(frames, rule, &rows)?)?;
             let mut fresh = HashMap::new();
             for (j, (key, _)) in missing.iter().enumerate() {
                 let (mid, last) = (out.mid.get(j)?, out.last.get(j)?);
@@ -159,15 +157,16 @@ impl WorldModel {
     }
 }
 
-/// SHA-256 of each frame's f32 pixels, [batch * steps].
+/// SHA-256 of each frame's f32 pixels, [batch * steps], read in place.
 fn frame_hashes(frames: &Tensor) -> Result<Vec<Key>> {
     let (b, k, c, h, w) = frames.dims5()?;
-    let data = frames
-        .to_dtype(candle_core::DType::F32)?
-        .flatten_all()?
-        .to_vec1::<f32>()?;
+    let frames = frames.to_dtype(candle_core::DType::F32)?.contiguous()?;
     let per = c * h * w;
-    Ok((0..b * k)
-        .map(|f| Sha256::digest(bytemuck::cast_slice::<f32, u8>(&data[f * per..(f + 1) * per])).into())
-        .collect())
+    super::kernels::with_cpu_f32(&frames, "frame hashes", |data| {
+        Ok(data
+            .chunks_exact(per)
+            .take(b * k)
+            .map(|f| Sha256::digest(bytemuck::cast_slice::<f32, u8>(f)).into())
+            .collect())
+    })
 }

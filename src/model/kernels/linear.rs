@@ -82,8 +82,7 @@ impl LinearOp {
                 }
                 with_cpu_f32(r, "linear residual", |r| Ok(r.to_vec()))?
             }
-            None if bias.is_some() => vec![0f32; rows * n],
-            None => return Ok(None),
+            None => return Ok(bias.map(|b| b.repeat(rows))),
         };
         if let Some(b) = bias {
             for_each_chunk_mut(&mut out, rows_per_task(n) * n, |_, rows| {

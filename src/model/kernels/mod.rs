@@ -120,8 +120,9 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
     }
 }
 
-/// The f32 CPU data of a contiguous tensor, for ops that take more inputs than CustomOp3 carries.
-fn with_cpu_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<T>) -> Result<T> {
+/// The f32 CPU data of a contiguous tensor, without a copy (ops that take more inputs than CustomOp3
+/// carries; the step cache's hashes).
+pub(crate) fn with_cpu_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<T>) -> Result<T> {
     let (storage, layout) = t.storage_and_layout();
     match &*storage {
         candle_core::Storage::Cpu(s) => f(contiguous_f32(s, layout, what)?),
