@@ -125,7 +125,7 @@ impl WorldModel {
             reused: b * k - missing.len(),
         };
         if !missing.is_empty() {
-            let rows: Vec<usize> = missing.iter().map(|(_, r)| *r as usize).collect();
+            let rows: Vec<usize> = missing.iter().map(|(_, r)| *r).collect();
             let out = self.encoder.forward(&self.encoder.step_clips(frames, rule, &rows)?)?;
             let mut fresh = HashMap::new();
             for (j, (key, _)) in missing.iter().enumerate() {
