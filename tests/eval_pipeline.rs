@@ -6,13 +6,14 @@ use std::sync::{Mutex, OnceLock};
 
 use clap::Parser;
 use serde_json::Value;
+use surgwam::data::baselines::NeighbourBaseline;
 use surgwam::data::layout::{HISTORY, TARGETS};
 use surgwam::data::synth::{self, SynthConfig};
 use surgwam::data::{Dataset, Split};
 use surgwam::eval::cli::EvalArgs;
-use surgwam::eval::run::{evaluate, load_original, LPIPS_UNAVAILABLE};
+use surgwam::eval::run::{evaluate, fit_neighbours, load_original, LPIPS_UNAVAILABLE};
 use surgwam::eval::{outputs, table, ImageF32, SEGMENTS};
-use surgwam::model::{ModelConfig, WorldModel};
+use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
 
 const LPIPS_FIXTURE: &str = "tests/fixtures/metrics/lpips_alex_random.safetensors";
 
@@ -23,6 +24,8 @@ struct Fixture {
     full: PathBuf,
     /// No predictor_oneshot.safetensors.
     chunked_only: PathBuf,
+    /// No predictor_chunked.safetensors.
+    oneshot_only: PathBuf,
 }
 
 static HEAVY: Mutex<()> = Mutex::new(());
@@ -47,13 +50,23 @@ fn fixture() -> &'static Fixture {
         synth::generate(&cfg, &data).unwrap();
         let mcfg = ModelConfig::tiny();
         let (_, vars) = WorldModel::random(&mcfg, &candle_core::Device::Cpu).unwrap();
-        let (full, chunked_only) = (root.join("bundle"), root.join("bundle-chunked"));
-        for (dir, oneshot) in [(&full, true), (&chunked_only, false)] {
+        let (full, chunked_only, oneshot_only) = (
+            root.join("bundle"),
+            root.join("bundle-chunked"),
+            root.join("bundle-oneshot"),
+        );
+        for (dir, chunked, oneshot) in [
+            (&full, true, true),
+            (&chunked_only, true, false),
+            (&oneshot_only, false, true),
+        ] {
             std::fs::create_dir_all(dir).unwrap();
             std::fs::write(dir.join("config.toml"), mcfg.to_toml_string().unwrap()).unwrap();
             vars.encoder.save(dir.join("encoder.safetensors")).unwrap();
             vars.decoder.save(dir.join("decoder.safetensors")).unwrap();
-            vars.chunked.save(dir.join("predictor_chunked.safetensors")).unwrap();
+            if chunked {
+                vars.chunked.save(dir.join("predictor_chunked.safetensors")).unwrap();
+            }
             if oneshot {
                 vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
             }
@@ -63,6 +76,7 @@ fn fixture() -> &'static Fixture {
             data,
             full,
             chunked_only,
+            oneshot_only,
         }
     })
 }
@@ -74,13 +88,21 @@ struct Run {
 }
 
 fn eval_run(name: &str, bundle: &Path, extra: &[&str]) -> Run {
+    eval_run_on(name, &fixture().data, bundle, extra)
+}
+
+/// `eval_run` on another dataset root; `--split test` unless `extra` names a split.
+fn eval_run_on(name: &str, data: &Path, bundle: &Path, extra: &[&str]) -> Run {
     let _g = HEAVY.lock().unwrap_or_else(|e| e.into_inner());
     let f = fixture();
     let out = f.root.join(name);
-    let mut argv: Vec<String> = ["eval", "--data", f.data.to_str().unwrap(), "--split", "test", "--quiet"]
+    let mut argv: Vec<String> = ["eval", "--data", data.to_str().unwrap(), "--quiet"]
         .iter()
         .map(|s| s.to_string())
         .collect();
+    if !extra.contains(&"--split") {
+        argv.extend(["--split".into(), "test".into()]);
+    }
     argv.extend(["--weights".into(), bundle.display().to_string()]);
     argv.extend(["--out".into(), out.display().to_string()]);
     argv.extend(extra.iter().map(|s| s.to_string()));
@@ -140,11 +162,12 @@ fn num(v: &Value, path: &[&str]) -> f64 {
     x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
 }
 
-const ROWS: [&str; 6] = [
+const ROWS: [&str; 7] = [
     "Chunked rollout",
     "Direct one-shot prediction",
     "Constant velocity (clipped)",
     "Copy last point",
+    "Nearest neighbour (k=",
     "Last observed frame",
     "Decoded last latent",
 ];
@@ -267,7 +290,7 @@ fn table_has_the_rows_and_segments_of_table_1() {
         let cells: Vec<&str> = line.split_whitespace().collect();
         let n = cells.len();
         assert!(cells.contains(&SEGMENTS[seg].label), "row {i}: {line}");
-        let (images, traj) = (row != 2 && row != 3, row < 4);
+        let (images, traj) = (!(2..=4).contains(&row), row < 5);
         let lpips = if images { "unavailable" } else { "—" };
         assert_eq!(cells[n - 3], lpips, "LPIPS without weights: {line}");
         for (c, has) in [(n - 5, images), (n - 4, images), (n - 2, traj), (n - 1, traj)] {
@@ -371,7 +394,7 @@ fn lpips_is_a_number_with_fixture_weights_and_missing_predictor_is_reported() {
         let cells: Vec<&str> = line.split_whitespace().collect();
         let lpips = cells[cells.len() - 3];
         match i / SEGMENTS.len() {
-            0 | 4 | 5 => assert!(lpips.parse::<f64>().unwrap() > 0.0, "{line}"),
+            0 | 5 | 6 => assert!(lpips.parse::<f64>().unwrap() > 0.0, "{line}"),
             1 => assert!(cells[cells.len() - 5..].iter().all(|c| *c == "unavailable"), "{line}"),
             _ => assert_eq!(lpips, "—", "{line}"),
         }
@@ -426,7 +449,7 @@ fn cached_latents_give_the_same_forecasts() {
         .starts_with(cache.to_str().unwrap()));
     assert_eq!(
         r.results["rows"].as_array().unwrap().len(),
-        5,
+        6,
         "oneshot was not requested"
     );
     assert!(!r.out.join("figure_qualitative.png").exists());
@@ -448,4 +471,425 @@ fn cached_latents_give_the_same_forecasts() {
             }
         }
     }
+}
+
+fn predictions(run: &Run) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(run.out.join("predictions.json")).unwrap()).unwrap()
+}
+
+fn points_of(v: &Value) -> Vec<[f64; 2]> {
+    v.as_array()
+        .unwrap_or_else(|| panic!("not a point list: {v}"))
+        .iter()
+        .map(|p| [p[0].as_f64().unwrap(), p[1].as_f64().unwrap()])
+        .collect()
+}
+
+fn row_keys(results: &Value) -> Vec<String> {
+    results["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["key"].as_str().unwrap().to_string())
+        .collect()
+}
+
+fn row_entry<'a>(results: &'a Value, key: &str) -> &'a Value {
+    results["rows"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|r| r["key"] == key)
+        .unwrap_or_else(|| panic!("no row {key}"))
+}
+
+/// The train split's normalised histories and futures, from the annotations.
+type Paths = Vec<Vec<[f64; 2]>>;
+
+fn train_points() -> (Paths, Paths) {
+    let train = Dataset::open(&fixture().data, Split::Train, ModelConfig::tiny().encoder.image_size).unwrap();
+    assert!(!train.is_empty(), "the synthetic train split is empty");
+    train
+        .clips()
+        .iter()
+        .map(|c| {
+            let n = c.points_norm();
+            (n[..HISTORY].to_vec(), n[HISTORY..].to_vec())
+        })
+        .unzip()
+}
+
+fn clip01(p: [f64; 2]) -> [f64; 2] {
+    [p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)]
+}
+
+#[test]
+fn nearest_neighbour_row_is_the_train_split_fit() {
+    let r = default_run();
+    let ds = test_split();
+    let (hist, fut) = train_points();
+    let nb = NeighbourBaseline::fit(&hist, &fut, 8).unwrap();
+    let k = 8.min(hist.len());
+    let key = "nearest_neighbour";
+    assert!(key.contains("neighbour"));
+    let row = row_entry(&r.results, key);
+    assert_eq!(row["status"], "ok", "{row}");
+    assert_eq!(row["name"], format!("Nearest neighbour (k={k}, train split)"));
+    assert_eq!(
+        (row["images"].as_bool(), row["trajectory"].as_bool()),
+        (Some(false), Some(true))
+    );
+    assert_eq!(
+        num(&r.results, &["definitions", "nearest_neighbour", "train_clips"]) as usize,
+        hist.len()
+    );
+    let preds = predictions(r);
+    let mut moved = 0.0f64;
+    let mut ade = Vec::new();
+    for (i, c) in ds.clips().iter().enumerate() {
+        let p = &preds["clips"][i]["predictions"][key];
+        let got = points_of(&p["points_norm"]);
+        let norm = c.points_norm();
+        let want: Vec<[f64; 2]> = nb.predict(&norm[..HISTORY]).unwrap().into_iter().map(clip01).collect();
+        assert_eq!(got.len(), TARGETS);
+        for (g, w) in got.iter().zip(&want) {
+            assert!(dist(*g, *w) < 1e-12, "clip {i}: {g:?} vs {w:?}");
+            moved = moved.max(dist(*g, norm[HISTORY - 1]));
+        }
+        let px = points_of(&p["points_px"]);
+        let (w, h) = (c.original_size.0 as f64, c.original_size.1 as f64);
+        for (a, b) in px.iter().zip(&got) {
+            assert!(dist(*a, [b[0] * w, b[1] * h]) < 1e-9);
+        }
+        let seg = SEGMENTS[4];
+        ade.push(mean(
+            (seg.first..=seg.last).map(|s| dist(px[s - 1], c.points_px[HISTORY - 1 + s])),
+        ));
+    }
+    assert!(moved > 1e-4, "the neighbour forecast is copy-last");
+    let g = num(&r.results, &["segments", key, SEGMENTS[4].label, "ade_px"]);
+    let want = mean(ade.into_iter());
+    assert!((g - want).abs() <= 1e-9 * want.max(1.0), "{g} vs {want}");
+    assert!(
+        r.results["segments"][key]["t+1:3"].get("psnr").is_none(),
+        "an image metric on a trajectory row"
+    );
+    assert!(r.text.contains("fitted on the"), "{}", r.text);
+}
+
+/// A dataset root with the fixture's clips and only the test manifest (and `train.jsonl` if given).
+fn root_without_train(name: &str, train: Option<&str>) -> PathBuf {
+    let f = fixture();
+    let root = f.root.join(name);
+    std::fs::remove_dir_all(&root).ok();
+    std::fs::create_dir_all(root.join("manifests")).unwrap();
+    for e in std::fs::read_dir(&f.data).unwrap() {
+        let e = e.unwrap();
+        if e.file_name() != "manifests" {
+            std::os::unix::fs::symlink(e.path(), root.join(e.file_name())).unwrap();
+        }
+    }
+    std::fs::copy(f.data.join("manifests/test.jsonl"), root.join("manifests/test.jsonl")).unwrap();
+    if let Some(text) = train {
+        std::fs::write(root.join("manifests/train.jsonl"), text).unwrap();
+    }
+    root
+}
+
+#[test]
+fn neighbour_row_is_unavailable_without_train_clips() {
+    let size = ModelConfig::tiny().encoder.image_size;
+    let missing = root_without_train("data-no-train", None);
+    let err = fit_neighbours(&missing, 8, size).err().expect("no train manifest");
+    assert!(
+        err.contains("cannot read the train split") && err.contains("train.jsonl"),
+        "{err}"
+    );
+    let empty = root_without_train("data-empty-train", Some(""));
+    let err = fit_neighbours(&empty, 8, size).err().expect("empty train manifest");
+    assert!(err.contains("has no clips"), "{err}");
+    assert_eq!(
+        fit_neighbours(&fixture().data, 8, size).unwrap().baseline.len(),
+        train_points().0.len()
+    );
+
+    let r = eval_run_on(
+        "no-train",
+        &missing,
+        &fixture().full,
+        &[
+            "--max-clips",
+            "1",
+            "--modes",
+            "chunked",
+            "--figure-clips",
+            "0",
+            "--no-lpips",
+        ],
+    );
+    let row = row_entry(&r.results, "nearest_neighbour");
+    assert_eq!(row["status"], "unavailable");
+    assert!(row["reason"].as_str().unwrap().contains("train.jsonl"), "{row}");
+    assert!(r.results["segments"]["nearest_neighbour"]["t+1:3"]["ade_px"].is_null());
+    assert!(
+        r.text
+            .contains("Nearest neighbour (k=8, train split): unavailable (cannot read the train split"),
+        "{}",
+        r.text
+    );
+    let preds = predictions(&r);
+    assert!(preds["clips"][0]["predictions"]["nearest_neighbour"]["unavailable"].is_string());
+    // The other rows are unaffected.
+    assert!(num(&r.results, &["segments", "copy_last", "t+1:3", "ade_px"]).is_finite());
+}
+
+#[test]
+fn neighbour_leaves_an_evaluated_train_clip_out_of_its_own_neighbours() {
+    let r = eval_run(
+        "train-split",
+        &fixture().full,
+        &[
+            "--split",
+            "train",
+            "--max-clips",
+            "1",
+            "--modes",
+            "chunked",
+            "--figure-clips",
+            "0",
+            "--no-lpips",
+            "--neighbours",
+            "1",
+        ],
+    );
+    let (hist, fut) = train_points();
+    assert!(hist.len() >= 2, "need two train clips");
+    let nb = NeighbourBaseline::fit(&hist, &fut, 1).unwrap();
+    let got = points_of(&predictions(&r)["clips"][0]["predictions"]["nearest_neighbour"]["points_norm"]);
+    let want: Vec<_> = nb
+        .predict_excluding(&hist[0], Some(0))
+        .unwrap()
+        .into_iter()
+        .map(clip01)
+        .collect();
+    for (g, w) in got.iter().zip(&want) {
+        assert!(dist(*g, *w) < 1e-12, "{g:?} vs {w:?}");
+    }
+    // With itself among the candidates, k = 1 would return the clip's own future.
+    let own = nb.predict(&hist[0]).unwrap();
+    assert!(own.iter().zip(&fut[0]).all(|(a, b)| dist(*a, *b) < 1e-12));
+    assert!(
+        got.iter().zip(&fut[0]).any(|(a, b)| dist(*a, *b) > 1e-6),
+        "the clip was its own neighbour"
+    );
+    assert_eq!(
+        num(&r.results, &["definitions", "nearest_neighbour", "left_out_own_clip"]),
+        1.0
+    );
+    assert!(r.text.contains("left out of their own neighbours"), "{}", r.text);
+}
+
+const DIAGNOSIS_KEYS: [&str; 10] = [
+    "chunked",
+    "chunked_teacher_forced",
+    "chunked_true_points",
+    "chunked_true_latents",
+    "decoder_ceiling",
+    "constant_velocity",
+    "copy_last",
+    "nearest_neighbour",
+    "last_frame",
+    "decoded_last_latent",
+];
+
+const DIAGNOSE_ARGS: [&str; 9] = [
+    "--diagnose",
+    "--max-clips",
+    "2",
+    "--modes",
+    "chunked",
+    "--figure-clips",
+    "0",
+    "--neighbours",
+    "3",
+];
+
+fn diagnose_run() -> &'static Run {
+    static R: OnceLock<Run> = OnceLock::new();
+    R.get_or_init(|| {
+        let mut a = DIAGNOSE_ARGS.to_vec();
+        a.push("--no-lpips");
+        eval_run("diagnose", &fixture().full, &a)
+    })
+}
+
+#[test]
+fn diagnosis_rows_are_listed_and_teacher_forcing_is_forwards_on_true_windows() {
+    let r = diagnose_run();
+    assert_eq!(row_keys(&r.results), DIAGNOSIS_KEYS);
+    assert_eq!(r.results["definitions"]["diagnose"], true);
+    let k = 3.min(train_points().0.len());
+    for name in [
+        "Chunked, teacher forced",
+        "Chunked, true points fed back",
+        "Chunked, true latents fed back",
+        "Decoder ceiling",
+        &format!("Nearest neighbour (k={k}, train split)"),
+    ] {
+        assert!(
+            table1_lines(&r.text).iter().any(|l| l.starts_with(name)),
+            "{name}:\n{}",
+            r.text
+        );
+    }
+    let md = std::fs::read_to_string(r.out.join("table.md")).unwrap();
+    assert!(md.contains("| Chunked, teacher forced | t+1:3 |") && md.contains("| Decoder ceiling | t+1:3 |"));
+    let ceiling = row_entry(&r.results, "decoder_ceiling");
+    assert_eq!(
+        (ceiling["images"].as_bool(), ceiling["trajectory"].as_bool()),
+        (Some(true), Some(false))
+    );
+    assert!(r.results["segments"]["decoder_ceiling"]["t+1:3"]
+        .get("ade_px")
+        .is_none());
+    for key in ["chunked_teacher_forced", "chunked_true_points", "chunked_true_latents"] {
+        assert_eq!(row_entry(&r.results, key)["status"], "ok");
+        assert!(num(&r.results, &["horizons", key, "h15", "ade_px"]).is_finite());
+        assert!(num(&r.results, &["horizons", key, "h15", "psnr"]).is_finite());
+    }
+    let csv = std::fs::read_to_string(r.out.join("results.csv")).unwrap();
+    assert!(csv.contains("\nchunked_true_latents,h5,fde_px,") && csv.contains("\ndecoder_ceiling,h15,ssim,"));
+
+    // Independently: the model, the clips' 20 steps encoded by the causal rule (as the latent cache does).
+    let dev = candle_core::Device::Cpu;
+    let model = WorldModel::load(&fixture().full, None, &dev).unwrap();
+    let p = model.predictor(RolloutMode::Chunked).unwrap();
+    let ds = test_split();
+    let preds = predictions(r);
+    let c = model.cfg.rollout.chunk;
+    let mut ceiling_psnr = [vec![], vec![]];
+    for i in 0..2 {
+        let s = ds.get(i).unwrap();
+        let truth = model
+            .encode_history(&s.frames.unsqueeze(0).unwrap(), &s.points_norm.unsqueeze(0).unwrap())
+            .unwrap();
+        let pr = &preds["clips"][i]["predictions"];
+        let tf = points_of(&pr["chunked_teacher_forced"]["points_norm"]);
+        for j in 0..TARGETS / c {
+            let want: Vec<Vec<f32>> = p
+                .forward(&truth.narrow_steps(j * c, HISTORY).unwrap())
+                .unwrap()
+                .points
+                .get(0)
+                .unwrap()
+                .to_vec2()
+                .unwrap();
+            for (s, w) in want.iter().enumerate() {
+                let g = tf[j * c + s];
+                assert!(
+                    dist(g, [w[0] as f64, w[1] as f64]) < 1e-4,
+                    "clip {i} chunk {j}: {g:?} vs {w:?}"
+                );
+            }
+        }
+        // The first chunk sees only the history: every feedback row starts as the chunked rollout does.
+        let closed = points_of(&pr["chunked"]["points_norm"]);
+        for key in ["chunked_teacher_forced", "chunked_true_points", "chunked_true_latents"] {
+            let got = points_of(&pr[key]["points_norm"]);
+            assert!(got[..c].iter().zip(&closed).all(|(a, b)| dist(*a, *b) < 1e-12), "{key}");
+            assert!(
+                got[c..].iter().zip(&closed[c..]).any(|(a, b)| dist(*a, *b) > 1e-6),
+                "{key} equals the closed loop after the first chunk"
+            );
+            assert_eq!(pr[key]["frames"].as_array().unwrap().len(), TARGETS);
+        }
+        let frames = pr["decoder_ceiling"]["frames"].as_array().unwrap();
+        assert_eq!(frames.len(), TARGETS);
+        assert!(r.out.join(frames[0].as_str().unwrap()).is_file());
+        assert!(pr["decoder_ceiling"].get("points_norm").is_none());
+        // Decoder ceiling: decode of the true future latents against the true frames.
+        let dec = model
+            .decode(&truth.narrow_steps(HISTORY, TARGETS).unwrap())
+            .unwrap()
+            .get(0)
+            .unwrap();
+        for (n, seg) in [SEGMENTS[0], SEGMENTS[4]].iter().enumerate() {
+            ceiling_psnr[n].push(mean((seg.first..=seg.last).map(|k| {
+                psnr_f64(
+                    &image_of(&dec.get(k - 1).unwrap()),
+                    &image_of(&s.frames.get(HISTORY - 1 + k).unwrap()),
+                )
+            })));
+        }
+    }
+    for (n, seg) in [SEGMENTS[0], SEGMENTS[4]].iter().enumerate() {
+        let want = mean(ceiling_psnr[n].iter().copied());
+        let g = num(&r.results, &["segments", "decoder_ceiling", seg.label, "psnr"]);
+        assert!(
+            (g - want).abs() < 1e-3,
+            "decoder ceiling PSNR {}: {g} vs {want}",
+            seg.label
+        );
+    }
+}
+
+#[test]
+fn diagnosis_rows_from_the_cache_match_the_encoded_ones() {
+    let base = diagnose_run();
+    let cache = fixture().root.join("cache");
+    let mut a = DIAGNOSE_ARGS.to_vec();
+    a.extend(["--no-lpips", "--cache", cache.to_str().unwrap()]);
+    let r = eval_run("diagnose-cached", &fixture().full, &a);
+    assert_eq!(row_keys(&r.results), DIAGNOSIS_KEYS);
+    let (pa, pb) = (predictions(base), predictions(&r));
+    for i in 0..2 {
+        for key in ["chunked_teacher_forced", "chunked_true_points", "chunked_true_latents"] {
+            let a = points_of(&pa["clips"][i]["predictions"][key]["points_norm"]);
+            let b = points_of(&pb["clips"][i]["predictions"][key]["points_norm"]);
+            assert!(a.iter().zip(&b).all(|(x, y)| dist(*x, *y) < 1e-4), "clip {i} {key}");
+        }
+    }
+    for seg in ["t+1:3", "t+13:15"] {
+        let (x, y) = (
+            num(&base.results, &["segments", "decoder_ceiling", seg, "psnr"]),
+            num(&r.results, &["segments", "decoder_ceiling", seg, "psnr"]),
+        );
+        assert!((x - y).abs() < 1e-3, "{seg}: {x} vs {y}");
+    }
+}
+
+#[test]
+fn diagnosis_rows_are_unavailable_without_a_chunked_predictor() {
+    let r = eval_run(
+        "diagnose-oneshot",
+        &fixture().oneshot_only,
+        &[
+            "--diagnose",
+            "--max-clips",
+            "1",
+            "--modes",
+            "oneshot",
+            "--figure-clips",
+            "0",
+            "--no-lpips",
+        ],
+    );
+    let why = "the bundle has no predictor_chunked.safetensors";
+    for (key, name) in [
+        ("chunked_teacher_forced", "Chunked, teacher forced"),
+        ("chunked_true_points", "Chunked, true points fed back"),
+        ("chunked_true_latents", "Chunked, true latents fed back"),
+    ] {
+        let row = row_entry(&r.results, key);
+        assert_eq!(
+            (row["status"].as_str(), row["reason"].as_str()),
+            (Some("unavailable"), Some(why))
+        );
+        assert!(r.text.contains(&format!("{name}: unavailable ({why})")), "{}", r.text);
+        assert!(r.results["segments"][key]["t+1:3"]["psnr"].is_null());
+    }
+    // The ceiling needs only the encoder and the decoder.
+    assert_eq!(row_entry(&r.results, "decoder_ceiling")["status"], "ok");
+    assert!(num(&r.results, &["segments", "decoder_ceiling", "t+1:3", "psnr"]).is_finite());
+    assert!(num(&r.results, &["segments", "oneshot", "t+1:3", "psnr"]).is_finite());
 }

@@ -93,6 +93,18 @@ def block(w, prefix, x, heads, eps, rope=None, sdpa=True):
     return x + mlp(w, prefix + ".mlp", layer_norm(w, prefix + ".norm2", x, eps))
 
 
+def blend_matrix(grid, patch, overlap):
+    """[grid patch, grid painted]: where pixel u of token i's painted patch lands, with its weight."""
+    painted, side = patch + 2 * overlap, grid * patch
+    s = torch.zeros(side, grid * painted, dtype=torch.float64)
+    for i in range(grid):
+        for u in range(painted):
+            y = i * patch + u - overlap
+            if 0 <= y < side:
+                s[y, i * painted + u] = min((u + 0.5) / (2 * overlap), (painted - u - 0.5) / (2 * overlap), 1.0)
+    return (s / s.sum(1, keepdim=True)).float()
+
+
 class Model:
     def __init__(self, bundle: Path, sdpa: bool = True):
         self.cfg = tomllib.loads((bundle / "config.toml").read_text())
@@ -165,7 +177,15 @@ class Model:
         p_last = points[:, k - 1 : k]
         vel = p_last - points[:, k - 2 : k - 1]
         pooled = layer_norm(w, "traj_head.norm", steps_repr.mean(2), eps)
-        head_in = torch.cat([pooled, p_last.expand(b, s, 2), vel.expand(b, s, 2)], 2)
+        feats_kind = p.get("traj_head_features", "raw")
+        if feats_kind == "scaled":
+            head = torch.cat([2.0 * p_last - 1.0, vel * p["traj_velocity_scale"]], 2)
+        elif feats_kind == "history":
+            steps_v = (points[:, 1:] - points[:, :-1]) * p["traj_velocity_scale"]
+            head = torch.cat([2.0 * p_last - 1.0, steps_v.reshape(b, 1, -1)], 2)
+        else:
+            head = torch.cat([p_last, vel], 2)
+        head_in = torch.cat([pooled, head.expand(b, s, head.shape[2])], 2)
         j = torch.arange(1, s + 1, dtype=points.dtype).view(1, s, 1)
         pts = p_last + vel * j + mlp(w, "traj_head.mlp", head_in)
         return grids[..., :de], grids[..., de:], pts
@@ -192,7 +212,15 @@ class Model:
         patches = linear(w, "to_pixels", layer_norm(w, "norm", x, dc["layer_norm_eps"]))
         f, p = grids.shape[0], self.e["patch_size"]
         g = self.e["image_size"] // p
-        img = patches.reshape(f, g, g, 3, p, p).permute(0, 3, 1, 4, 2, 5).reshape(f, 3, g * p, g * p)
+        m = dc.get("patch_overlap", 0)
+        if m == 0:
+            img = patches.reshape(f, g, g, 3, p, p).permute(0, 3, 1, 4, 2, 5).reshape(f, 3, g * p, g * p)
+        else:
+            # Overlapping painted patches (side p + 2m), blended by linear ramps: image = S E S^T.
+            lp = p + 2 * m
+            e = patches.reshape(f, g, g, 3, lp, lp).permute(0, 3, 1, 4, 2, 5).reshape(f * 3, g * lp, g * lp)
+            s_mat = blend_matrix(g, p, m)
+            img = (s_mat @ e @ s_mat.T).reshape(f, 3, g * p, g * p)
         return (img * self.std.view(1, 3, 1, 1) + self.mean.view(1, 3, 1, 1)).clamp(0.0, 1.0)
 
     def decode_steps(self, mid, last):

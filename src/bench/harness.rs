@@ -222,11 +222,33 @@ pub fn train_step(model: &WorldModel, runs: usize) -> anyhow::Result<Value> {
         frames: Some(Tensor::rand(0f32, 1f32, (b, total, 3, s, s), &dev)?),
     };
     let mut rng = Rng::new(0);
+    let feed = crate::train::objective::Feedback {
+        rho: tc.sampling.max_prob,
+        backprop: tc.sampling.backprop_through_rollout,
+        point_noise: tc.sampling.point_noise,
+    };
+    // Phases of each step, timed separately: the rollout, the loss (with the decoded frames), the
+    // backward pass and the optimiser.
+    let mut phases = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
     let times = time_runs(runs, || {
-        let pred = training_rollout(&predictor, k, &truth.state, tc.sampling.max_prob, &mut rng)?;
+        let t0 = std::time::Instant::now();
+        let pred = training_rollout(&predictor, k, &truth.state, &feed, &mut rng)?;
+        let t1 = std::time::Instant::now();
         let loss = predictor_loss(model, &pred, &truth, k, &tc.loss, &mut rng)?.total;
-        opt.step(&loss.backward()?, tc.optim.lr)?;
+        let t2 = std::time::Instant::now();
+        let grads = loss.backward()?;
+        let t3 = std::time::Instant::now();
+        opt.step(&grads, tc.optim.lr)?;
+        let t4 = std::time::Instant::now();
+        for (slot, (a, b)) in phases.iter_mut().zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4)]) {
+            slot.push((b - a).as_secs_f64());
+        }
         Ok(())
     })?;
-    Ok(json!({"step_s": median(&times), "batch_size": b, "recipe": source, "rho": tc.sampling.max_prob}))
+    let [rollout_s, loss_s, backward_s, optimiser_s] = phases.map(|t| median(&t));
+    Ok(json!({
+        "step_s": median(&times), "rollout_s": rollout_s, "loss_and_decode_s": loss_s,
+        "backward_s": backward_s, "optimiser_s": optimiser_s, "batch_size": b, "recipe": source,
+        "rho": tc.sampling.max_prob, "backprop_through_rollout": feed.backprop,
+    }))
 }

@@ -1,5 +1,5 @@
-//! Trajectory baselines of the benchmark (constant velocity, copy-last) and the paper's per-segment
-//! ADE / FDE in original pixels.
+//! Trajectory baselines of the benchmark (constant velocity, copy-last), a nearest-neighbour
+//! baseline fitted on training trajectories, and the paper's per-segment ADE / FDE in original pixels.
 
 use super::layout::{HISTORY, TARGETS};
 use crate::eval::trajectory_metrics::{ade, fde, SEGMENTS};
@@ -26,6 +26,146 @@ pub fn constant_velocity(history: &[[f64; 2]], steps: usize, size: (u32, u32)) -
 
 pub fn copy_last(history: &[[f64; 2]], steps: usize) -> Vec<[f64; 2]> {
     vec![history[history.len() - 1]; steps]
+}
+
+/// Nearest-neighbour trajectory baseline: the future of the `k` training histories most like the
+/// query's, each taken relative to its own last point and added to the query's last point.
+///
+/// Works on normalised points (x / W, y / H). The feature of a history p_1 .. p_n (n >= 2, the same
+/// n for every clip; the protocol's n = 5) is, with the weights of [`NeighbourBaseline::WEIGHTS`]:
+///
+/// - `W_SHAPE * (p_i - p_n)` for i = 1 .. n-1: the shape of the recent path, translation removed;
+/// - `W_VELOCITY * (p_n - p_{n-1})`: the last step, which the shape also holds, counted again
+///   because the next steps depend on it most;
+/// - `W_POSITION * p_n`: where in the image the instrument is (near a border or the wound the
+///   motion differs), weighted down so that a similar motion elsewhere still matches.
+///
+/// Distances are Euclidean on that feature; ties go to the earlier training clip, so the result does
+/// not depend on anything but the order of the training set. The prediction for step j is
+/// `q_n + mean over the k nearest clips c of (f_c[j] - p_n of c)`: a pure function of the fitted
+/// set, no clipping (the caller clips to the image if it wants).
+#[derive(Debug, Clone)]
+pub struct NeighbourBaseline {
+    k: usize,
+    history_len: usize,
+    features: Vec<Vec<f64>>,
+    /// Per training clip: its future relative to its own last history point.
+    futures_rel: Vec<Vec<[f64; 2]>>,
+}
+
+impl NeighbourBaseline {
+    /// (W_SHAPE, W_VELOCITY, W_POSITION) of the feature (see the type's docs).
+    pub const WEIGHTS: (f64, f64, f64) = (1.0, 2.0, 0.5);
+    /// Default k (`surgwam eval --neighbours`).
+    pub const DEFAULT_K: usize = 8;
+
+    /// Fits on `histories[i]` (n points each) and their `futures[i]` (the same number of points each).
+    /// `k` is clamped to the number of training clips when it asks for more.
+    pub fn fit(histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>], k: usize) -> anyhow::Result<Self> {
+        anyhow::ensure!(k >= 1, "k must be at least 1");
+        anyhow::ensure!(!histories.is_empty(), "no training trajectories to fit on");
+        anyhow::ensure!(
+            histories.len() == futures.len(),
+            "{} histories but {} futures",
+            histories.len(),
+            futures.len()
+        );
+        let history_len = histories[0].len();
+        anyhow::ensure!(history_len >= 2, "a history needs at least 2 points, got {history_len}");
+        let steps = futures[0].len();
+        let mut features = Vec::with_capacity(histories.len());
+        let mut futures_rel = Vec::with_capacity(histories.len());
+        for (i, (h, f)) in histories.iter().zip(futures).enumerate() {
+            anyhow::ensure!(
+                h.len() == history_len && f.len() == steps,
+                "training clip {i} has {} history and {} future points, expected {history_len} and {steps}",
+                h.len(),
+                f.len()
+            );
+            let last = h[history_len - 1];
+            features.push(Self::feature(h));
+            futures_rel.push(f.iter().map(|p| [p[0] - last[0], p[1] - last[1]]).collect());
+        }
+        Ok(Self {
+            k: k.min(histories.len()),
+            history_len,
+            features,
+            futures_rel,
+        })
+    }
+
+    /// The weighted feature of a history (the type's docs): 2 (n - 1) shape values, 2 velocity, 2 position.
+    pub fn feature(history: &[[f64; 2]]) -> Vec<f64> {
+        let (ws, wv, wp) = Self::WEIGHTS;
+        let n = history.len();
+        let last = history[n - 1];
+        let mut f = Vec::with_capacity(2 * n + 2);
+        for p in &history[..n - 1] {
+            f.extend([ws * (p[0] - last[0]), ws * (p[1] - last[1])]);
+        }
+        let prev = history[n - 2];
+        f.extend([wv * (last[0] - prev[0]), wv * (last[1] - prev[1])]);
+        f.extend([wp * last[0], wp * last[1]]);
+        f
+    }
+
+    /// The k actually used (the requested k, at most the number of training clips).
+    pub fn k(&self) -> usize {
+        self.k
+    }
+
+    /// Number of training clips.
+    pub fn len(&self) -> usize {
+        self.features.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.features.is_empty()
+    }
+
+    /// Indices of the k nearest training clips, nearest first, leaving out `skip` (e.g. the query's own
+    /// clip when the evaluated split overlaps the training split).
+    pub fn neighbours(&self, history: &[[f64; 2]], skip: Option<usize>) -> anyhow::Result<Vec<usize>> {
+        anyhow::ensure!(
+            history.len() == self.history_len,
+            "the query has {} history points, the baseline was fitted on {}",
+            history.len(),
+            self.history_len
+        );
+        let q = Self::feature(history);
+        let mut d: Vec<(f64, usize)> = self
+            .features
+            .iter()
+            .enumerate()
+            .filter(|(i, _)| Some(*i) != skip)
+            .map(|(i, f)| (f.iter().zip(&q).map(|(a, b)| (a - b).powi(2)).sum::<f64>(), i))
+            .collect();
+        anyhow::ensure!(!d.is_empty(), "no training clip is left to take neighbours from");
+        // (distance, index) order: ties go to the earlier clip.
+        d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+        Ok(d.into_iter().take(self.k).map(|(_, i)| i).collect())
+    }
+
+    /// The forecast for `history`: its last point plus the mean relative future of its neighbours.
+    pub fn predict(&self, history: &[[f64; 2]]) -> anyhow::Result<Vec<[f64; 2]>> {
+        self.predict_excluding(history, None)
+    }
+
+    /// `predict` with training clip `skip` left out of the neighbours (leave-one-out).
+    pub fn predict_excluding(&self, history: &[[f64; 2]], skip: Option<usize>) -> anyhow::Result<Vec<[f64; 2]>> {
+        let nn = self.neighbours(history, skip)?;
+        let last = history[history.len() - 1];
+        let steps = self.futures_rel[0].len();
+        let n = nn.len() as f64;
+        Ok((0..steps)
+            .map(|j| {
+                let (sx, sy) = nn.iter().fold((0.0, 0.0), |(x, y), &i| {
+                    (x + self.futures_rel[i][j][0], y + self.futures_rel[i][j][1])
+                });
+                [last[0] + sx / n, last[1] + sy / n]
+            })
+            .collect())
+    }
 }
 
 /// Mean over clips of per-segment ADE and FDE, in the units of the points given.
@@ -93,4 +233,124 @@ pub fn format_table(rows: &[(&str, &SegmentErrors)]) -> String {
         s.push('\n');
     }
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A straight history ending at `end` with per-step velocity `v`.
+    fn line(end: [f64; 2], v: [f64; 2], n: usize) -> Vec<[f64; 2]> {
+        (0..n)
+            .map(|i| {
+                let back = (n - 1 - i) as f64;
+                [end[0] - back * v[0], end[1] - back * v[1]]
+            })
+            .collect()
+    }
+
+    fn future(end: [f64; 2], step: [f64; 2], n: usize) -> Vec<[f64; 2]> {
+        (1..=n)
+            .map(|j| [end[0] + j as f64 * step[0], end[1] + j as f64 * step[1]])
+            .collect()
+    }
+
+    /// Four training clips: two moving right (near the query), one moving down, one far away.
+    type Paths = Vec<Vec<[f64; 2]>>;
+
+    fn training() -> (Paths, Paths) {
+        let ends = [[0.5, 0.5], [0.52, 0.5], [0.5, 0.5], [0.9, 0.1]];
+        let vels = [[0.02, 0.0], [0.021, 0.0], [0.0, 0.03], [-0.05, 0.05]];
+        let steps = [[0.01, 0.0], [0.03, 0.01], [0.0, 0.02], [0.1, 0.1]];
+        let h = ends.iter().zip(&vels).map(|(e, v)| line(*e, *v, 5)).collect();
+        let f = ends.iter().zip(&steps).map(|(e, s)| future(*e, *s, 4)).collect();
+        (h, f)
+    }
+
+    #[test]
+    fn neighbour_feature_has_the_documented_layout() {
+        let h = [[0.1, 0.2], [0.2, 0.2], [0.3, 0.25], [0.35, 0.3], [0.4, 0.4]];
+        let f = NeighbourBaseline::feature(&h);
+        let (ws, wv, wp) = NeighbourBaseline::WEIGHTS;
+        let want = [
+            ws * -0.3,
+            ws * -0.2,
+            ws * -0.2,
+            ws * -0.2,
+            ws * -0.1,
+            ws * -0.15,
+            ws * -0.05,
+            ws * -0.1,
+            wv * 0.05,
+            wv * 0.1,
+            wp * 0.4,
+            wp * 0.4,
+        ];
+        assert_eq!(f.len(), want.len());
+        for (a, b) in f.iter().zip(want) {
+            assert!((a - b).abs() < 1e-12, "{f:?}");
+        }
+    }
+
+    #[test]
+    fn neighbour_prediction_is_the_mean_relative_future_of_the_nearest_clips() {
+        let (h, f) = training();
+        let nb = NeighbourBaseline::fit(&h, &f, 2).unwrap();
+        // Moving right at 0.0205 per step, ending elsewhere: clips 0 and 1 are nearest.
+        let q = line([0.3, 0.7], [0.0205, 0.0], 5);
+        assert_eq!(nb.neighbours(&q, None).unwrap(), vec![0, 1]);
+        let p = nb.predict(&q).unwrap();
+        assert_eq!(p.len(), 4);
+        for (j, pj) in p.iter().enumerate() {
+            let k = (j + 1) as f64;
+            // Relative futures: clip 0 k (0.01, 0), clip 1 k (0.03, 0.01); mean k (0.02, 0.005).
+            let want = [0.3 + k * 0.02, 0.7 + k * 0.005];
+            assert!(
+                (pj[0] - want[0]).abs() < 1e-12 && (pj[1] - want[1]).abs() < 1e-12,
+                "{j}: {pj:?}"
+            );
+        }
+        // Leaving clip 0 out brings in the next nearest (clip 2, moving down), not clip 3.
+        assert_eq!(nb.neighbours(&q, Some(0)).unwrap(), vec![1, 2]);
+        let p = nb.predict_excluding(&q, Some(0)).unwrap();
+        let want = [0.3 + 0.015, 0.7 + 0.015];
+        assert!(
+            (p[0][0] - want[0]).abs() < 1e-12 && (p[0][1] - want[1]).abs() < 1e-12,
+            "{p:?}"
+        );
+    }
+
+    #[test]
+    fn neighbour_with_k_1_returns_the_future_of_an_identical_training_history() {
+        let (h, f) = training();
+        let nb = NeighbourBaseline::fit(&h, &f, 1).unwrap();
+        for (i, (hi, fi)) in h.iter().zip(&f).enumerate() {
+            assert_eq!(nb.neighbours(hi, None).unwrap(), vec![i]);
+            let p = nb.predict(hi).unwrap();
+            for (a, b) in p.iter().zip(fi) {
+                assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12, "clip {i}");
+            }
+        }
+    }
+
+    #[test]
+    fn neighbour_k_is_clamped_and_bad_input_is_an_error() {
+        let (h, f) = training();
+        let nb = NeighbourBaseline::fit(&h, &f, 50).unwrap();
+        assert_eq!((nb.k(), nb.len()), (4, 4));
+        // k = all clips: the mean relative future of all four.
+        let q = line([0.2, 0.2], [0.0, 0.0], 5);
+        let p = nb.predict(&q).unwrap();
+        let want = [
+            0.2 + (0.01 + 0.03 + 0.0 + 0.1) / 4.0,
+            0.2 + (0.0 + 0.01 + 0.02 + 0.1) / 4.0,
+        ];
+        assert!((p[0][0] - want[0]).abs() < 1e-12 && (p[0][1] - want[1]).abs() < 1e-12);
+        assert!(NeighbourBaseline::fit(&h, &f, 0).is_err());
+        assert!(NeighbourBaseline::fit(&[], &[], 8).is_err());
+        assert!(NeighbourBaseline::fit(&h, &f[..3], 8).is_err());
+        assert!(nb.predict(&q[..4]).is_err());
+        let one = NeighbourBaseline::fit(&h[..1], &f[..1], 1).unwrap();
+        assert!(one.predict_excluding(&q, Some(0)).is_err());
+    }
 }

@@ -62,6 +62,14 @@ pub struct EvalArgs {
     /// Model rows to evaluate.
     #[arg(long, value_delimiter = ',', default_value = "chunked,oneshot")]
     pub modes: Vec<RolloutMode>,
+    /// Diagnosis rows: the chunked predictor with true latents and / or true points fed back after each
+    /// chunk, and the decoder on the true future latents (docs/EVALUATION.md).
+    #[arg(long)]
+    pub diagnose: bool,
+    /// k of the nearest-neighbour trajectory baseline (fitted on the train split of --data).
+    #[arg(long, default_value_t = crate::data::baselines::NeighbourBaseline::DEFAULT_K,
+          value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    pub neighbours: usize,
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     #[arg(long, default_value_t = 1)]
     pub figure_clips: usize,

@@ -28,6 +28,14 @@ pub fn row_color(kind: RowKind) -> Rgb<u8> {
     match kind {
         RowKind::Model(RolloutMode::Chunked) => viz::FORECAST,
         RowKind::Model(RolloutMode::Oneshot) => Rgb([220, 50, 60]),
+        RowKind::Feedback(f) => match (f.true_latents, f.true_points) {
+            (true, true) => Rgb([240, 150, 30]),
+            (false, true) => Rgb([30, 170, 170]),
+            (true, false) => Rgb([200, 80, 170]),
+            (false, false) => Rgb([110, 70, 30]),
+        },
+        RowKind::DecoderCeiling => Rgb([0, 0, 0]),
+        RowKind::NearestNeighbour { .. } => Rgb([170, 170, 40]),
         RowKind::ConstantVelocity => Rgb([140, 80, 200]),
         RowKind::CopyLast => Rgb([120, 120, 120]),
         RowKind::LastFrame => viz::TRUTH,
@@ -67,6 +75,15 @@ pub fn qualitative(eval: &Evaluation) -> Result<RgbImage> {
     Ok(img)
 }
 
+/// A row of the qualitative figure: label, frames (None: not evaluated; Some(None): unavailable),
+/// points, colour.
+type FigureRow<'a> = (
+    &'a str,
+    Option<Option<&'a Vec<ImageF32>>>,
+    Option<&'a Vec<Point>>,
+    Rgb<u8>,
+);
+
 fn clip_block(eval: &Evaluation, f: &FigureClip) -> RgbImage {
     let clip = &eval.clips[f.clip];
     let (ow, oh) = clip.original_size;
@@ -86,7 +103,7 @@ fn clip_block(eval: &Evaluation, f: &FigureClip) -> RgbImage {
         draw_text(&mut img, &label, x as i64, (HEADER_H + 8) as i64, 2, INK);
     }
     let find = |mode| f.preds.iter().find(|(k, _)| *k == RowKind::Model(mode));
-    let rows: [(&str, Option<Option<&Vec<ImageF32>>>, Option<&Vec<Point>>, Rgb<u8>); 3] = [
+    let rows: [FigureRow; 3] = [
         (
             "one-shot",
             find(RolloutMode::Oneshot).map(|p| p.1.as_ref()),
@@ -185,7 +202,7 @@ pub fn metric_plots(eval: &Evaluation) -> Result<Vec<(String, RgbImage)>> {
     }
     let mut out = Vec::new();
     for m in METRICS {
-        let series: Vec<(&str, Vec<f64>, Rgb<u8>)> = eval
+        let series: Vec<(String, Vec<f64>, Rgb<u8>)> = eval
             .rows
             .iter()
             .zip(&curves)
@@ -201,7 +218,8 @@ pub fn metric_plots(eval: &Evaluation) -> Result<Vec<(String, RgbImage)>> {
         if series.is_empty() {
             continue; // e.g. LPIPS without weights: no plot rather than an empty one
         }
-        let refs: Vec<(&str, &[f64], Rgb<u8>)> = series.iter().map(|(n, v, c)| (*n, v.as_slice(), *c)).collect();
+        let refs: Vec<(&str, &[f64], Rgb<u8>)> =
+            series.iter().map(|(n, v, c)| (n.as_str(), v.as_slice(), *c)).collect();
         let plot = viz::line_plot(&refs, 720, 420, "horizon k (metric over t+1:k)", false);
         let mut img = RgbImage::from_pixel(plot.width(), plot.height() + HEADER_H, BACKGROUND);
         let name = m.label().trim_end_matches(['↑', '↓', ' ']);

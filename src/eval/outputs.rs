@@ -10,6 +10,7 @@ use super::run::{ClipResult, Evaluation};
 use super::table::{self, horizon_span, span_result, Cell, METRICS};
 use super::trajectory_metrics::{Point, Span};
 use super::{HORIZONS, SEGMENTS};
+use crate::data::baselines::NeighbourBaseline;
 use crate::data::layout::TARGETS;
 
 pub const RESULTS_SCHEMA: &str = "surgwam-eval-results/1";
@@ -158,6 +159,27 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "model_points": "the predictor's normalised points, not clipped",
             "last_frame": "anchor 5's frame repeated for the 15 steps",
             "decoded_last_latent": "decoder(step-5 latent state of the history), repeated",
+            "nearest_neighbour": {
+                "what": "p5 + mean over the k nearest train-split histories of (their future - their own p5), \
+                         in normalised coordinates, clipped to [0, 1]; Euclidean distance on the weighted feature; \
+                         an evaluated clip that is a train clip is left out of its own neighbours",
+                "feature": "w_shape (p_i - p5) for i = 1..4, w_velocity (p5 - p4), w_position p5",
+                "weights": {
+                    "shape": NeighbourBaseline::WEIGHTS.0,
+                    "velocity": NeighbourBaseline::WEIGHTS.1,
+                    "position": NeighbourBaseline::WEIGHTS.2,
+                },
+                "k_requested": a.neighbours,
+                "train_clips": eval.neighbour_train_clips,
+                "left_out_own_clip": eval.neighbour_left_out,
+            },
+            "diagnose": a.diagnose,
+            "chunked_teacher_forced": "chunked predictor; after each chunk the window slides with the true latents \
+                                       and true points of that chunk's steps",
+            "chunked_true_points": "chunked predictor; fed back: predicted latents, true points",
+            "chunked_true_latents": "chunked predictor; fed back: true latents, predicted points",
+            "decoder_ceiling": "decoder(encoder latents of the true frames of anchors 6-20): the upper bound of \
+                                the image metrics; no trajectory",
         },
         "rows": eval.rows.iter().map(|r| json!({
             "key": r.kind.key(),

@@ -12,10 +12,11 @@ use super::image_metrics::{psnr, ssim, tensor_to_images, ImageF32};
 use super::lpips::{LpipsStatus, DEFAULT_WEIGHTS};
 use super::resize::resize_bicubic;
 use super::trajectory_metrics::Point;
-use crate::data::baselines::{constant_velocity, copy_last};
+use crate::data::baselines::{constant_velocity, copy_last, NeighbourBaseline};
 use crate::data::layout::{HISTORY, TARGETS};
-use crate::data::{Dataset, LatentCache};
-use crate::model::{rollout::rollout, LatentState, RolloutMode, WorldModel};
+use crate::data::{Dataset, LatentCache, Split};
+use crate::model::rollout::{rollout, rollout_with_feedback, Feedback};
+use crate::model::{LatentState, RolloutMode, WorldModel};
 
 /// The message the tables show for LPIPS when no weights were given.
 pub const LPIPS_UNAVAILABLE: &str = "unavailable (no LPIPS weights: pass --lpips FILE; see docs/METRICS.md)";
@@ -26,10 +27,21 @@ const LPIPS_BATCH: usize = 5;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum RowKind {
     Model(RolloutMode),
+    /// The chunked predictor, with the true latents and / or true points of each chunk's steps slid into
+    /// the window after it instead of its own predictions (`--diagnose`).
+    Feedback(Feedback),
+    /// The decoder applied to the encoder's latents of the true frames of anchors 6-20 (`--diagnose`):
+    /// the upper bound of every image metric; no trajectory.
+    DecoderCeiling,
     /// `p5 + k (p5 - p4)` clipped to the image (the benchmark's baseline); no images.
     ConstantVelocity,
     /// `p5` repeated; no images.
     CopyLast,
+    /// The mean future (relative to p5) of the k nearest train-split histories, added to p5
+    /// (`data::baselines::NeighbourBaseline`); no images.
+    NearestNeighbour {
+        k: usize,
+    },
     /// Anchor 5's frame repeated; no trajectory.
     LastFrame,
     /// The decoder applied to the step-5 latent state, repeated; no trajectory.
@@ -41,30 +53,53 @@ impl RowKind {
         match self {
             RowKind::Model(RolloutMode::Chunked) => "chunked",
             RowKind::Model(RolloutMode::Oneshot) => "oneshot",
+            RowKind::Feedback(f) => match (f.true_latents, f.true_points) {
+                (true, true) => "chunked_teacher_forced",
+                (false, true) => "chunked_true_points",
+                (true, false) => "chunked_true_latents",
+                (false, false) => "chunked_closed_loop",
+            },
+            RowKind::DecoderCeiling => "decoder_ceiling",
             RowKind::ConstantVelocity => "constant_velocity",
             RowKind::CopyLast => "copy_last",
+            RowKind::NearestNeighbour { .. } => "nearest_neighbour",
             RowKind::LastFrame => "last_frame",
             RowKind::DecodedLast => "decoded_last_latent",
         }
     }
 
-    pub fn name(self) -> &'static str {
+    pub fn name(self) -> String {
         match self {
             RowKind::Model(RolloutMode::Chunked) => "Chunked rollout",
             RowKind::Model(RolloutMode::Oneshot) => "Direct one-shot prediction",
+            RowKind::Feedback(f) => match (f.true_latents, f.true_points) {
+                (true, true) => "Chunked, teacher forced",
+                (false, true) => "Chunked, true points fed back",
+                (true, false) => "Chunked, true latents fed back",
+                (false, false) => "Chunked, closed loop",
+            },
+            RowKind::DecoderCeiling => "Decoder ceiling",
             RowKind::ConstantVelocity => "Constant velocity (clipped)",
             RowKind::CopyLast => "Copy last point",
+            RowKind::NearestNeighbour { k } => return format!("Nearest neighbour (k={k}, train split)"),
             RowKind::LastFrame => "Last observed frame",
             RowKind::DecodedLast => "Decoded last latent",
         }
+        .to_string()
     }
 
     pub fn has_images(self) -> bool {
-        !matches!(self, RowKind::ConstantVelocity | RowKind::CopyLast)
+        !matches!(
+            self,
+            RowKind::ConstantVelocity | RowKind::CopyLast | RowKind::NearestNeighbour { .. }
+        )
     }
 
     pub fn has_trajectory(self) -> bool {
-        !matches!(self, RowKind::LastFrame | RowKind::DecodedLast)
+        !matches!(
+            self,
+            RowKind::LastFrame | RowKind::DecodedLast | RowKind::DecoderCeiling
+        )
     }
 }
 
@@ -121,6 +156,10 @@ pub struct Evaluation {
     pub weights_sha256: Vec<(String, String)>,
     pub dataset_clips: usize,
     pub cache_dir: Option<PathBuf>,
+    /// The nearest-neighbour baseline's fit: train clips it was fitted on (None when unavailable).
+    pub neighbour_train_clips: Option<usize>,
+    /// Evaluated clips that are also train clips: their own clip was left out of their neighbours.
+    pub neighbour_left_out: usize,
     pub wall_s: f64,
 }
 
@@ -138,7 +177,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
         .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
     let cfg = &model.cfg;
     ensure!(
-        cfg.rollout.history == HISTORY && cfg.rollout.horizon >= TARGETS && TARGETS % cfg.rollout.chunk == 0,
+        cfg.rollout.history == HISTORY && cfg.rollout.horizon >= TARGETS && TARGETS.is_multiple_of(cfg.rollout.chunk),
         "the protocol needs history {HISTORY} and {TARGETS} predicted steps; the model has history {}, chunk {}, \
          horizon {}",
         cfg.rollout.history,
@@ -173,7 +212,12 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
             ok => ok,
         }
     };
-    let rows = rows(&model, &args.modes);
+    let neighbours = fit_neighbours(&args.data, args.neighbours, cfg.encoder.image_size);
+    let rows = rows(&model, args, &neighbours);
+    let diagnosis_rows = rows
+        .iter()
+        .any(|r| r.unavailable.is_none() && matches!(r.kind, RowKind::Feedback(_) | RowKind::DecoderCeiling));
+    let mut neighbour_left_out = 0;
     let figure_set = figure_clips(&ds, n, args.figure_clips);
     std::fs::create_dir_all(out_dir.join("frames")).with_context(|| format!("cannot create {}", out_dir.display()))?;
 
@@ -184,19 +228,30 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
         let sample = ds.get(i)?;
         let info = &sample.info;
         let (w, h) = info.original_size;
-        let history = match &cache {
-            Some(c) => {
-                let cc = c.get(i)?;
-                LatentState {
-                    mid: cc.mid.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
-                    last: cc.last.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
-                    points: sample.history_points()?.unsqueeze(0)?,
-                }
-            }
+        let cached = cache.as_ref().map(|c| c.get(i)).transpose()?;
+        let history = match &cached {
+            Some(cc) => LatentState {
+                mid: cc.mid.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                last: cc.last.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                points: sample.history_points()?.unsqueeze(0)?,
+            },
             None => model.encode_history(
                 &sample.history_frames()?.unsqueeze(0)?,
                 &sample.history_points()?.unsqueeze(0)?,
             )?,
+        };
+        // Every step's true latents and points (history, then anchors 6-20), for the diagnosis rows.
+        let truth_state = if diagnosis_rows {
+            Some(match &cached {
+                Some(cc) => LatentState {
+                    mid: cc.mid.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                    last: cc.last.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                    points: sample.points_norm.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                },
+                None => encode_truth(&model, &sample, &history)?,
+            })
+        } else {
+            None
         };
         let norm = info.points_norm();
         let (history_px, truth_px) = info.points_px.split_at(HISTORY);
@@ -232,27 +287,59 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                 continue;
             }
             let mut r = ClipRow::default();
+            let frames_of = |r: &mut ClipRow, state: &LatentState| -> Result<Vec<ImageF32>> {
+                let frames = tensor_to_images(&model.decode(state)?.get(0)?)?;
+                for (k, f) in frames.iter().enumerate() {
+                    let rel = format!("{clip_dir}/{}_t+{:02}.png", row.kind.key(), k + 1);
+                    to_rgb(f)
+                        .save(out_dir.join(&rel))
+                        .with_context(|| format!("cannot write {rel}"))?;
+                    r.frames.push(rel);
+                }
+                let scored: Vec<ImageF32> = frames.iter().map(|f| scorer.at_truth_size(f)).collect::<Result<_>>()?;
+                (r.psnr, r.ssim, r.lpips) = scorer.score(&scored.iter().collect::<Vec<_>>())?;
+                Ok(frames)
+            };
+            let set_points = |r: &mut ClipRow, pts: Vec<Point>| {
+                r.points_px = Some(to_px(&pts, w, h));
+                r.points_norm = Some(pts);
+            };
+            let truth_of = || truth_state.as_ref().context("the diagnosis rows need the true latents");
             match row.kind {
                 RowKind::Model(mode) => {
                     let pred = rollout(model.predictor(mode)?, &cfg.rollout, &history, TARGETS)?;
-                    let pts: Vec<Vec<f32>> = pred.points.get(0)?.to_vec2()?;
-                    let pts: Vec<Point> = pts.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
-                    r.points_px = Some(to_px(&pts, w, h));
-                    r.points_norm = Some(pts);
-                    let frames = tensor_to_images(&model.decode(&pred)?.get(0)?)?;
-                    for (k, f) in frames.iter().enumerate() {
-                        let rel = format!("{clip_dir}/{}_t+{:02}.png", row.kind.key(), k + 1);
-                        to_rgb(f)
-                            .save(out_dir.join(&rel))
-                            .with_context(|| format!("cannot write {rel}"))?;
-                        r.frames.push(rel);
-                    }
-                    let scored: Vec<ImageF32> =
-                        frames.iter().map(|f| scorer.at_truth_size(f)).collect::<Result<_>>()?;
-                    (r.psnr, r.ssim, r.lpips) = scorer.score(&scored.iter().collect::<Vec<_>>())?;
+                    set_points(&mut r, state_points(&pred)?);
+                    let frames = frames_of(&mut r, &pred)?;
                     if want_figure {
                         fig_preds.push((row.kind, Some(frames)));
                     }
+                }
+                RowKind::Feedback(feed) => {
+                    let pred = rollout_with_feedback(
+                        model.predictor(RolloutMode::Chunked)?,
+                        &cfg.rollout,
+                        truth_of()?,
+                        TARGETS,
+                        feed,
+                    )?;
+                    set_points(&mut r, state_points(&pred)?);
+                    frames_of(&mut r, &pred)?;
+                }
+                RowKind::DecoderCeiling => {
+                    frames_of(&mut r, &truth_of()?.narrow_steps(HISTORY, TARGETS)?)?;
+                }
+                RowKind::NearestNeighbour { .. } => {
+                    let fit = neighbours.as_ref().map_err(|e| anyhow::anyhow!("{e}"))?;
+                    let skip = fit.train_index.get(&info.clip_id).copied();
+                    neighbour_left_out += usize::from(skip.is_some());
+                    // Clipped to the image, as the constant-velocity baseline is.
+                    let pts = fit
+                        .baseline
+                        .predict_excluding(history_norm, skip)?
+                        .into_iter()
+                        .map(|p| [p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)])
+                        .collect();
+                    set_points(&mut r, pts);
                 }
                 RowKind::ConstantVelocity | RowKind::CopyLast => {
                     let px = if row.kind == RowKind::CopyLast {
@@ -265,7 +352,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                 }
                 RowKind::LastFrame => {
                     r.frames = vec![info.anchor_frames[HISTORY - 1].display().to_string(); TARGETS];
-                    (r.psnr, r.ssim, r.lpips) = scorer.score(&vec![&last_frame; TARGETS])?;
+                    (r.psnr, r.ssim, r.lpips) = scorer.score(&[&last_frame; TARGETS])?;
                 }
                 RowKind::DecodedLast => {
                     let img =
@@ -276,7 +363,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                         .with_context(|| format!("cannot write {rel}"))?;
                     r.frames = vec![rel; TARGETS];
                     let scored = scorer.at_truth_size(&img)?;
-                    (r.psnr, r.ssim, r.lpips) = scorer.score(&vec![&scored; TARGETS])?;
+                    (r.psnr, r.ssim, r.lpips) = scorer.score(&[&scored; TARGETS])?;
                 }
             }
             results.push(Some(r));
@@ -318,39 +405,128 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
         weights_sha256: model.weights_sha256.clone(),
         dataset_clips: ds.len(),
         cache_dir: cache.map(|c| c.dir().to_path_buf()),
+        neighbour_train_clips: neighbours.as_ref().ok().map(|f| f.baseline.len()),
+        neighbour_left_out,
         wall_s: start.elapsed().as_secs_f64(),
     })
 }
 
+/// The feedback of the diagnosis rows, in table order.
+pub const DIAGNOSIS_FEEDBACK: [Feedback; 3] = [
+    Feedback::TEACHER_FORCED,
+    Feedback {
+        true_latents: false,
+        true_points: true,
+    },
+    Feedback {
+        true_latents: true,
+        true_points: false,
+    },
+];
+
+/// The nearest-neighbour baseline fitted on the train split, and which train clip each id is (so an
+/// evaluated clip that is itself a train clip is left out of its own neighbours).
+pub struct NeighbourFit {
+    pub baseline: NeighbourBaseline,
+    pub train_index: std::collections::HashMap<String, usize>,
+}
+
+/// Fits the nearest-neighbour baseline on the points of `root`'s train split (annotations only; no
+/// frame is decoded). Err is the reason the row is unavailable.
+pub fn fit_neighbours(root: &Path, k: usize, image_size: usize) -> std::result::Result<NeighbourFit, String> {
+    let one_line = |e: anyhow::Error| format!("{e:#}").replace('\n', "; ");
+    let ds = Dataset::open(root, Split::Train, image_size)
+        .map_err(|e| format!("cannot read the train split of {}: {}", root.display(), one_line(e)))?;
+    if ds.is_empty() {
+        return Err(format!("the train split of {} has no clips", root.display()));
+    }
+    let (mut hist, mut fut) = (Vec::with_capacity(ds.len()), Vec::with_capacity(ds.len()));
+    let mut train_index = std::collections::HashMap::new();
+    for (i, c) in ds.clips().iter().enumerate() {
+        let norm = c.points_norm();
+        let (h, f) = norm.split_at(HISTORY);
+        hist.push(h.to_vec());
+        fut.push(f[..TARGETS].to_vec());
+        train_index.entry(c.clip_id.clone()).or_insert(i);
+    }
+    let baseline = NeighbourBaseline::fit(&hist, &fut, k).map_err(one_line)?;
+    Ok(NeighbourFit { baseline, train_index })
+}
+
 /// The table's rows in order: requested model modes (unavailable when the bundle lacks the predictor),
-/// then the trajectory and image baselines.
-fn rows(model: &WorldModel, modes: &[RolloutMode]) -> Vec<Row> {
-    let mut out = Vec::new();
-    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
-        if !modes.contains(&mode) {
-            continue;
-        }
-        let unavailable = model
+/// the diagnosis rows with `--diagnose`, then the trajectory and image baselines.
+fn rows(model: &WorldModel, args: &EvalArgs, neighbours: &std::result::Result<NeighbourFit, String>) -> Vec<Row> {
+    let no_predictor = |mode| {
+        model
             .predictor(mode)
             .is_err()
-            .then(|| format!("the bundle has no {}", crate::model::bundle::predictor(mode)));
+            .then(|| format!("the bundle has no {}", crate::model::bundle::predictor(mode)))
+    };
+    let mut out = Vec::new();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        if !args.modes.contains(&mode) {
+            continue;
+        }
         out.push(Row {
             kind: RowKind::Model(mode),
-            unavailable,
+            unavailable: no_predictor(mode),
         });
     }
-    for kind in [
-        RowKind::ConstantVelocity,
-        RowKind::CopyLast,
-        RowKind::LastFrame,
-        RowKind::DecodedLast,
-    ] {
+    if args.diagnose {
+        for feed in DIAGNOSIS_FEEDBACK {
+            out.push(Row {
+                kind: RowKind::Feedback(feed),
+                unavailable: no_predictor(RolloutMode::Chunked),
+            });
+        }
+        // Needs the encoder and the decoder only.
+        out.push(Row {
+            kind: RowKind::DecoderCeiling,
+            unavailable: None,
+        });
+    }
+    for kind in [RowKind::ConstantVelocity, RowKind::CopyLast] {
+        out.push(Row {
+            kind,
+            unavailable: None,
+        });
+    }
+    out.push(Row {
+        kind: RowKind::NearestNeighbour {
+            k: neighbours.as_ref().map_or(args.neighbours, |f| f.baseline.k()),
+        },
+        unavailable: neighbours.as_ref().err().cloned(),
+    });
+    for kind in [RowKind::LastFrame, RowKind::DecodedLast] {
         out.push(Row {
             kind,
             unavailable: None,
         });
     }
     out
+}
+
+/// The whole clip's latent state without a cache: the history as given, then the encoder's grids of
+/// anchors 6-20 by the model's causal rule (step t from frames t-1 and t, as `encode_history` and the
+/// latent cache do for the history) and the true points.
+fn encode_truth(model: &WorldModel, sample: &crate::data::ClipSample, history: &LatentState) -> Result<LatentState> {
+    let frames = sample.frames.unsqueeze(0)?;
+    let steps: Vec<usize> = (HISTORY..HISTORY + TARGETS).collect();
+    let out = model
+        .encoder
+        .forward(&model.encoder.step_clips(&frames, model.cfg.causal_rule, &steps)?)?;
+    let future = LatentState {
+        mid: out.mid.unsqueeze(0)?,
+        last: out.last.unsqueeze(0)?,
+        points: sample.points_norm.narrow(0, HISTORY, TARGETS)?.unsqueeze(0)?,
+    };
+    Ok(LatentState::cat_steps(&[history, &future])?)
+}
+
+/// The points of a single-clip state as `f64` pairs.
+fn state_points(state: &LatentState) -> Result<Vec<Point>> {
+    let pts: Vec<Vec<f32>> = state.points.get(0)?.to_vec2()?;
+    Ok(pts.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
 }
 
 /// The first `k` of the evaluated clips, high-difficulty clips first, each group in split order.

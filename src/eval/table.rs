@@ -2,9 +2,10 @@
 
 use anyhow::Result;
 
-use super::run::{ClipResult, ClipRow, Evaluation, LPIPS_UNAVAILABLE};
+use super::run::{ClipResult, ClipRow, Evaluation, RowKind, LPIPS_UNAVAILABLE};
 use super::trajectory_metrics::{ade, discrete_frechet, fde, hausdorff, path_length_error, Point, Span};
 use super::{HORIZONS, SEGMENTS};
+use crate::data::baselines::NeighbourBaseline;
 
 /// Every metric of the evaluation, in table order.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -331,7 +332,29 @@ pub fn notes(eval: &Evaluation) -> Result<Vec<String>> {
     for r in &eval.rows {
         if let Some(why) = &r.unavailable {
             n.push(format!("{}: unavailable ({why})", r.kind.name()));
+        } else if let (RowKind::NearestNeighbour { k }, Some(train)) = (r.kind, eval.neighbour_train_clips) {
+            let (ws, wv, wp) = NeighbourBaseline::WEIGHTS;
+            let mut s = format!(
+                "{}: fitted on the {train} clips of the train split (k = {k}; feature: history relative to p5 x {ws}, \
+                 last velocity x {wv}, p5 x {wp}, normalised coordinates)",
+                r.kind.name()
+            );
+            if eval.neighbour_left_out > 0 {
+                s += &format!(
+                    "; {} evaluated clips are train clips and were left out of their own neighbours",
+                    eval.neighbour_left_out
+                );
+            }
+            n.push(s);
         }
+    }
+    if eval.rows.iter().any(|r| matches!(r.kind, RowKind::Feedback(_))) {
+        n.push(
+            "Diagnosis rows (--diagnose): after each chunk the chunked window slides with the true latents and/or \
+             true points of that chunk's steps instead of its own; every chunk's predictions are scored; the decoder \
+             ceiling decodes the encoder's latents of the true frames"
+                .to_string(),
+        );
     }
     let all = all_clips(eval);
     let mut inf = 0;

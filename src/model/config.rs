@@ -87,11 +87,38 @@ pub struct PredictorConfig {
     /// centred positions and velocities scaled by s, so that per-step motions of a few hundredths of
     /// the frame reach the MLPs at unit scale instead of being drowned by the position.
     pub traj_velocity_scale: f64,
+    /// How the trajectory head sees p_K and v_K beside the pooled context. `raw` (what bundles made
+    /// before this field existed hold) passes the normalised point and velocity as they are;
+    /// `scaled` passes the same features phi_traj gets, [2 (p_K - 0.5), s v_K]; `history` passes
+    /// [2 (p_K - 0.5), s v_2, ..., s v_K], every velocity of the window, so the head reads the
+    /// window's whole motion directly instead of only through the pooled context.
+    #[serde(default)]
+    pub traj_head_features: PointFeatures,
     pub layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
     /// reach every layer from the first step.
     pub head_init_std: f64,
+}
+
+/// The point features the trajectory head reads (see `PredictorConfig::traj_head_features`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PointFeatures {
+    #[default]
+    Raw,
+    Scaled,
+    History,
+}
+
+impl PointFeatures {
+    /// Width of the point features beside the pooled context, for a window of `history` steps.
+    pub fn width(self, history: usize) -> usize {
+        match self {
+            PointFeatures::Raw | PointFeatures::Scaled => 4,
+            PointFeatures::History => 2 * history,
+        }
+    }
 }
 
 /// The frozen decoder: latent grid to RGB at model resolution (an RAE-style ViT decoder).
@@ -103,6 +130,12 @@ pub struct DecoderConfig {
     pub num_heads: usize,
     pub mlp_hidden_size: usize,
     pub layer_norm_eps: f64,
+    /// Pixels by which each token's patch reaches into its neighbours on every side (0: disjoint
+    /// patches, the plain RAE decoder). Overlapping patches are blended with linear ramps that sum
+    /// to one, so neighbouring tokens agree at their borders and the patch seams a per-token
+    /// projection leaves disappear; at most half the patch.
+    #[serde(default)]
+    pub patch_overlap: usize,
 }
 
 /// The rollout protocol. Defaults are the paper's.
@@ -186,15 +219,19 @@ impl ModelConfig {
                 visual_head_layers: 1,
                 traj_head_hidden: 256,
                 traj_velocity_scale: 20.0,
+                traj_head_features: PointFeatures::History,
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
+            // Three blocks and overlapping patches (4 px each side): disjoint patches from two
+            // blocks capped reconstruction at about 30.7 dB with visible 16 px seams.
             decoder: DecoderConfig {
                 hidden_size: 192,
-                num_layers: 2,
+                num_layers: 3,
                 num_heads: 3,
                 mlp_hidden_size: 768,
                 layer_norm_eps: 1e-6,
+                patch_overlap: 4,
             },
             rollout: RolloutConfig::default(),
         }
@@ -231,6 +268,7 @@ impl ModelConfig {
                 visual_head_layers: 1,
                 traj_head_hidden: 512,
                 traj_velocity_scale: 20.0,
+                traj_head_features: PointFeatures::History,
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -240,6 +278,7 @@ impl ModelConfig {
                 num_heads: 8,
                 mlp_hidden_size: 2048,
                 layer_norm_eps: 1e-6,
+                patch_overlap: 4,
             },
             rollout: RolloutConfig::default(),
         }
@@ -295,6 +334,12 @@ impl ModelConfig {
         }
         if self.causal_rule == CausalRule::PreviousAndCurrent && e.tubelet_size != 2 {
             problems.push("causal_rule previous_and_current needs encoder.tubelet_size 2".to_string());
+        }
+        if 2 * d.patch_overlap > e.patch_size {
+            problems.push(format!(
+                "decoder.patch_overlap {} must be at most half of encoder.patch_size {}",
+                d.patch_overlap, e.patch_size
+            ));
         }
         if r.history < 2 {
             problems.push("rollout.history must be at least 2 (the velocity needs two points)".into());

@@ -1,9 +1,16 @@
 //! The frozen decoder D of equation (2): one latent grid to one RGB frame at model resolution.
 //!
-//! The paper does not describe it. This is the RAE-style design from ../shared/notes/encoder.md: a
-//! small ViT over the tokens, a linear layer to patch pixels, and an unpatchify. It is all matmuls,
-//! so it is fast on CPU and every op has a correct backward in candle (no bilinear upsample, whose
-//! backward candle lacks), which the RGB, Sobel and temporal-difference losses need.
+//! The paper does not describe it. This is an RAE-style design: a small ViT over the tokens, a
+//! linear layer to patch pixels, and an unpatchify. It is all matmuls, so it is fast on CPU and
+//! every op has a correct backward in candle (no bilinear upsample, whose backward candle lacks),
+//! which the predictor's RGB, Sobel and temporal-difference losses need.
+//!
+//! With `DecoderConfig::patch_overlap` = m > 0 each token paints a (p + 2m)^2 patch that reaches m
+//! pixels into its neighbours, and the patches are blended with linear ramps that sum to one
+//! (`blend_matrix`). Disjoint patches are painted independently, so neighbours disagree at their
+//! borders and 16 px seams show; blended ones must agree there. The blend is two matmuls per image
+//! (S E S^T), cheap forward and backward, where a convolutional head on candle's CPU conv2d tripled
+//! the decoder's training cost.
 
 use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
@@ -20,6 +27,11 @@ pub struct Decoder {
     to_pixels: Linear,
     grid: usize,
     patch: usize,
+    /// Side of each token's painted patch: patch + 2 overlap.
+    painted: usize,
+    /// [side, grid * painted]: where each painted row or column lands, with its blend weight; None
+    /// for disjoint patches.
+    blend: Option<Tensor>,
     mean: Tensor,
     std: Tensor,
 }
@@ -29,6 +41,14 @@ impl Decoder {
         let d = cfg.hidden_size;
         let p = enc.patch_size;
         let dev = vb.device().clone();
+        let painted = p + 2 * cfg.patch_overlap;
+        let blend = if cfg.patch_overlap > 0 {
+            let g = enc.grid_side();
+            let m = blend_matrix(g, p, cfg.patch_overlap);
+            Some(Tensor::from_vec(m, (g * p, g * painted), &dev)?)
+        } else {
+            None
+        };
         Ok(Self {
             embed: Linear::new(2 * enc.hidden_size, d, true, vb.pp("embed"))?,
             pos_embed: embedding_param(&[enc.tokens_per_grid(), d], "pos_embed", &vb)?,
@@ -45,9 +65,11 @@ impl Decoder {
                 })
                 .collect::<Result<_>>()?,
             norm: LayerNorm::new(d, cfg.layer_norm_eps, vb.pp("norm"))?,
-            to_pixels: Linear::new(d, 3 * p * p, true, vb.pp("to_pixels"))?,
+            to_pixels: Linear::new(d, 3 * painted * painted, true, vb.pp("to_pixels"))?,
             grid: enc.grid_side(),
             patch: p,
+            painted,
+            blend,
             mean: Tensor::new(&enc.image_mean, &dev)?.reshape((1, 3, 1, 1))?,
             std: Tensor::new(&enc.image_std, &dev)?.reshape((1, 3, 1, 1))?,
         })
@@ -61,12 +83,25 @@ impl Decoder {
         for block in &self.blocks {
             x = block.forward(&x, None)?;
         }
-        let patches = self.to_pixels.forward(&self.norm.forward(&x)?)?; // [f, n, 3 p p]
-        let (g, p) = (self.grid, self.patch);
-        let img = patches
-            .reshape(vec![f, g, g, 3, p, p])?
-            .permute(vec![0, 3, 1, 4, 2, 5])?
-            .reshape((f, 3, g * p, g * p))?;
+        let patches = self.to_pixels.forward(&self.norm.forward(&x)?)?; // [f, n, 3 L L]
+        let (g, p, l) = (self.grid, self.patch, self.painted);
+        let img = match &self.blend {
+            None => patches
+                .reshape(vec![f, g, g, 3, p, p])?
+                .permute(vec![0, 3, 1, 4, 2, 5])?
+                .reshape((f, 3, g * p, g * p))?,
+            Some(s) => {
+                // E[(i, u), (j, v)] = pixel (u, v) of token (i, j)'s painted patch; image = S E S^T.
+                let e = patches
+                    .reshape(vec![f, g, g, 3, l, l])?
+                    .permute(vec![0, 3, 1, 4, 2, 5])?
+                    .reshape((f * 3, g * l, g * l))?;
+                let side = g * p;
+                let rows = s.broadcast_left(f * 3)?.matmul(&e)?; // [f 3, side, g l]
+                rows.matmul(&s.t()?.broadcast_left(f * 3)?)?
+                    .reshape((f, 3, side, side))?
+            }
+        };
         img.broadcast_mul(&self.std)?.broadcast_add(&self.mean)
     }
 
@@ -76,5 +111,70 @@ impl Decoder {
         let img = self.forward(&grids.reshape((b * s, n, c))?)?;
         let (_, ch, h, w) = img.dims4()?;
         img.reshape((b, s, ch, h, w))
+    }
+}
+
+/// The 1-D placement of overlapping painted patches, row-major [grid * patch, grid * painted]:
+/// entry (y, i * painted + u) is the weight with which pixel u of token i's painted patch (side
+/// patch + 2 overlap, starting `overlap` pixels before the token's own patch) lands on image row y.
+/// Weights ramp linearly over the 2 overlap pixels two neighbours share, so they sum to one there;
+/// at the image border, where a patch has no neighbour, each row is renormalised to sum to one.
+pub(crate) fn blend_matrix(grid: usize, patch: usize, overlap: usize) -> Vec<f32> {
+    let painted = patch + 2 * overlap;
+    let side = grid * patch;
+    let ramp = |u: usize| -> f64 {
+        if overlap == 0 {
+            return 1.0;
+        }
+        let w = 2.0 * overlap as f64;
+        ((u as f64 + 0.5) / w)
+            .min((painted as f64 - u as f64 - 0.5) / w)
+            .min(1.0)
+    };
+    let mut m = vec![0f64; side * grid * painted];
+    for i in 0..grid {
+        for u in 0..painted {
+            let y = (i * patch + u) as isize - overlap as isize;
+            if (0..side as isize).contains(&y) {
+                m[y as usize * grid * painted + i * painted + u] = ramp(u);
+            }
+        }
+    }
+    for row in m.chunks_mut(grid * painted) {
+        let sum: f64 = row.iter().sum();
+        row.iter_mut().for_each(|w| *w /= sum);
+    }
+    m.into_iter().map(|w| w as f32).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn blend_rows_sum_to_one_and_reduce_to_disjoint_patches_without_overlap() {
+        let (g, p, m) = (4, 16, 4);
+        let l = p + 2 * m;
+        let b = blend_matrix(g, p, m);
+        for row in b.chunks(g * l) {
+            assert!((row.iter().sum::<f32>() - 1.0).abs() < 1e-6);
+        }
+        // Interior rows away from any border come from one token's centre at full weight.
+        let y = p + p / 2;
+        assert_eq!(b[y * g * l + l + (y - p + m)], 1.0);
+        // A row on a shared border is split between the two neighbours.
+        let y = 2 * p;
+        let (left, right) = (b[y * g * l + l + (p + m)], b[y * g * l + 2 * l + m]);
+        assert!(
+            left > 0.0 && right > 0.0 && (left + right - 1.0).abs() < 1e-6,
+            "{left} {right}"
+        );
+        // No overlap: the identity placement of disjoint patches.
+        let d = blend_matrix(g, p, 0);
+        for (y, row) in d.chunks(g * p).enumerate() {
+            for (x, &w) in row.iter().enumerate() {
+                assert_eq!(w, if x == y { 1.0 } else { 0.0 });
+            }
+        }
     }
 }

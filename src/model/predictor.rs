@@ -9,7 +9,7 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 
-use super::config::{EncoderConfig, PredictorConfig, RolloutConfig, RolloutMode};
+use super::config::{EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode};
 use super::layers::{embedding_param, Block, LayerNorm, Linear, Mlp};
 use super::state::LatentState;
 
@@ -73,6 +73,7 @@ pub struct Predictor {
     mode: RolloutMode,
     history: usize,
     velocity_scale: f64,
+    head_features: PointFeatures,
 }
 
 impl Predictor {
@@ -106,10 +107,17 @@ impl Predictor {
             visual_norm: LayerNorm::new(d, cfg.layer_norm_eps, vh.pp("norm"))?,
             visual_out: Linear::with_std(d, 2 * de, true, cfg.head_init_std, vh.pp("out"))?,
             traj_norm: LayerNorm::new(d, cfg.layer_norm_eps, th.pp("norm"))?,
-            traj_mlp: Mlp::with_out_std(d + 4, cfg.traj_head_hidden, 2, cfg.head_init_std, th.pp("mlp"))?,
+            traj_mlp: Mlp::with_out_std(
+                d + cfg.traj_head_features.width(rollout.history),
+                cfg.traj_head_hidden,
+                2,
+                cfg.head_init_std,
+                th.pp("mlp"),
+            )?,
             mode,
             history: rollout.history,
             velocity_scale: cfg.traj_velocity_scale,
+            head_features: cfg.traj_head_features,
         })
     }
 
@@ -165,14 +173,21 @@ impl Predictor {
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
         let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
         let pooled = self.traj_norm.forward(&steps_repr.mean(2)?)?; // [b, s, d]
-        let feats = Tensor::cat(
-            &[
-                &pooled,
-                &p_last.broadcast_as((b, steps, 2))?,
-                &velocity.broadcast_as((b, steps, 2))?,
-            ],
-            2,
-        )?;
+        let head = match self.head_features {
+            PointFeatures::Raw => Tensor::cat(&[&p_last, &velocity], 2)?,
+            PointFeatures::Scaled => {
+                Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &(&velocity * self.velocity_scale)?], 2)?
+            }
+            PointFeatures::History => {
+                let steps_v = window
+                    .points
+                    .narrow(1, 1, k - 1)?
+                    .sub(&window.points.narrow(1, 0, k - 1)?)?;
+                let steps_v = (steps_v * self.velocity_scale)?.reshape((b, 1, 2 * (k - 1)))?;
+                Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &steps_v], 2)?
+            }
+        };
+        let feats = Tensor::cat(&[&pooled, &head.broadcast_as((b, steps, head.dim(2)?))?], 2)?;
         let residual = self.traj_mlp.forward(&feats)?;
         let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
 

@@ -8,7 +8,7 @@ use super::state::{slide_window, LatentState};
 
 /// Checks that `horizon` is a positive multiple of the chunk, at most the configured maximum.
 pub fn check_horizon(rollout: &RolloutConfig, horizon: usize) -> std::result::Result<(), String> {
-    if horizon == 0 || horizon % rollout.chunk != 0 || horizon > rollout.horizon {
+    if horizon == 0 || !horizon.is_multiple_of(rollout.chunk) || horizon > rollout.horizon {
         return Err(format!(
             "horizon {horizon} must be a multiple of {} between {} and {}",
             rollout.chunk, rollout.chunk, rollout.horizon
@@ -40,6 +40,100 @@ pub fn rollout(
             for _ in 0..horizon / chunk {
                 let pred = predictor.forward(&window)?;
                 window = slide_window(&window, &pred)?;
+                chunks.push(pred);
+            }
+            let refs: Vec<&LatentState> = chunks.iter().collect();
+            LatentState::cat_steps(&refs)
+        }
+    }
+}
+
+/// What the chunked rollout slides into its window after each chunk, in place of its own
+/// predictions (the diagnosis rows of `surgwam eval --diagnose`). Both false is `rollout`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Default)]
+pub struct Feedback {
+    /// Slide in the true latents (mid and last grids) of the chunk's steps instead of the predicted ones.
+    pub true_latents: bool,
+    /// Slide in the true points of the chunk's steps instead of the predicted ones.
+    pub true_points: bool,
+}
+
+impl Feedback {
+    /// Predictions only (closed loop): what `rollout` does.
+    pub const CLOSED_LOOP: Feedback = Feedback {
+        true_latents: false,
+        true_points: false,
+    };
+    /// True latents and true points (teacher forcing).
+    pub const TEACHER_FORCED: Feedback = Feedback {
+        true_latents: true,
+        true_points: true,
+    };
+
+    /// Whether anything true is fed back (then `truth` must hold the future steps).
+    pub fn uses_truth(self) -> bool {
+        self.true_latents || self.true_points
+    }
+}
+
+/// The chunked rollout of `rollout`, except that after each chunk the window slides with the true
+/// latents and / or points of that chunk's steps, as `feed` says, instead of the model's own.
+///
+/// `truth` holds the whole clip: steps `0..rollout.history` are the history window, step
+/// `rollout.history + i` the truth of predicted step i (needed for `i < horizon` whenever
+/// `feed.uses_truth()`). The returned state is what the predictor predicted for every step, chunk
+/// after chunk; the truth is only ever fed back, never returned. With `Feedback::CLOSED_LOOP` the
+/// result is `rollout` on the history, bit for bit; with `Feedback::TEACHER_FORCED` chunk j is one
+/// forward on the true window (steps `j * chunk .. j * chunk + history`). A one-shot predictor feeds
+/// nothing back: its result is `rollout` whatever `feed` says.
+pub fn rollout_with_feedback(
+    predictor: &Predictor,
+    rollout_cfg: &RolloutConfig,
+    truth: &LatentState,
+    horizon: usize,
+    feed: Feedback,
+) -> Result<LatentState> {
+    check_horizon(rollout_cfg, horizon).map_err(candle_core::Error::msg)?;
+    let k = rollout_cfg.history;
+    let have = truth.steps()?;
+    let need = if feed.uses_truth() { k + horizon } else { k };
+    if have < need {
+        candle_core::bail!(
+            "the truth has {have} steps; feeding back true {} for {horizon} predicted steps needs {need} \
+             ({k} history + {horizon})",
+            match (feed.true_latents, feed.true_points) {
+                (true, true) => "latents and points",
+                (true, false) => "latents",
+                _ => "points",
+            }
+        );
+    }
+    let history = truth.narrow_steps(0, k)?;
+    match predictor.mode() {
+        RolloutMode::Oneshot => rollout(predictor, rollout_cfg, &history, horizon),
+        RolloutMode::Chunked => {
+            let chunk = predictor.steps_per_forward()?;
+            let mut window = history;
+            let mut chunks = Vec::with_capacity(horizon / chunk);
+            for j in 0..horizon / chunk {
+                let pred = predictor.forward(&window)?;
+                let fed = if feed.uses_truth() {
+                    let t = truth.narrow_steps(k + j * chunk, chunk)?;
+                    let (mid, last) = if feed.true_latents {
+                        (t.mid, t.last)
+                    } else {
+                        (pred.mid.clone(), pred.last.clone())
+                    };
+                    let points = if feed.true_points {
+                        t.points
+                    } else {
+                        pred.points.clone()
+                    };
+                    LatentState { mid, last, points }
+                } else {
+                    pred.clone()
+                };
+                window = slide_window(&window, &fed)?;
                 chunks.push(pred);
             }
             let refs: Vec<&LatentState> = chunks.iter().collect();

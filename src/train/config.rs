@@ -73,6 +73,12 @@ pub struct SamplingConfig {
     /// The probability reaches `max_prob` here, rising linearly from `start_epoch`.
     pub full_epoch: f64,
     pub max_prob: f64,
+    /// Beyond the paper: keep gradients through the fed-back predictions (a rollout loss over all
+    /// chunks, as V-JEPA 2-AC trains). The paper detaches them (false).
+    pub backprop_through_rollout: bool,
+    /// Beyond the paper: standard deviation, in normalised image units, of Gaussian noise on every
+    /// point slid into the window during a chunked training rollout (0: none, the paper).
+    pub point_noise: f64,
 }
 
 impl Default for SamplingConfig {
@@ -81,6 +87,8 @@ impl Default for SamplingConfig {
             start_epoch: 8.0,
             full_epoch: 45.0,
             max_prob: 0.75,
+            backprop_through_rollout: false,
+            point_noise: 0.0,
         }
     }
 }
@@ -210,6 +218,8 @@ mod tests {
             (c.sampling.start_epoch, c.sampling.full_epoch, c.sampling.max_prob),
             (8.0, 45.0, 0.75)
         );
+        assert!(!c.sampling.backprop_through_rollout);
+        assert_eq!(c.sampling.point_noise, 0.0);
         let l = &c.loss;
         assert_eq!(
             [

@@ -70,37 +70,75 @@ pub struct Truth {
     pub frames: Option<Tensor>,
 }
 
-/// Chooses, per batch element and per step, the predicted state with probability `rho` and the
-/// ground truth otherwise (paper eq. 9). Predictions are detached: no gradient flows through the
-/// fed-back history.
-fn mix_states(pred: &LatentState, truth: &LatentState, rho: f64, rng: &mut Rng) -> Result<LatentState> {
-    if rho <= 0.0 {
-        return Ok(truth.clone());
+/// How predictions are fed back into the window during a training rollout.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Feedback {
+    /// The chance of feeding a predicted state instead of the true one, per batch element and step
+    /// (paper eq. 9).
+    pub rho: f64,
+    /// Keep the graph through fed-back predictions, so that later chunks' losses train earlier
+    /// chunks (a rollout loss). The paper detaches them.
+    pub backprop: bool,
+    /// Standard deviation (normalised units) of Gaussian noise added to every point slid into the
+    /// window, true or predicted: the model learns to correct a perturbed track.
+    pub point_noise: f64,
+}
+
+impl Feedback {
+    /// The paper's scheduled sampling at probability `rho`: detached, no noise.
+    pub fn paper(rho: f64) -> Self {
+        Self {
+            rho,
+            backprop: false,
+            point_noise: 0.0,
+        }
     }
-    let (b, s) = (pred.batch()?, pred.steps()?);
-    let mask: Vec<f32> = (0..b * s).map(|_| if rng.chance(rho) { 1.0 } else { 0.0 }).collect();
-    let dev = pred.points.device();
-    let m = Tensor::from_vec(mask, (b, s), dev)?;
-    let pick = |p: &Tensor, t: &Tensor| -> Result<Tensor> {
-        let mut shape = vec![b, s];
-        shape.resize(p.rank(), 1);
-        let m = m.reshape(shape)?.broadcast_as(p.shape())?;
-        p.detach().mul(&m)?.add(&t.mul(&m.affine(-1.0, 1.0)?)?)
+}
+
+/// Chooses, per batch element and per step, the predicted state with probability `rho` and the
+/// ground truth otherwise (paper eq. 9). Predictions are detached unless `feed.backprop`.
+fn mix_states(pred: &LatentState, truth: &LatentState, feed: &Feedback, rng: &mut Rng) -> Result<LatentState> {
+    let mixed = if feed.rho <= 0.0 {
+        truth.clone()
+    } else {
+        let (b, s) = (pred.batch()?, pred.steps()?);
+        let mask: Vec<f32> = (0..b * s)
+            .map(|_| if rng.chance(feed.rho) { 1.0 } else { 0.0 })
+            .collect();
+        let dev = pred.points.device();
+        let m = Tensor::from_vec(mask, (b, s), dev)?;
+        let pick = |p: &Tensor, t: &Tensor| -> Result<Tensor> {
+            let mut shape = vec![b, s];
+            shape.resize(p.rank(), 1);
+            let m = m.reshape(shape)?.broadcast_as(p.shape())?;
+            let p = if feed.backprop { p.clone() } else { p.detach() };
+            p.mul(&m)?.add(&t.mul(&m.affine(-1.0, 1.0)?)?)
+        };
+        LatentState {
+            mid: pick(&pred.mid, &truth.mid)?,
+            last: pick(&pred.last, &truth.last)?,
+            points: pick(&pred.points, &truth.points)?,
+        }
     };
+    if feed.point_noise <= 0.0 {
+        return Ok(mixed);
+    }
+    let n = mixed.points.elem_count();
+    let noise: Vec<f32> = (0..n).map(|_| (feed.point_noise * rng.normal()) as f32).collect();
+    let noise = Tensor::from_vec(noise, mixed.points.shape(), mixed.points.device())?;
     Ok(LatentState {
-        mid: pick(&pred.mid, &truth.mid)?,
-        last: pick(&pred.last, &truth.last)?,
-        points: pick(&pred.points, &truth.points)?,
+        points: mixed.points.add(&noise)?,
+        ..mixed
     })
 }
 
 /// Predicts the 15 future states of a batch as in training: chunked with scheduled sampling
-/// (`rho`), or one-shot.
+/// (`feed`), or one-shot.
 pub fn training_rollout(
     predictor: &Predictor,
     history: usize,
     truth: &LatentState,
-    rho: f64,
+    feed: &Feedback,
     rng: &mut Rng,
 ) -> Result<LatentState> {
     let total = truth.steps()?;
@@ -115,7 +153,7 @@ pub fn training_rollout(
             while next < total {
                 let pred = predictor.forward(&window)?;
                 let gt = truth.narrow_steps(next, chunk)?;
-                window = slide_window(&window, &mix_states(&pred, &gt, rho, rng)?)?;
+                window = slide_window(&window, &mix_states(&pred, &gt, feed, rng)?)?;
                 preds.push(pred);
                 next += chunk;
             }
@@ -270,4 +308,96 @@ pub fn reconstruction_terms(recon: &Tensor, target: &Tensor, cfg: &TrainConfig) 
         ..Default::default()
     };
     Ok((total, terms))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::model::init::seeded_var_builder;
+    use crate::model::ModelConfig;
+    use candle_core::Var;
+    use candle_nn::VarMap;
+
+    fn chunked_predictor(cfg: &ModelConfig) -> Predictor {
+        let vars = VarMap::new();
+        let vb = seeded_var_builder(&vars, 3, &Device::Cpu);
+        Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, RolloutMode::Chunked, vb).unwrap()
+    }
+
+    /// A 20-step truth whose points are a Var, so gradients with respect to them can be read.
+    fn truth(cfg: &ModelConfig) -> (LatentState, Var) {
+        let dev = Device::Cpu;
+        let (n, d) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
+        let mut rng = Rng::new(11);
+        let mut draw = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.normal() as f32).collect() };
+        let mid = Tensor::from_vec(draw(20 * n * d), (1, 20, n, d), &dev).unwrap();
+        let last = Tensor::from_vec(draw(20 * n * d), (1, 20, n, d), &dev).unwrap();
+        let pts: Vec<f32> = (0..20)
+            .flat_map(|t| [0.3 + 0.01 * t as f32, 0.5 - 0.005 * t as f32])
+            .collect();
+        let points = Var::from_tensor(&Tensor::from_vec(pts, (1, 20, 2), &dev).unwrap()).unwrap();
+        (
+            LatentState {
+                mid,
+                last,
+                points: points.as_tensor().clone(),
+            },
+            points,
+        )
+    }
+
+    /// The last chunk's points as a function of the history: with rho = 1 its window holds only
+    /// predictions, so the history reaches it only through fed-back predictions.
+    fn last_chunk_grad_norm(backprop: bool) -> f32 {
+        let cfg = ModelConfig::tiny();
+        let predictor = chunked_predictor(&cfg);
+        let (truth, points) = truth(&cfg);
+        let feed = Feedback {
+            rho: 1.0,
+            backprop,
+            point_noise: 0.0,
+        };
+        let pred = training_rollout(&predictor, 5, &truth, &feed, &mut Rng::new(1)).unwrap();
+        let last_chunk = pred.points.narrow(1, 12, 3).unwrap().sum_all().unwrap();
+        let grads = last_chunk.backward().unwrap();
+        grads
+            .get(points.as_tensor())
+            .map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
+            .unwrap_or(0.0)
+    }
+
+    #[test]
+    fn gradients_flow_through_the_rollout_only_when_asked() {
+        assert_eq!(
+            last_chunk_grad_norm(false),
+            0.0,
+            "the paper's rollout detaches fed-back states"
+        );
+        let g = last_chunk_grad_norm(true);
+        assert!(g.is_finite() && g > 0.0, "gradient norm through the rollout: {g}");
+    }
+
+    #[test]
+    fn point_noise_perturbs_fed_back_points_only_when_set() {
+        let cfg = ModelConfig::tiny();
+        let (truth, _) = truth(&cfg);
+        let (pred, gt) = (truth.narrow_steps(5, 3).unwrap(), truth.narrow_steps(8, 3).unwrap());
+        let diff = |noise: f64| -> Vec<f32> {
+            let feed = Feedback {
+                rho: 0.0,
+                backprop: false,
+                point_noise: noise,
+            };
+            let mixed = mix_states(&pred, &gt, &feed, &mut Rng::new(5)).unwrap();
+            (mixed.points - &gt.points)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        assert!(diff(0.0).iter().all(|&d| d == 0.0));
+        let d = diff(0.01);
+        assert!(d.iter().all(|&x| x != 0.0 && x.abs() < 0.06), "{d:?}");
+    }
 }

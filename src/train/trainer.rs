@@ -321,7 +321,12 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
                         state: LatentState { mid, last, points },
                         frames: train_frames.as_ref().map(|b| b.frames(clips, &device)).transpose()?,
                     };
-                    let pred = objective::training_rollout(p, history, &truth.state, rho, &mut rng)?;
+                    let feed = objective::Feedback {
+                        rho,
+                        backprop: cfg.sampling.backprop_through_rollout,
+                        point_noise: cfg.sampling.point_noise,
+                    };
+                    let pred = objective::training_rollout(p, history, &truth.state, &feed, &mut rng)?;
                     let l = objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?;
                     (l.total, l.terms)
                 }
