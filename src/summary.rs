@@ -62,7 +62,7 @@ pub fn describe(cfg: &ModelConfig) -> anyhow::Result<String> {
 }
 
 /// Times one encoder block alone (randomly initialised) at the config's per-step token count and at
-/// 588 tokens (the count quoted for ViT-L in ../shared/notes/encoder.md), without building the model.
+/// 588 tokens (the count quoted for ViT-L in the SurgMotion / V-JEPA 2 configuration), without building the model.
 /// Whole-model timings, against PyTorch, are `surgwam bench`.
 pub fn time_encoder_block(cfg: &ModelConfig, runs: usize) -> anyhow::Result<String> {
     let dev = Device::Cpu;

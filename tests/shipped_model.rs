@@ -60,12 +60,9 @@ fn shipped_weights_match_the_model_card() {
     );
 }
 
-#[test]
-fn example_forecast_matches_the_stored_trajectory() {
+/// The shipped model's deterministic forecast of examples/ in both modes (normalised points).
+fn example_forecast() -> Vec<(surgwam::model::RolloutMode, Vec<[f32; 2]>)> {
     let model = WorldModel::load(&root().join("weights"), None, &candle_core::Device::Cpu).unwrap();
-    let expected: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(root().join("tests/fixtures/shipped_forecast.json")).unwrap())
-            .unwrap();
     let points: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(root().join("examples/points.json")).unwrap()).unwrap();
     let frames: Vec<Vec<u8>> = (1..=5)
@@ -78,10 +75,12 @@ fn example_forecast_matches_the_stored_trajectory() {
         chunk: cfg.rollout.chunk,
         max_horizon: cfg.rollout.horizon,
     };
-    for mode in [
+    [
         surgwam::model::RolloutMode::Chunked,
         surgwam::model::RolloutMode::Oneshot,
-    ] {
+    ]
+    .into_iter()
+    .map(|mode| {
         let options = ForecastOptions {
             mode,
             horizon: 15,
@@ -98,11 +97,22 @@ fn example_forecast_matches_the_stored_trajectory() {
             .unwrap()
             .pop()
             .unwrap();
+        (mode, out.points.iter().map(|p| [p[0], p[1]]).collect())
+    })
+    .collect()
+}
+
+#[test]
+fn example_forecast_matches_the_stored_trajectory() {
+    let expected: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(root().join("tests/fixtures/shipped_forecast.json")).unwrap())
+            .unwrap();
+    for (mode, points) in example_forecast() {
         let want = expected[mode.as_str()]
             .as_array()
             .unwrap_or_else(|| panic!("no expected {}", mode.as_str()));
-        assert_eq!(want.len(), out.points.len());
-        for (j, (p, w)) in out.points.iter().zip(want).enumerate() {
+        assert_eq!(want.len(), points.len());
+        for (j, (p, w)) in points.iter().zip(want).enumerate() {
             let (wx, wy) = (w[0].as_f64().unwrap(), w[1].as_f64().unwrap());
             assert!(
                 (p[0] as f64 - wx).abs() < 1e-4 && (p[1] as f64 - wy).abs() < 1e-4,
@@ -112,4 +122,23 @@ fn example_forecast_matches_the_stored_trajectory() {
             );
         }
     }
+}
+
+/// Rewrites tests/fixtures/shipped_forecast.json from the weights now in weights/ (run it after
+/// shipping new weights: `cargo test --release --test shipped_model -- --ignored`).
+#[test]
+#[ignore]
+fn regenerate_the_stored_trajectory() {
+    let mut doc = serde_json::json!({
+        "note": "expected normalised points of the shipped weights on examples/ (surgwam forecast --mode chunked|oneshot); \
+                 tests/shipped_model.rs compares within 1e-4; regenerate with `cargo test --release --test shipped_model -- --ignored`",
+    });
+    for (mode, points) in example_forecast() {
+        doc[mode.as_str()] = serde_json::json!(points);
+    }
+    std::fs::write(
+        root().join("tests/fixtures/shipped_forecast.json"),
+        serde_json::to_string_pretty(&doc).unwrap() + "\n",
+    )
+    .unwrap();
 }

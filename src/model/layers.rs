@@ -1,6 +1,6 @@
 //! Transformer building blocks shared by the encoder, predictor and decoder.
 //!
-//! candle's fused LayerNorm and softmax build no backward graph (see ../shared/notes/candle.md):
+//! candle's fused LayerNorm and softmax build no backward graph (docs/TRAINING.md, "candle facts"):
 //! parameters before them silently get no gradient. Each op here therefore takes the fused kernel only
 //! when nothing in its inputs is tracked for autograd, and the differentiable formulation otherwise.
 //! Inference stays fast and training stays correct without a mode flag.

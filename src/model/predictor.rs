@@ -173,20 +173,7 @@ impl Predictor {
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
         let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
         let pooled = self.traj_norm.forward(&steps_repr.mean(2)?)?; // [b, s, d]
-        let head = match self.head_features {
-            PointFeatures::Raw => Tensor::cat(&[&p_last, &velocity], 2)?,
-            PointFeatures::Scaled => {
-                Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &(&velocity * self.velocity_scale)?], 2)?
-            }
-            PointFeatures::History => {
-                let steps_v = window
-                    .points
-                    .narrow(1, 1, k - 1)?
-                    .sub(&window.points.narrow(1, 0, k - 1)?)?;
-                let steps_v = (steps_v * self.velocity_scale)?.reshape((b, 1, 2 * (k - 1)))?;
-                Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &steps_v], 2)?
-            }
-        };
+        let head = head_point_features(self.head_features, &window.points, self.velocity_scale)?; // [b, 1, f]
         let feats = Tensor::cat(&[&pooled, &head.broadcast_as((b, steps, head.dim(2)?))?], 2)?;
         let residual = self.traj_mlp.forward(&feats)?;
         let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
@@ -205,9 +192,67 @@ impl Predictor {
     }
 }
 
+/// The point features the trajectory head reads beside the pooled context (`PointFeatures`), from a
+/// window's points [b, k, 2] -> [b, 1, width].
+fn head_point_features(kind: PointFeatures, points: &Tensor, velocity_scale: f64) -> Result<Tensor> {
+    let k = points.dim(1)?;
+    let b = points.dim(0)?;
+    let p_last = points.narrow(1, k - 1, 1)?;
+    let velocity = p_last.sub(&points.narrow(1, k - 2, 1)?)?;
+    match kind {
+        PointFeatures::Raw => Tensor::cat(&[&p_last, &velocity], 2),
+        PointFeatures::Scaled => Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &(velocity * velocity_scale)?], 2),
+        PointFeatures::History => {
+            let steps_v = points.narrow(1, 1, k - 1)?.sub(&points.narrow(1, 0, k - 1)?)?;
+            let steps_v = (steps_v * velocity_scale)?.reshape((b, 1, 2 * (k - 1)))?;
+            Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &steps_v], 2)
+        }
+    }
+}
+
 /// Equation (6): p_K + j (p_K - p_{K-1}) for j = 1..steps. p_last, velocity: [b, 1, 2] -> [b, steps, 2].
 pub fn constant_velocity(p_last: &Tensor, velocity: &Tensor, steps: usize) -> Result<Tensor> {
     let j: Vec<f32> = (1..=steps).map(|j| j as f32).collect();
     let j = Tensor::from_vec(j, (1, steps, 1), p_last.device())?.to_dtype(p_last.dtype())?;
     p_last.broadcast_add(&velocity.broadcast_mul(&j)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    #[test]
+    fn head_point_features_are_the_documented_ones() {
+        // Window of 5 points: x = 0.1 t^2 (accelerating), y = 0.5 - 0.05 t.
+        let pts: Vec<f32> = (0..5)
+            .flat_map(|t| [0.1 * (t * t) as f32 / 4.0, 0.5 - 0.05 * t as f32])
+            .collect();
+        let points = Tensor::from_vec(pts.clone(), (1, 5, 2), &Device::Cpu).unwrap();
+        let get = |kind| -> Vec<f32> {
+            head_point_features(kind, &points, 20.0)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1()
+                .unwrap()
+        };
+        let (p5, p4) = ([pts[8], pts[9]], [pts[6], pts[7]]);
+        let v5 = [p5[0] - p4[0], p5[1] - p4[1]];
+        let close = |a: &[f32], b: &[f32]| a.len() == b.len() && a.iter().zip(b).all(|(x, y)| (x - y).abs() < 1e-6);
+        assert!(close(&get(PointFeatures::Raw), &[p5[0], p5[1], v5[0], v5[1]]));
+        let centred = [2.0 * p5[0] - 1.0, 2.0 * p5[1] - 1.0];
+        assert!(close(
+            &get(PointFeatures::Scaled),
+            &[centred[0], centred[1], 20.0 * v5[0], 20.0 * v5[1]]
+        ));
+        let mut want = centred.to_vec();
+        for t in 1..5 {
+            want.push(20.0 * (pts[2 * t] - pts[2 * t - 2]));
+            want.push(20.0 * (pts[2 * t + 1] - pts[2 * t - 1]));
+        }
+        let history = get(PointFeatures::History);
+        assert!(close(&history, &want), "{history:?} vs {want:?}");
+        assert_eq!(history.len(), PointFeatures::History.width(5));
+    }
 }
