@@ -110,7 +110,8 @@ class Model:
         self.cfg = tomllib.loads((bundle / "config.toml").read_text())
         self.e, self.p, self.d, self.r = (self.cfg[k] for k in ("encoder", "predictor", "decoder", "rollout"))
         self.sdpa = sdpa
-        self.enc = load_file(bundle / "encoder.safetensors")
+        enc = bundle / "encoder.safetensors"  # absent in a training step's directory (predictor stage)
+        self.enc = load_file(enc) if enc.exists() else None
         self.dec = load_file(bundle / "decoder.safetensors")
         self.pred = {}
         for mode in ("chunked", "oneshot"):
@@ -203,8 +204,9 @@ class Model:
         return tuple(torch.cat([o[i] for o in outs], 1) for i in range(3))
 
     # ---- decoder ---------------------------------------------------------------------------------
-    def decode(self, grids):
-        """grids [f, n, 2 de] -> RGB [f, 3, s, s], clamped to [0, 1]."""
+    def decode(self, grids, clamp=True):
+        """grids [f, n, 2 de] -> RGB [f, 3, s, s], clamped to [0, 1] (unless not `clamp`: what the
+        training losses see, as candle's Decoder::forward)."""
         w, dc = self.dec, self.d
         x = linear(w, "embed", grids) + w["pos_embed"]
         for i in range(dc["num_layers"]):
@@ -221,11 +223,12 @@ class Model:
             e = patches.reshape(f, g, g, 3, lp, lp).permute(0, 3, 1, 4, 2, 5).reshape(f * 3, g * lp, g * lp)
             s_mat = blend_matrix(g, p, m)
             img = (s_mat @ e @ s_mat.T).reshape(f, 3, g * p, g * p)
-        return (img * self.std.view(1, 3, 1, 1) + self.mean.view(1, 3, 1, 1)).clamp(0.0, 1.0)
+        img = img * self.std.view(1, 3, 1, 1) + self.mean.view(1, 3, 1, 1)
+        return img.clamp(0.0, 1.0) if clamp else img
 
-    def decode_steps(self, mid, last):
+    def decode_steps(self, mid, last, clamp=True):
         b, s, n, _ = mid.shape
-        img = self.decode(torch.cat([mid, last], 3).reshape(b * s, n, -1))
+        img = self.decode(torch.cat([mid, last], 3).reshape(b * s, n, -1), clamp)
         return img.reshape(b, s, *img.shape[1:])
 
     def forecast(self, frames, points, mode, horizon, decode=True):

@@ -1,19 +1,14 @@
 //! Component timings of the candle model: matmul peak, encoder (with achieved GFLOP/s), predictor,
-//! decoder, end-to-end forecast, and one training step.
+//! decoder, end-to-end forecast (the training step is `bench::train`).
 
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
-use candle_nn::VarMap;
 use serde_json::{json, Value};
 
 use crate::data::rng::Rng;
 use crate::model::config::EncoderConfig;
-use crate::model::init::seeded_var_builder;
-use crate::model::{LatentState, ModelConfig, Predictor, RolloutMode, WorldModel};
-use crate::train::adamw::AdamW;
-use crate::train::objective::{predictor_loss, training_rollout, Truth};
-use crate::train::TrainConfig;
+use crate::model::{LatentState, RolloutMode, WorldModel};
 
 /// Seconds of each of `runs` calls, after one untimed warm-up call.
 pub fn time_runs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
@@ -180,75 +175,5 @@ pub fn stream(model: &WorldModel, seed: u64, runs: usize) -> anyhow::Result<Valu
         "p50_s": percentile(&times, 0.5), "p95_s": percentile(&times, 0.95), "requests": times.len(),
         "encoded_steps_per_request": encoded as f64 / times.len() as f64,
         "max_abs_vs_cold_forecast": max_abs,
-    }))
-}
-
-/// One optimiser step of the chunked predictor stage on random latents: the scheduled-sampling
-/// rollout, the paper's weighted loss (with its decoded-frame terms), backward and AdamW. The recipe
-/// (batch size, loss weights, decoded steps) is configs/tiny-predictor.toml when that file exists.
-pub fn train_step(model: &WorldModel, runs: usize) -> anyhow::Result<Value> {
-    let cfg: &ModelConfig = &model.cfg;
-    let recipe = std::path::Path::new("configs/tiny-predictor.toml");
-    let (tc, source) = match std::fs::read_to_string(recipe) {
-        Ok(text) => (TrainConfig::from_toml_str(&text)?, recipe.display().to_string()),
-        Err(_) => (TrainConfig::default(), "TrainConfig::default()".to_string()),
-    };
-    let dev = Device::Cpu;
-    let vars = VarMap::new();
-    let predictor = Predictor::new(
-        &cfg.predictor,
-        &cfg.encoder,
-        &cfg.rollout,
-        RolloutMode::Chunked,
-        seeded_var_builder(&vars, 7, &dev),
-    )?;
-    let mut opt = AdamW::new(&vars, tc.optim.clone())?;
-    let (b, k, total) = (
-        tc.batch_size,
-        cfg.rollout.history,
-        cfg.rollout.history + cfg.rollout.horizon,
-    );
-    let (n, d, s) = (
-        cfg.encoder.tokens_per_grid(),
-        cfg.encoder.hidden_size,
-        cfg.encoder.image_size,
-    );
-    let truth = Truth {
-        state: LatentState {
-            mid: Tensor::randn(0f32, 1f32, (b, total, n, d), &dev)?,
-            last: Tensor::randn(0f32, 1f32, (b, total, n, d), &dev)?,
-            points: Tensor::rand(0f32, 1f32, (b, total, 2), &dev)?,
-        },
-        frames: Some(Tensor::rand(0f32, 1f32, (b, total, 3, s, s), &dev)?),
-    };
-    let mut rng = Rng::new(0);
-    let feed = crate::train::objective::Feedback {
-        rho: tc.sampling.max_prob,
-        backprop: tc.sampling.backprop_through_rollout,
-        point_noise: tc.sampling.point_noise,
-    };
-    // Phases of each step, timed separately: the rollout, the loss (with the decoded frames), the
-    // backward pass and the optimiser.
-    let mut phases = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
-    let times = time_runs(runs, || {
-        let t0 = std::time::Instant::now();
-        let pred = training_rollout(&predictor, k, &truth.state, &feed, &mut rng)?;
-        let t1 = std::time::Instant::now();
-        let loss = predictor_loss(model, &pred, &truth, k, &tc.loss, &mut rng)?.total;
-        let t2 = std::time::Instant::now();
-        let grads = loss.backward()?;
-        let t3 = std::time::Instant::now();
-        opt.step(&grads, tc.optim.lr)?;
-        let t4 = std::time::Instant::now();
-        for (slot, (a, b)) in phases.iter_mut().zip([(t0, t1), (t1, t2), (t2, t3), (t3, t4)]) {
-            slot.push((b - a).as_secs_f64());
-        }
-        Ok(())
-    })?;
-    let [rollout_s, loss_s, backward_s, optimiser_s] = phases.map(|t| median(&t));
-    Ok(json!({
-        "step_s": median(&times), "rollout_s": rollout_s, "loss_and_decode_s": loss_s,
-        "backward_s": backward_s, "optimiser_s": optimiser_s, "batch_size": b, "recipe": source,
-        "rho": tc.sampling.max_prob, "backprop_through_rollout": feed.backprop,
     }))
 }

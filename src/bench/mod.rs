@@ -1,5 +1,6 @@
-//! `surgwam bench`: the performance harness of issue 8, and `surgwam bench export-reference`, the
-//! bundle and input that tools/torch_reference.py checks and times. See docs/PERFORMANCE.md.
+//! `surgwam bench`: the performance harness of issue 8, `surgwam bench export-reference`, the
+//! bundle and input that tools/torch_reference.py checks and times, and `surgwam bench export-train`,
+//! the training step that tools/torch_train_reference.py checks (issue 13). See docs/PERFORMANCE.md.
 
 pub mod harness;
 pub mod ops;
@@ -7,6 +8,7 @@ pub mod peak;
 pub mod reference;
 pub mod serve;
 mod torch;
+pub mod train;
 
 use std::path::PathBuf;
 
@@ -52,6 +54,22 @@ pub enum BenchCommand {
         #[arg(long, default_value_t = 0)]
         seed: u64,
     },
+    /// Write one seeded training step of the chunked predictor stage (weights, batch, draws, recipe)
+    /// and candle's result of it, for tools/torch_train_reference.py.
+    ExportTrain {
+        /// Directory for the step's files (bench::train).
+        #[arg(long)]
+        out: PathBuf,
+        /// Model preset: tiny or surgmotion-vitl.
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// Seed of the weights, the batch and the draws.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Batch size (default: configs/tiny-predictor.toml's for tiny, 1 otherwise).
+        #[arg(long)]
+        batch: Option<usize>,
+    },
 }
 
 #[derive(Debug, Clone, Args)]
@@ -76,13 +94,21 @@ pub struct BenchOptions {
     /// Compute threads for candle (sets RAYON_NUM_THREADS) and PyTorch; default: candle's default.
     #[arg(long)]
     pub threads: Option<usize>,
-    /// Python with torch: also run tools/torch_reference.py on the same bundle and input, check
-    /// parity first, and print candle / PyTorch ratios.
+    /// Python with torch: also run tools/torch_reference.py on the same bundle and input (and, for
+    /// the train item, tools/torch_train_reference.py on the same training step), check parity
+    /// first, and print candle / PyTorch ratios.
     #[arg(long)]
     pub torch: Option<PathBuf>,
     /// The PyTorch reference script.
     #[arg(long, default_value = "tools/torch_reference.py")]
     pub torch_script: PathBuf,
+    /// The PyTorch peer of the training step (the `train` item).
+    #[arg(long, default_value = "tools/torch_train_reference.py")]
+    pub torch_train_script: PathBuf,
+    /// Batch size of the `train` item (default: configs/tiny-predictor.toml's for tiny, 1, the
+    /// paper's, for other presets).
+    #[arg(long)]
+    pub train_batch: Option<usize>,
     /// Client concurrencies of the service throughput item.
     #[arg(long, value_delimiter = ',', default_value = "1,4,16")]
     pub concurrency: Vec<usize>,
@@ -108,6 +134,18 @@ pub fn run(args: BenchArgs) -> anyhow::Result<()> {
                 out.join(reference::INPUT).display(),
                 out.join(reference::CANDLE_OUTPUTS).display()
             );
+            Ok(())
+        }
+        Some(BenchCommand::ExportTrain {
+            out,
+            preset,
+            seed,
+            batch,
+        }) => {
+            let cfg = ModelConfig::preset(&preset)?;
+            let (tc, source) = train::recipe(&cfg.preset, batch)?;
+            train::export_all(&out, &cfg, &tc, seed)?;
+            println!("wrote the {} training step ({source}) to {}", cfg.preset, out.display());
             Ok(())
         }
         None => bench(args.opts),
@@ -136,53 +174,84 @@ fn bench(o: BenchOptions) -> anyhow::Result<()> {
         "candle": {}, "memory": {},
     });
     let dev = Device::Cpu;
-    eprintln!("building a seeded {} model ...", cfg.preset);
-    let (model, vars) = reference::seeded_model(&cfg, o.seed, &dev)?;
-    let (frames, points) = reference::reference_input(&cfg, o.seed, &dev)?;
-    report["memory"]["rss_model_mb"] = json!(peak::rss_mb());
-    let x = harness::inputs(&model, frames, points)?;
-    let mut put = |key: &str, v: Value| {
+    // The model items and the PyTorch inference peer need the seeded model; the train item builds
+    // its own predictor and decoder, so `--what train` alone skips the (ViT-L: 1.2 GB) encoder.
+    let model_items = ["encoder", "predictor", "decoder", "forecast", "stream", "matmul"];
+    let inference_peer = o.torch.is_some() && model_items.iter().any(|i| on(i));
+    let need_model = inference_peer || model_items[..5].iter().chain(&["serve"]).any(|i| on(i));
+    let put = |report: &mut Value, key: &str, v: Value| {
         eprintln!("  {key}: {v}");
         report["candle"][key] = v;
+    };
+    let built = if need_model {
+        eprintln!("building a seeded {} model ...", cfg.preset);
+        let (model, vars) = reference::seeded_model(&cfg, o.seed, &dev)?;
+        let (frames, points) = reference::reference_input(&cfg, o.seed, &dev)?;
+        report["memory"]["rss_model_mb"] = json!(peak::rss_mb());
+        let x = harness::inputs(&model, frames, points)?;
+        Some((model, vars, x))
+    } else {
+        None
     };
     let mut peak_gflops = None;
     if on("matmul") {
         let m = harness::matmul_peak(o.runs)?;
         peak_gflops = m["gflops"].as_f64();
-        put("matmul", m);
+        put(&mut report, "matmul", m);
     }
-    if on("encoder") {
-        put("encoder", harness::encoder(&model, &x, o.runs, peak_gflops)?);
-    }
-    if on("predictor") {
-        put("predictor", harness::predictor(&model, &x, o.runs)?);
-    }
-    if on("decoder") {
-        put("decoder", harness::decoder(&model, &x, o.runs)?);
-    }
-    if on("forecast") {
-        put("forecast", harness::forecast(&model, &x, o.runs)?);
+    if let Some((model, _, x)) = &built {
+        if on("encoder") {
+            let v = harness::encoder(model, x, o.runs, peak_gflops)?;
+            put(&mut report, "encoder", v);
+        }
+        if on("predictor") {
+            put(&mut report, "predictor", harness::predictor(model, x, o.runs)?);
+        }
+        if on("decoder") {
+            put(&mut report, "decoder", harness::decoder(model, x, o.runs)?);
+        }
+        if on("forecast") {
+            put(&mut report, "forecast", harness::forecast(model, x, o.runs)?);
+        }
     }
     if on("ops") {
-        put("ops", ops::block_ops(&cfg.encoder, cfg.rollout.history, o.runs)?);
+        let v = ops::block_ops(&cfg.encoder, cfg.rollout.history, o.runs)?;
+        put(&mut report, "ops", v);
     }
-    if on("stream") {
-        put("stream", harness::stream(&model, o.seed, o.runs)?);
-    }
-    report["memory"]["peak_rss_after_forecast_mb"] = json!(peak::peak_rss_mb());
-    if on("serve") {
-        let v = serve::run(&model, &o.examples, &o.concurrency, o.serve_requests)?;
-        report["candle"]["serve"] = v;
+    if let Some((model, _, _)) = &built {
+        if on("stream") {
+            put(&mut report, "stream", harness::stream(model, o.seed, o.runs)?);
+        }
+        report["memory"]["peak_rss_after_forecast_mb"] = json!(peak::peak_rss_mb());
+        if on("serve") {
+            let v = serve::run(model, &o.examples, &o.concurrency, o.serve_requests)?;
+            report["candle"]["serve"] = v;
+        }
     }
     if on("train") {
-        let v = harness::train_step(&model, o.runs)?;
+        eprintln!("training step of the chunked predictor ({}) ...", cfg.preset);
+        let peer = o.torch.as_deref().map(|python| train::Peer {
+            python,
+            script: &o.torch_train_script,
+            threads,
+        });
+        let mut v = train::bench(&cfg, o.seed, o.runs, o.train_batch, peer)?;
+        if let Some(t) = v.get_mut("torch").map(Value::take) {
+            report["ratios"]["train"] = train::ratios(&v, &t);
+            report["torch_train"] = t;
+        }
+        v.as_object_mut().map(|m| m.remove("torch"));
         eprintln!("  train: {v}");
         report["candle"]["train"] = v;
     }
     report["memory"]["peak_rss_mb"] = json!(peak::peak_rss_mb());
-    if let Some(python) = &o.torch {
-        let t = torch::run(python, &o.torch_script, &cfg, &vars, &model, &x, o.runs, threads)?;
+    if let (true, Some(python), Some((model, vars, x))) = (inference_peer, &o.torch, &built) {
+        let t = torch::run(python, &o.torch_script, &cfg, vars, model, x, o.runs, threads)?;
+        let train_ratios = report["ratios"]["train"].take();
         report["ratios"] = torch::ratios(&report["candle"], &t["bench"]);
+        if !train_ratios.is_null() {
+            report["ratios"]["train"] = train_ratios;
+        }
         report["torch"] = t;
     }
     let path = o
@@ -208,7 +277,8 @@ fn f(v: &Value) -> String {
     }
 }
 
-/// (label, path in the candle report, key in the PyTorch report, key in the ratios).
+/// (label, path in the candle report, key in the PyTorch report, key in the ratios); "train" and
+/// "serve" stand for their groups of rows.
 const ROWS: [(&str, &str, &str, &str); 16] = [
     (
         "matmul 1024^3 f32 peak, GFLOP/s",
@@ -276,7 +346,7 @@ const ROWS: [(&str, &str, &str, &str); 16] = [
         "",
         "",
     ),
-    ("train step (chunked predictor), s", "candle.train.step_s", "", ""),
+    ("train", "", "", ""),
     ("serve", "", "", ""),
     ("RSS with the model built, MiB", "memory.rss_model_mb", "", ""),
     (
@@ -318,7 +388,27 @@ pub fn table(r: &Value) -> String {
             out.push_str(&format!("{name:<44} {:>12} {:>12} {:>14}\n", f(c), f(t), f(q)));
         }
     };
+    let train = [
+        ("train step (chunked predictor), s", "step_s"),
+        ("  train: rollout (forward), s", "rollout_s"),
+        ("  train: loss + decode, s", "loss_and_decode_s"),
+        ("  train: backward, s", "backward_s"),
+        ("  train: optimiser (clip + AdamW), s", "optimiser_s"),
+        ("  train: peak RSS of the process so far, MiB", "peak_rss_mb"),
+    ];
     for (label, c, tk, qk) in ROWS {
+        if label == "train" {
+            for (name, k) in train {
+                let (c, t) = (&r["candle"]["train"][k], &r["torch_train"]["bench"][k]);
+                let ratio = if k.ends_with("_s") {
+                    &q["train"][k.trim_end_matches("_s")]
+                } else {
+                    &NONE
+                };
+                line(name, c, t, ratio);
+            }
+            continue;
+        }
         if label != "serve" {
             line(label, at(r, c), at(t, tk), at(q, qk));
             continue;
@@ -360,6 +450,17 @@ pub fn table(r: &Value) -> String {
             } else {
                 "NOT within 1e-4: ratios compare different computations"
             }
+        ));
+    }
+    if let Some(ok) = r["torch_train"]["parity"]["ok"].as_bool() {
+        let p = &r["torch_train"]["parity"];
+        out.push_str(&format!(
+            "training step parity candle vs PyTorch (relative; tensors in the L2 norm): loss terms {}, \
+             updated weights {}, gradients (AdamW m) {} ({})\n",
+            f(&p["max_rel_terms"]),
+            f(&p["max_rel_weights"]),
+            f(&p["max_rel_moments"]),
+            if ok { "within 1e-4" } else { "NOT within 1e-4" }
         ));
     }
     out

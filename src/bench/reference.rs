@@ -23,7 +23,7 @@ pub const INPUT: &str = "input.safetensors";
 pub const CANDLE_OUTPUTS: &str = "candle_outputs.safetensors";
 
 /// Redraws biases (0.02 N(0, 1)) and LayerNorm gains (1 + 0.1 N(0, 1)) and shifts from the seed.
-fn randomise_constants(vars: &VarMap, seed: u64, component: u64) -> candle_core::Result<()> {
+pub(crate) fn randomise_constants(vars: &VarMap, seed: u64, component: u64) -> candle_core::Result<()> {
     let data = vars.data().lock().unwrap();
     for (name, var) in data.iter() {
         let mut parts = name.rsplit('.');
