@@ -291,3 +291,38 @@ fn a_killed_training_process_leaves_a_loadable_checkpoint_and_resumes() {
     );
     assert_eq!(checkpoint::load(&latest).unwrap().state.epoch, done + 1);
 }
+
+#[test]
+fn the_decoder_stage_can_start_from_the_bundles_decoder() {
+    let dir = tmp("decoder-init");
+    let bundle = autoencoder_bundle(&dir);
+    let original =
+        candle_core::safetensors::load(bundle.join("decoder.safetensors"), &candle_core::Device::Cpu).unwrap();
+    // With a zero learning rate the exported decoder is the one the run started from.
+    let exported = |init_from_bundle: bool, name: &str| {
+        let copy = dir.join(format!("bundle-{name}"));
+        std::fs::create_dir_all(&copy).unwrap();
+        for f in ["config.toml", "encoder.safetensors", "decoder.safetensors"] {
+            std::fs::copy(bundle.join(f), copy.join(f)).unwrap();
+        }
+        let mut c = config(Stage::Decoder, &dir, 1);
+        c.optim.lr = 0.0;
+        c.init_from_bundle = init_from_bundle;
+        surgwam::train::run(&c, &args(&dir.join(name), &copy)).unwrap();
+        candle_core::safetensors::load(copy.join("decoder.safetensors"), &candle_core::Device::Cpu).unwrap()
+    };
+    let same = |a: &std::collections::HashMap<String, candle_core::Tensor>| {
+        original.iter().all(|(k, t)| {
+            let u = &a[k];
+            t.flatten_all().unwrap().to_vec1::<f32>().unwrap() == u.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        })
+    };
+    assert!(
+        same(&exported(true, "from-bundle")),
+        "fine-tuning did not start from the bundle's decoder"
+    );
+    assert!(
+        !same(&exported(false, "seeded")),
+        "a seeded decoder equals the bundle's"
+    );
+}

@@ -163,6 +163,9 @@ pub struct TrainConfig {
     pub model_config: Option<PathBuf>,
     pub batch_size: usize,
     pub seed: u64,
+    /// Decoder stage: start from the bundle's decoder (fine-tuning on the frozen encoder) instead of
+    /// a freshly seeded one.
+    pub init_from_bundle: bool,
     pub optim: OptimConfig,
     pub schedule: ScheduleConfig,
     pub sampling: SamplingConfig,
@@ -179,6 +182,7 @@ impl Default for TrainConfig {
             model_config: None,
             batch_size: 1,
             seed: 0,
+            init_from_bundle: false,
             optim: OptimConfig::default(),
             schedule: ScheduleConfig::default(),
             sampling: SamplingConfig::default(),

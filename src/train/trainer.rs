@@ -90,6 +90,20 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
         Stage::Decoder => {
             let mut model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
             model.decoder = Decoder::new(&model.cfg.decoder, &model.cfg.encoder, vb.pp("decoder"))?;
+            if cfg.init_from_bundle {
+                let path = args.bundle.join(bundle::DECODER);
+                let tensors = candle_core::safetensors::load(&path, device)
+                    .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
+                let data = vars.data().lock().unwrap();
+                for (name, var) in data.iter() {
+                    let key = name.strip_prefix("decoder.").unwrap_or(name);
+                    let t = tensors
+                        .get(key)
+                        .with_context(|| format!("init_from_bundle: {} lacks {key}", path.display()))?;
+                    var.set(&t.to_dtype(candle_core::DType::F32)?)
+                        .with_context(|| format!("init_from_bundle: {key} has another shape in {}", path.display()))?;
+                }
+            }
             Ok(Setup {
                 model,
                 predictor: None,
