@@ -291,3 +291,66 @@ fn a_killed_training_process_leaves_a_loadable_checkpoint_and_resumes() {
     );
     assert_eq!(checkpoint::load(&latest).unwrap().state.epoch, done + 1);
 }
+
+/// Per-epoch losses and validation scores of a run, without its timings.
+fn scores(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let v: serde_json::Value = serde_json::from_str(l).unwrap();
+            serde_json::json!({"train": v["train"], "val": v["val"], "lr_end": v["lr_end"]})
+        })
+        .collect()
+}
+
+fn frame_cache_files(cache: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(cache)
+        .map(|d| d.map(|e| e.unwrap().path()).collect())
+        .unwrap_or_default();
+    v.retain(|p| p.file_name().unwrap().to_string_lossy().contains("frames-"));
+    v.sort();
+    v
+}
+
+#[test]
+fn frames_stream_from_a_cache_built_once_and_rebuilt_when_truncated() {
+    let dir = tmp("frames");
+    let c = config(Stage::Autoencoder, &dir, 2);
+    let first = dir.join("first");
+    surgwam::train::run(&c, &args(&first, &dir.join("b1"))).unwrap();
+    // One file per split beside the latent cache, at the model's 64 x 64.
+    let files = frame_cache_files(&c.data.cache);
+    let names: Vec<String> = files
+        .iter()
+        .map(|p| p.file_name().unwrap().to_string_lossy().into_owned())
+        .collect();
+    assert_eq!(names.len(), 2, "{names:?}");
+    assert!(
+        names[0].starts_with("frames-train-64-") && names[1].starts_with("frames-val-64-"),
+        "{names:?}"
+    );
+    let train_file = &files[0];
+    let stamp = std::fs::metadata(train_file).unwrap().modified().unwrap();
+
+    // A second run reuses the files and trains on the same values: same losses, bit for bit.
+    let second = dir.join("second");
+    surgwam::train::run(&c, &args(&second, &dir.join("b2"))).unwrap();
+    assert_eq!(
+        std::fs::metadata(train_file).unwrap().modified().unwrap(),
+        stamp,
+        "rebuilt needlessly"
+    );
+    assert_eq!(scores(&first), scores(&second));
+
+    // A truncated file is rebuilt, and the run is still the same run.
+    let len = std::fs::metadata(train_file).unwrap().len();
+    let f = std::fs::OpenOptions::new().write(true).open(train_file).unwrap();
+    f.set_len(len / 3).unwrap();
+    drop(f);
+    let third = dir.join("third");
+    surgwam::train::run(&c, &args(&third, &dir.join("b3"))).unwrap();
+    assert_eq!(std::fs::metadata(train_file).unwrap().len(), len);
+    assert_eq!(scores(&first), scores(&third));
+    assert_eq!(frame_cache_files(&c.data.cache), files, "no temporary files are left");
+}

@@ -20,6 +20,7 @@ use serde::{Deserialize, Serialize};
 use sha2::{Digest, Sha256};
 
 use super::reader::{Dataset, RESIZE_RULE};
+use super::validate::ClipInfo;
 use crate::model::config::{CausalRule, EncoderConfig};
 use crate::model::{sha256_file, WorldModel};
 
@@ -45,12 +46,6 @@ pub struct CacheKey {
 
 impl CacheKey {
     pub fn new(dataset: &Dataset, model: &WorldModel, weights_sha256: &str) -> anyhow::Result<Self> {
-        let mut h = Sha256::new();
-        for c in dataset.clips() {
-            h.update(c.clip_id.as_bytes());
-            h.update([0]);
-            h.update(sha256_file(&c.annotation_path)?.as_bytes());
-        }
         Ok(Self {
             format: FORMAT,
             encoder_sha256: weights_sha256.to_string(),
@@ -59,7 +54,7 @@ impl CacheKey {
             resize_rule: RESIZE_RULE.to_string(),
             split: dataset.split.as_str().to_string(),
             manifest_sha256: sha256_file(&dataset.split.manifest_path(&dataset.root))?,
-            clips_sha256: format!("{:x}", h.finalize()),
+            clips_sha256: clips_sha256(dataset.clips())?,
             num_clips: dataset.len(),
         })
     }
@@ -69,6 +64,17 @@ impl CacheKey {
         let digest = Sha256::digest(serde_json::to_vec(self)?);
         Ok(format!("{}-{}", self.split, &format!("{digest:x}")[..16]))
     }
+}
+
+/// sha256 over every clip's id and annotation sha256, in order (the caches' `clips_sha256`).
+pub fn clips_sha256(clips: &[ClipInfo]) -> anyhow::Result<String> {
+    let mut h = Sha256::new();
+    for c in clips {
+        h.update(c.clip_id.as_bytes());
+        h.update([0]);
+        h.update(sha256_file(&c.annotation_path)?.as_bytes());
+    }
+    Ok(format!("{:x}", h.finalize()))
 }
 
 /// One clip read back from the cache.

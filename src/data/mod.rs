@@ -1,4 +1,4 @@
-//! SurgWMBench-layout data: reader, checker, synthetic benchmark, latent cache.
+//! SurgWMBench-layout data: reader, checker, synthetic benchmark, latent cache, frame cache.
 //!
 //! # Protocol
 //!
@@ -24,6 +24,7 @@ pub mod baselines;
 pub mod cache;
 pub mod check;
 pub mod cli;
+pub mod frame_cache;
 pub mod layout;
 pub mod montage;
 pub mod reader;
@@ -32,6 +33,7 @@ pub mod synth;
 pub mod validate;
 
 pub use cache::LatentCache;
+pub use frame_cache::FrameCache;
 pub use layout::Split;
 pub use reader::{load_frames, ClipSample, Dataset};
 pub use validate::{ClipInfo, Problem};

@@ -10,14 +10,14 @@ use candle_nn::VarMap;
 use serde::Serialize;
 
 use super::adamw::AdamW;
-use super::batch::{self, FrameBank};
+use super::batch;
 use super::checkpoint::{self, TrainState};
 use super::config::{Stage, TrainConfig};
 use super::objective::{self, LossTerms, Truth};
 use super::schedule;
 use super::validate::{self, Validation};
 use crate::data::rng::Rng;
-use crate::data::{Dataset, LatentCache, Split};
+use crate::data::{Dataset, FrameCache, LatentCache, Split};
 use crate::model::init::seeded_var_builder;
 use crate::model::state::LatentState;
 use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
@@ -254,12 +254,13 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     );
     let image_losses =
         cfg.stage != Stage::Predictor || cfg.loss.rgb != 0.0 || cfg.loss.sobel != 0.0 || cfg.loss.temporal_diff != 0.0;
+    // Frames stream from a file beside the latent cache, decoded once (bounded memory).
     let train_frames = if image_losses {
-        Some(FrameBank::load(&train_ds, n_train)?)
+        Some(FrameCache::open_or_build(&cfg.data.cache, &train_ds, n_train)?)
     } else {
         None
     };
-    let val_frames = FrameBank::load(&val_ds, n_val)?;
+    let val_frames = FrameCache::open_or_build(&cfg.data.cache, &val_ds, n_val)?;
     let caches = match cfg.stage {
         Stage::Predictor => {
             let hash = model

@@ -4,11 +4,11 @@
 use candle_core::{Device, Tensor};
 use serde::Serialize;
 
-use super::batch::{self, FrameBank};
+use super::batch;
 use super::config::TrainConfig;
 use super::objective::{self, LossTerms, Truth};
 use crate::data::rng::Rng;
-use crate::data::LatentCache;
+use crate::data::{FrameCache, LatentCache};
 use crate::eval::trajectory_metrics::to_pixels;
 use crate::model::state::LatentState;
 use crate::model::{Predictor, WorldModel};
@@ -40,7 +40,7 @@ pub fn validate_predictor(
     model: &WorldModel,
     predictor: &Predictor,
     cache: &LatentCache,
-    frames: &FrameBank,
+    frames: &FrameCache,
     n: usize,
     cfg: &TrainConfig,
 ) -> anyhow::Result<Validation> {
@@ -74,7 +74,7 @@ pub fn validate_predictor(
         let g = truth.state.points.narrow(1, r.history, r.horizon)?.to_vec3::<f32>()?;
         let as_points = |steps: &[Vec<f32>]| steps.iter().map(|q| [q[0] as f64, q[1] as f64]).collect::<Vec<_>>();
         for (i, &c) in clips.iter().enumerate() {
-            let (w, h) = (frames.sizes[c].0 as f64, frames.sizes[c].1 as f64);
+            let (w, h) = (frames.sizes()[c].0 as f64, frames.sizes()[c].1 as f64);
             let (pp, gp) = (to_pixels(&as_points(&p[i]), w, h), to_pixels(&as_points(&g[i]), w, h));
             ade += crate::eval::trajectory_metrics::ade(&pp, &gp)?;
             fde += crate::eval::trajectory_metrics::fde(&pp, &gp)?;
@@ -101,7 +101,7 @@ pub fn validate_predictor(
 
 pub fn validate_reconstruction(
     model: &WorldModel,
-    frames: &FrameBank,
+    frames: &FrameCache,
     cfg: &TrainConfig,
 ) -> anyhow::Result<Validation> {
     let dev = Device::Cpu;
