@@ -65,7 +65,9 @@ pub fn validate_predictor(
             frames: Some(frames.frames(clips, &dev)?),
         };
         let history = truth.state.narrow_steps(0, r.history)?;
-        let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?;
+        // Detached: nothing is trained here, so the loss and the decode below keep no graph alive
+        // (same values; the rollout's graph is freed at once instead of with the loss).
+        let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?.detach();
         let loss = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
         let mut t = loss.terms;
         t.scale(clips.len() as f64);
