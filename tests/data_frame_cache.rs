@@ -273,8 +273,8 @@ fn stale_short_truncated_or_orphaned_caches_are_never_used() {
     let ds2 = Dataset::open(&data, Split::All, 32).unwrap();
     let err = format!("{:#}", FrameCache::open(&root, &ds2, 0).unwrap_err());
     assert!(err.contains("stale frame cache"), "{err}");
-    // Clip 0 alone is unchanged: its prefix is not stale... but the file's key covers all 5, so the
-    // whole file is refused rather than trusted in part.
+    // Clip 0 is unchanged, but the file's key covers all five clips: the whole file is refused
+    // rather than trusted in part.
     assert!(FrameCache::open(&root, &ds2, 1).is_err());
     let fresh = FrameCache::open_or_build(&root, &ds2, 0).unwrap();
     assert_matches_bank(&fresh, &FrameBank::load(&ds2, 0).unwrap(), &all);
