@@ -93,7 +93,8 @@ const ANN_A: &str = "clips/video_01/traj_01/annotation.json";
 
 #[test]
 fn rejects_broken_fixtures_with_the_right_message() {
-    let cases: Vec<(&str, Split, Box<dyn FnOnce(&Path)>, Vec<&str>)> = vec![
+    type Case<'a> = (&'a str, Split, Box<dyn FnOnce(&Path)>, Vec<&'a str>);
+    let cases: Vec<Case> = vec![
         (
             "missing-frame",
             Split::Train,

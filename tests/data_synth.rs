@@ -123,7 +123,8 @@ fn there_is_something_to_learn() {
         .collect();
     let w = cfg.width as f64;
     // (features, future offsets from the last history point), in units of the image width.
-    let example = |split: Split| -> Vec<(Vec<f64>, Vec<f64>, Vec<[f64; 2]>)> {
+    type Example = (Vec<f64>, Vec<f64>, Vec<[f64; 2]>);
+    let example = |split: Split| -> Vec<Example> {
         let ds = Dataset::open(&out, split, 1).unwrap();
         let chosen: Vec<_> = specs.iter().filter(|s| s.split == split).collect();
         assert_eq!(chosen.len(), ds.len());

@@ -140,8 +140,7 @@ fn wrong_config_against_real_checkpoint_lists_the_keys() {
         &Device::Cpu,
         |vb| Encoder::new(&cfg, vb),
     )
-    .err()
-    .expect("a 4-block config cannot load a 3-block checkpoint");
+    .expect_err("a 4-block config cannot load a 3-block checkpoint");
     let msg = format!("{err:#}");
     assert!(msg.contains("blocks.3.attn.qkv.weight"), "{msg}");
 }

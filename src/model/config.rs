@@ -306,7 +306,7 @@ impl ModelConfig {
         let d = &self.decoder;
         let r = &self.rollout;
         let mut problems = Vec::new();
-        if e.patch_size == 0 || e.image_size % e.patch_size != 0 {
+        if e.patch_size == 0 || !e.image_size.is_multiple_of(e.patch_size) {
             problems.push(format!(
                 "encoder.image_size {} is not a multiple of encoder.patch_size {}",
                 e.image_size, e.patch_size
@@ -323,7 +323,7 @@ impl ModelConfig {
                 ));
             }
         }
-        if e.head_dim() % 2 != 0 {
+        if !e.head_dim().is_multiple_of(2) {
             problems.push(format!("encoder head dim {} must be even for RoPE", e.head_dim()));
         }
         if e.mid_layer >= e.num_layers {
@@ -350,7 +350,7 @@ impl ModelConfig {
                 r.chunk, r.history
             ));
         }
-        if r.horizon == 0 || r.horizon % r.chunk != 0 {
+        if r.horizon == 0 || !r.horizon.is_multiple_of(r.chunk) {
             problems.push(format!(
                 "rollout.horizon {} must be a positive multiple of rollout.chunk {}",
                 r.horizon, r.chunk

@@ -124,11 +124,12 @@ fn classify_encoder_key(raw: &str) -> EncoderKey {
     EncoderKey::Unknown
 }
 
+/// Tensors by the original key layout, the keys skipped as known-unused, and the unknown keys.
+pub type CanonicalEncoder = (HashMap<String, Tensor>, Vec<String>, Vec<String>);
+
 /// Maps an encoder checkpoint in either layout onto the original key layout. Returns the tensors
 /// and the keys that were skipped as known-unused or unknown.
-pub fn canonicalize_encoder(
-    tensors: HashMap<String, Tensor>,
-) -> anyhow::Result<(HashMap<String, Tensor>, Vec<String>, Vec<String>)> {
+pub fn canonicalize_encoder(tensors: HashMap<String, Tensor>) -> anyhow::Result<CanonicalEncoder> {
     let mut out = HashMap::new();
     let mut split: BTreeMap<(usize, String), [Option<Tensor>; 3]> = BTreeMap::new();
     let (mut unused, mut unknown) = (Vec::new(), Vec::new());
@@ -257,7 +258,7 @@ pub fn load_component<T>(
         tracing::warn!(component, file = %path.display(), "ignoring {} keys the model does not use: {:?}", extra.len(), extra);
     }
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
-    Ok(build(vb).with_context(|| format!("building {component} from {}", path.display()))?)
+    build(vb).with_context(|| format!("building {component} from {}", path.display()))
 }
 
 /// Reads an encoder checkpoint in any supported layout and returns tensors in the original layout.

@@ -198,7 +198,7 @@ fn options(
             .map_err(|e| ApiError::validation(e.to_string()))?,
     };
     let horizon = horizon.unwrap_or(spec.max_horizon);
-    if horizon == 0 || horizon % spec.chunk != 0 || horizon > spec.max_horizon {
+    if horizon == 0 || !horizon.is_multiple_of(spec.chunk) || horizon > spec.max_horizon {
         return Err(ApiError::validation(format!(
             "horizon must be a multiple of {} from {} to {}, got {horizon}",
             spec.chunk, spec.chunk, spec.max_horizon

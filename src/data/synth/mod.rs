@@ -202,7 +202,7 @@ pub fn generate(cfg: &SynthConfig, out: &Path) -> anyhow::Result<()> {
                     }
                 }
                 let n = done.fetch_add(1, Ordering::Relaxed) + 1;
-                if n % every == 0 || n == specs.len() {
+                if n.is_multiple_of(every) || n == specs.len() {
                     let el = start.elapsed().as_secs_f64();
                     let rate = n as f64 / el.max(1e-9);
                     eprintln!(

@@ -14,6 +14,7 @@
 //!   4. a short regrasp pause at X (jaws open);
 //!   5. extraction: the tip pulls the needle and thread out along a curving arc with an accelerating
 //!      (t^2) profile.
+//!
 //! E and X are drawn on the tissue, as are the finished stitches next to them, so where the tip is
 //! heading, where it stops and which way it turns can all be read from the frames; the history's
 //! velocity alone says none of it, which is why constant velocity fails here.

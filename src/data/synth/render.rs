@@ -112,9 +112,9 @@ pub fn render_tissue(scene: &PatientScene, plan: &ClipPlan, w: usize, h: usize) 
             let fold = 1.0 - 0.18 * (1.0 - ((ridge - 0.5).abs() / 0.05).min(1.0));
             let fat = ((fatn - 0.58) / 0.12).clamp(0.0, 1.0);
             let p = &mut c.px[y * cw + x];
-            for k in 0..3 {
+            for (k, v) in p.iter_mut().enumerate().take(3) {
                 let base = scene.dark[k] + (scene.light[k] - scene.dark[k]) * t;
-                p[k] = (base + (scene.fat[k] - base) * fat * 0.8) * fold;
+                *v = (base + (scene.fat[k] - base) * fat * 0.8) * fold;
             }
         }
     }
