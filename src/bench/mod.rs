@@ -118,7 +118,7 @@ pub struct BenchOptions {
     /// frame_1.png .. frame_K.png and points.json: the service payload.
     #[arg(long, default_value = "examples")]
     pub examples: PathBuf,
-    /// JSON report; default runs/bench/bench-<preset>.json.
+    /// JSON report; default `runs/bench/bench-<preset>.json`.
     #[arg(long)]
     pub json: Option<PathBuf>,
 }

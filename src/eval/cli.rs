@@ -42,7 +42,7 @@ pub struct EvalArgs {
     /// Latent cache root: reuse (or build) the encoder latents of the split instead of encoding here.
     #[arg(long)]
     pub cache: Option<PathBuf>,
-    /// Output directory (default runs/eval-<split>).
+    /// Output directory (default `runs/eval-<split>`).
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// LPIPS weights (safetensors, docs/METRICS.md). Default: weights/lpips_alex.safetensors if it exists.

@@ -4,7 +4,7 @@
 //! - [`image_metrics`]: PSNR (data range 1) and SSIM in named variants ([`SsimVariant`]).
 //! - [`lpips`]: LPIPS v0.1, AlexNet trunk, in candle; weights come from a user-supplied file, and without
 //!   one the metric is [`LpipsStatus::Unavailable`], never zero.
-//! - [`trajectory_metrics`]: ADE, FDE, discrete Fréchet, symmetric Hausdorff, path-length error, and the
+//! - [`trajectory_metrics`](mod@trajectory_metrics): ADE, FDE, discrete Fréchet, symmetric Hausdorff, path-length error, and the
 //!   paper's segments / the benchmark's horizons ([`SEGMENTS`], [`HORIZONS`]).
 //! - [`resize`]: the bicubic upsample used by `--score-at original`.
 //! - [`cli`] / [`run`] / [`table`] / [`outputs`] / [`figures`]: `surgwam eval`, the evaluation pipeline

@@ -33,7 +33,7 @@ pub struct ForecastOptions {
 pub struct ForecastInput {
     /// [history, 3, side, side] RGB in [0, 1], flattened.
     pub frames: Vec<f32>,
-    /// [history] normalised points.
+    /// `[history]` normalised points.
     pub points: Vec<[f32; 2]>,
     /// (width, height) of the input frames.
     pub input_size: (u32, u32),

@@ -19,7 +19,7 @@ pub struct ForecastArgs {
     /// The five history frames, oldest first (PNG or JPEG).
     #[arg(long, num_args = 1.., required = true)]
     pub frames: Vec<PathBuf>,
-    /// The five instrument points as JSON, [[x,y],...] in frame pixels, or a path to a JSON file.
+    /// The five instrument points as JSON, `[[x,y],...]` in frame pixels, or a path to a JSON file.
     #[arg(long)]
     pub points: String,
     /// Output directory.

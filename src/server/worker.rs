@@ -27,9 +27,9 @@ pub struct StageTimings {
 
 #[derive(Debug, Clone)]
 pub struct ForecastOutput {
-    /// [horizon] normalised points.
+    /// `[horizon]` normalised points.
     pub points: Vec<[f32; 2]>,
-    /// [horizon] RGB8 frames of side x side, when asked for.
+    /// `[horizon]` RGB8 frames of side x side, when asked for.
     pub frames: Option<Vec<Vec<u8>>>,
     pub side: usize,
     pub timings: StageTimings,

@@ -1,6 +1,6 @@
 //! The paper's loss terms, each a small pure function of tensors.
 //!
-//! Every term is a per-step error averaged with normalised step weights `w` ([steps], summing to 1).
+//! Every term is a per-step error averaged with normalised step weights `w` (`[steps]`, summing to 1).
 //! Latents are [batch, steps, tokens, channels]; frames [batch, steps, 3, H, W] in [0, 1]; points
 //! [batch, steps, 2] normalised.
 

@@ -9,7 +9,7 @@ use super::{
     GemmOutput, Kernel, MatRef, OutPtr,
 };
 
-/// x W^T + bias + residual. x: [rows, in], weight: [out, in] (PyTorch layout), bias: [out],
+/// x W^T + bias + residual. x: [rows, in], weight: [out, in] (PyTorch layout), bias: `[out]`,
 /// residual: [rows, out].
 pub fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>) -> Result<Tensor> {
     let op = LinearOp {

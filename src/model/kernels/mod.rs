@@ -107,7 +107,7 @@ pub fn transpose_2d(t: &Tensor) -> Result<Tensor> {
     Tensor::from_vec(out, (c, r), t.device())
 }
 
-/// LayerNorm over the last dim (biased variance, as PyTorch). x: [..., cols], weight and bias: [cols].
+/// LayerNorm over the last dim (biased variance, as PyTorch). x: [..., cols], weight and bias: `[cols]`.
 pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
     x.apply_op3_no_bwd(weight, bias, &LayerNormOp { eps })
 }
