@@ -34,7 +34,7 @@ use crate::data::rng::Rng;
 use crate::model::init::{frozen_var_builder, seeded_var_builder};
 use crate::model::{bundle, Decoder, Encoder, LatentState, ModelConfig, Predictor, RolloutMode, WorldModel};
 use crate::train::adamw::AdamW;
-use crate::train::objective::{predictor_loss, training_rollout, Feedback, LossTerms, Truth};
+use crate::train::objective::{predictor_loss, training_rollout, LossTerms, TrainFeedback, Truth};
 use crate::train::TrainConfig;
 
 /// The recipe file of the tiny predictor stage; its batch size, sampling, loss and optimiser settings.
@@ -158,12 +158,8 @@ impl TrainSetup {
         })
     }
 
-    pub fn feedback(&self) -> Feedback {
-        Feedback {
-            rho: self.tc.sampling.max_prob,
-            backprop: self.tc.sampling.backprop_through_rollout,
-            point_noise: self.tc.sampling.point_noise,
-        }
+    pub fn feedback(&self) -> TrainFeedback {
+        TrainFeedback::at(self.tc.sampling.max_prob, &self.tc.sampling)
     }
 
     /// The generator of the scheduled-sampling draws, fresh for the first step.

@@ -214,29 +214,12 @@ impl FrameCache {
             path.display(),
             start + layout.end
         );
-        let mut raw = vec![0u8; n * NUM_ANCHORS * 2 * 4];
-        file.read_exact_at(&mut raw, start + layout.points)
+        let points = read_pairs::<f32>(&file, start + layout.points, n * NUM_ANCHORS)
             .with_context(|| format!("{}: cannot read the points", path.display()))?;
-        let points = raw
-            .chunks_exact(8)
-            .map(|b| {
-                [
-                    f32::from_le_bytes([b[0], b[1], b[2], b[3]]),
-                    f32::from_le_bytes([b[4], b[5], b[6], b[7]]),
-                ]
-            })
-            .collect();
-        let mut raw = vec![0u8; n * 2 * 4];
-        file.read_exact_at(&mut raw, start + layout.sizes)
-            .with_context(|| format!("{}: cannot read the sizes", path.display()))?;
-        let sizes = raw
-            .chunks_exact(8)
-            .map(|b| {
-                (
-                    u32::from_le_bytes([b[0], b[1], b[2], b[3]]),
-                    u32::from_le_bytes([b[4], b[5], b[6], b[7]]),
-                )
-            })
+        let sizes = read_pairs::<u32>(&file, start + layout.sizes, n)
+            .with_context(|| format!("{}: cannot read the sizes", path.display()))?
+            .into_iter()
+            .map(|[w, h]| (w, h))
             .collect();
         Ok(Self {
             path,
@@ -468,3 +451,15 @@ fn remove_orphans(root: &Path, name: &str) {
         }
     }
 }
+
+/// `count` pairs of `T` at `offset` of `file`, in native byte order (the file is little-endian; see
+/// the `target_endian` guard below).
+fn read_pairs<T: bytemuck::Pod>(file: &std::fs::File, offset: u64, count: usize) -> std::io::Result<Vec<[T; 2]>> {
+    let size = std::mem::size_of::<[T; 2]>();
+    let mut raw = vec![0u8; count * size];
+    file.read_exact_at(&mut raw, offset)?;
+    Ok(raw.chunks_exact(size).map(bytemuck::pod_read_unaligned).collect())
+}
+
+#[cfg(target_endian = "big")]
+compile_error!("the frame cache stores little-endian numbers and reads them in native order");

@@ -173,7 +173,13 @@ impl Predictor {
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
         let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
         let pooled = self.traj_norm.forward(&steps_repr.mean(2)?)?; // [b, s, d]
-        let head = head_point_features(self.head_features, &window.points, self.velocity_scale)?; // [b, 1, f]
+        let head = head_point_features(
+            self.head_features,
+            &window.points,
+            &p_last,
+            &velocity,
+            self.velocity_scale,
+        )?; // [b, 1, f]
         let feats = Tensor::cat(&[&pooled, &head.broadcast_as((b, steps, head.dim(2)?))?], 2)?;
         let residual = self.traj_mlp.forward(&feats)?;
         let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
@@ -194,13 +200,17 @@ impl Predictor {
 
 /// The point features the trajectory head reads beside the pooled context (`PointFeatures`), from a
 /// window's points [b, k, 2] -> [b, 1, width].
-fn head_point_features(kind: PointFeatures, points: &Tensor, velocity_scale: f64) -> Result<Tensor> {
-    let k = points.dim(1)?;
-    let b = points.dim(0)?;
-    let p_last = points.narrow(1, k - 1, 1)?;
-    let velocity = p_last.sub(&points.narrow(1, k - 2, 1)?)?;
+/// `p_last` and `velocity` ([b, 1, 2]) are p_K and v_K of `points`, as the forward already has them.
+fn head_point_features(
+    kind: PointFeatures,
+    points: &Tensor,
+    p_last: &Tensor,
+    velocity: &Tensor,
+    velocity_scale: f64,
+) -> Result<Tensor> {
+    let (b, k, _) = points.dims3()?;
     match kind {
-        PointFeatures::Raw => Tensor::cat(&[&p_last, &velocity], 2),
+        PointFeatures::Raw => Tensor::cat(&[p_last, velocity], 2),
         PointFeatures::Scaled => Tensor::cat(&[&p_last.affine(2.0, -1.0)?, &(velocity * velocity_scale)?], 2),
         PointFeatures::History => {
             let steps_v = points.narrow(1, 1, k - 1)?.sub(&points.narrow(1, 0, k - 1)?)?;
@@ -229,8 +239,10 @@ mod tests {
             .flat_map(|t| [0.1 * (t * t) as f32 / 4.0, 0.5 - 0.05 * t as f32])
             .collect();
         let points = Tensor::from_vec(pts.clone(), (1, 5, 2), &Device::Cpu).unwrap();
+        let p_last = points.narrow(1, 4, 1).unwrap();
+        let velocity = p_last.sub(&points.narrow(1, 3, 1).unwrap()).unwrap();
         let get = |kind| -> Vec<f32> {
-            head_point_features(kind, &points, 20.0)
+            head_point_features(kind, &points, &p_last, &velocity, 20.0)
                 .unwrap()
                 .flatten_all()
                 .unwrap()

@@ -72,7 +72,7 @@ pub struct Truth {
 
 /// How predictions are fed back into the window during a training rollout.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Feedback {
+pub struct TrainFeedback {
     /// The chance of feeding a predicted state instead of the true one, per batch element and step
     /// (paper eq. 9).
     pub rho: f64,
@@ -84,20 +84,21 @@ pub struct Feedback {
     pub point_noise: f64,
 }
 
-impl Feedback {
-    /// The paper's scheduled sampling at probability `rho`: detached, no noise.
-    pub fn paper(rho: f64) -> Self {
+impl TrainFeedback {
+    /// The feedback of a training config's `[sampling]` at sampling probability `rho` (the schedule's
+    /// value for the epoch).
+    pub fn at(rho: f64, sampling: &super::config::SamplingConfig) -> Self {
         Self {
             rho,
-            backprop: false,
-            point_noise: 0.0,
+            backprop: sampling.backprop_through_rollout,
+            point_noise: sampling.point_noise,
         }
     }
 }
 
 /// Chooses, per batch element and per step, the predicted state with probability `rho` and the
 /// ground truth otherwise (paper eq. 9). Predictions are detached unless `feed.backprop`.
-fn mix_states(pred: &LatentState, truth: &LatentState, feed: &Feedback, rng: &mut Rng) -> Result<LatentState> {
+fn mix_states(pred: &LatentState, truth: &LatentState, feed: &TrainFeedback, rng: &mut Rng) -> Result<LatentState> {
     let mixed = if feed.rho <= 0.0 {
         truth.clone()
     } else {
@@ -138,7 +139,7 @@ pub fn training_rollout(
     predictor: &Predictor,
     history: usize,
     truth: &LatentState,
-    feed: &Feedback,
+    feed: &TrainFeedback,
     rng: &mut Rng,
 ) -> Result<LatentState> {
     let total = truth.steps()?;
@@ -352,7 +353,7 @@ mod tests {
         let cfg = ModelConfig::tiny();
         let predictor = chunked_predictor(&cfg);
         let (truth, points) = truth(&cfg);
-        let feed = Feedback {
+        let feed = TrainFeedback {
             rho: 1.0,
             backprop,
             point_noise: 0.0,
@@ -383,7 +384,7 @@ mod tests {
         let (truth, _) = truth(&cfg);
         let (pred, gt) = (truth.narrow_steps(5, 3).unwrap(), truth.narrow_steps(8, 3).unwrap());
         let diff = |noise: f64| -> Vec<f32> {
-            let feed = Feedback {
+            let feed = TrainFeedback {
                 rho: 0.0,
                 backprop: false,
                 point_noise: noise,

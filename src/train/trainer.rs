@@ -94,15 +94,8 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
                 let path = args.bundle.join(bundle::DECODER);
                 let tensors = candle_core::safetensors::load(&path, device)
                     .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
-                let data = vars.data().lock().unwrap();
-                for (name, var) in data.iter() {
-                    let key = name.strip_prefix("decoder.").unwrap_or(name);
-                    let t = tensors
-                        .get(key)
-                        .with_context(|| format!("init_from_bundle: {} lacks {key}", path.display()))?;
-                    var.set(&t.to_dtype(candle_core::DType::F32)?)
-                        .with_context(|| format!("init_from_bundle: {key} has another shape in {}", path.display()))?;
-                }
+                set_vars(&vars, &tensors, "decoder.")
+                    .with_context(|| format!("init_from_bundle: {}", path.display()))?;
             }
             Ok(Setup {
                 model,
@@ -171,6 +164,18 @@ fn var_tensors(vars: &VarMap) -> std::collections::HashMap<String, Tensor> {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect()
+}
+
+/// Sets every variable of `vars` from `tensors`, whose keys are the variable names without `prefix`
+/// (cast to the variable's dtype). A variable the file lacks, or holds with another shape, is an error.
+fn set_vars(vars: &VarMap, tensors: &std::collections::HashMap<String, Tensor>, prefix: &str) -> anyhow::Result<()> {
+    for (name, var) in vars.data().lock().unwrap().iter() {
+        let key = name.strip_prefix(prefix).unwrap_or(name);
+        let t = tensors.get(key).with_context(|| format!("no tensor {key}"))?;
+        var.set(&t.to_dtype(var.dtype())?)
+            .with_context(|| format!("{key} has shape {:?}, the variable {:?}", t.dims(), var.dims()))?;
+    }
+    Ok(())
 }
 
 fn peak_rss_mb() -> Option<f64> {
@@ -336,11 +341,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
                         state: LatentState { mid, last, points },
                         frames: train_frames.as_ref().map(|b| b.frames(clips, &device)).transpose()?,
                     };
-                    let feed = objective::Feedback {
-                        rho,
-                        backprop: cfg.sampling.backprop_through_rollout,
-                        point_noise: cfg.sampling.point_noise,
-                    };
+                    let feed = objective::TrainFeedback::at(rho, &cfg.sampling);
                     let pred = objective::training_rollout(p, history, &truth.state, &feed, &mut rng)?;
                     let l = objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?;
                     (l.total, l.terms)
@@ -456,11 +457,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     // The bundle gets the best weights, not the last.
     if best.exists() {
         let tensors = candle_core::safetensors::load(&best, &device)?;
-        for (k, t) in &tensors {
-            if let Some(v) = vars.data().lock().unwrap().get(k) {
-                v.set(t)?;
-            }
-        }
+        set_vars(&vars, &tensors, "").with_context(|| format!("restoring {}", best.display()))?;
         std::fs::create_dir_all(&args.bundle)?;
         for p in export(cfg, &var_tensors(&vars), &mcfg, &args.bundle)? {
             eprintln!("wrote {}", p.display());
