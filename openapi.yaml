@@ -117,7 +117,7 @@ components:
         error: {type: string, description: What went wrong, for a person.}
         error_type:
           type: string
-          enum: [validation, empty, bad_request, unsupported_media_type, payload_too_large, overloaded, timeout, unauthorized, not_found, method_not_allowed, unhealthy, backend]
+          enum: [validation, empty, bad_request, unsupported_media_type, payload_too_large, overloaded, timeout, unauthorized, not_found, method_not_allowed, unhealthy, backend, frame_too_large, non_finite_output]
     ForecastRequest:
       type: object
       additionalProperties: false

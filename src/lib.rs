@@ -2,6 +2,7 @@ pub mod alloc;
 pub mod bench;
 pub mod data;
 pub mod eval;
+pub mod files;
 pub mod model;
 pub mod server;
 pub mod summary;

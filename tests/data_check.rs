@@ -4,7 +4,7 @@ mod common;
 use common::copy_dir;
 use std::path::{Path, PathBuf};
 
-use surgwam::data::check::check_dataset;
+use surgwam::data::check::{check_dataset, FrameCheck};
 
 const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/surgwmbench");
 const ANN_A: &str = "clips/video_01/traj_01/annotation.json";
@@ -18,7 +18,7 @@ fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
 
 #[test]
 fn checker_passes_the_fixture() {
-    let report = check_dataset(Path::new(FIXTURE));
+    let report = check_dataset(Path::new(FIXTURE), FrameCheck::Decode);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
     assert_eq!((report.rows, report.good_rows), (4, 4));
 }
@@ -54,7 +54,7 @@ fn checker_reports_each_problem_type() {
     )
     .unwrap();
 
-    let report = check_dataset(&root);
+    let report = check_dataset(&root, FrameCheck::Decode);
     let lines: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
     let text = lines.join("\n");
     let expect: [(&str, &str, &str); 8] = [

@@ -1,6 +1,8 @@
 //! `surgwam eval` end to end: a tiny random model on a small synthetic set. Evaluations are shared
 //! between tests (one per configuration) and run one at a time.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
@@ -892,4 +894,61 @@ fn diagnosis_rows_are_unavailable_without_a_chunked_predictor() {
     assert_eq!(row_entry(&r.results, "decoder_ceiling")["status"], "ok");
     assert!(num(&r.results, &["segments", "decoder_ceiling", "t+1:3", "psnr"]).is_finite());
     assert!(num(&r.results, &["segments", "oneshot", "t+1:3", "psnr"]).is_finite());
+}
+
+#[test]
+fn a_frame_cut_short_is_refused_by_data_check_and_eval() {
+    use surgwam::data::check::{check_dataset, FrameCheck};
+    let f = fixture();
+    let anchor = test_split().clips()[0].anchor_frames[HISTORY - 1].clone();
+    let rel = anchor.strip_prefix(&f.data).unwrap().to_path_buf();
+    for (name, format) in [
+        ("data-cut-png", image::ImageFormat::Png),
+        ("data-cut-jpeg", image::ImageFormat::Jpeg),
+    ] {
+        let root = f.root.join(name);
+        std::fs::remove_dir_all(&root).ok();
+        common::copy_dir(&f.data, &root);
+        // The last history frame, re-encoded (the decoder guesses the format from the bytes) and
+        // cut to half its bytes.
+        let img = image::open(&anchor).unwrap();
+        let mut bytes = std::io::Cursor::new(Vec::new());
+        img.write_to(&mut bytes, format).unwrap();
+        let bytes = bytes.into_inner();
+        std::fs::write(root.join(&rel), &bytes[..bytes.len() / 2]).unwrap();
+
+        let report = check_dataset(&root, FrameCheck::Decode);
+        let hit = report
+            .problems
+            .iter()
+            .find(|p| p.file.ends_with(&rel))
+            .unwrap_or_else(|| panic!("{name}: data check passed a cut frame: {:?}", report.problems));
+        assert!(hit.message.contains("cut short"), "{name}: {hit}");
+
+        let _g = HEAVY.lock().unwrap_or_else(|e| e.into_inner());
+        let out = f.root.join(format!("{name}-eval"));
+        let argv = [
+            "eval",
+            "--data",
+            root.to_str().unwrap(),
+            "--split",
+            "test",
+            "--weights",
+            f.full.to_str().unwrap(),
+            "--no-lpips",
+            "--quiet",
+            "--max-clips",
+            "1",
+            "--out",
+            out.to_str().unwrap(),
+        ];
+        let err = evaluate(&EvalArgs::try_parse_from(argv).unwrap(), &out)
+            .err()
+            .unwrap_or_else(|| panic!("{name}: eval ran on a cut frame"));
+        let msg = format!("{err:#}");
+        assert!(
+            msg.contains(rel.to_str().unwrap()) && msg.contains("cut short"),
+            "{name}: {msg}"
+        );
+    }
 }

@@ -22,6 +22,8 @@ fn args() -> ServeArgs {
         max_body_bytes: 4 * 1024 * 1024,
         step_cache: 64,
         api_key: None,
+        max_frame_pixels: surgwam::server::input::DEFAULT_MAX_FRAME_PIXELS,
+        max_output_pixels: surgwam::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
     }
 }
 
@@ -223,12 +225,12 @@ async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
         (
             "corrupt png",
             with(&|b| b["frames"][2] = json!(b64(b"\x89PNG\r\n\x1a\nnot really"))),
-            "frame 2 does not decode",
+            "frame 2: PNG is cut short inside its header",
         ),
         (
             "truncated png",
             with(&|b| b["frames"][1] = json!(b64(&good_png[..good_png.len() / 2]))),
-            "frame 1 does not decode",
+            "frame 1: PNG is cut short",
         ),
         (
             "not base64",
@@ -795,6 +797,138 @@ async fn openapi_document_matches_the_routes_and_the_responses() {
         "ForecastRequest schema drifted from the accepted fields"
     );
     let (status, v) = post_json(&c, &url, &full).await;
+    assert_eq!(status, 200, "{v}");
+    s.stop().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_cut_frame_an_empty_key_and_a_missing_mode_get_clear_errors() {
+    let client = reqwest::Client::new();
+    // An empty API key would turn authentication off: the server refuses to start.
+    let (model, _) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    let err = server::start(
+        &ServeArgs {
+            api_key: Some(String::new()),
+            ..args()
+        },
+        model,
+        false,
+    )
+    .await
+    .err()
+    .expect("an empty key must not start");
+    assert!(format!("{err:#}").contains("empty"), "{err:#}");
+
+    // A model without a chunked predictor: the default request runs one-shot, chunked is a 422
+    // naming what exists.
+    let (mut model, _) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    model.chunked = None;
+    let (s, url) = start_model(args(), model).await;
+    let (status, v) = post_json(
+        &client,
+        &url,
+        &json!({"frames": frames_b64(), "points": points(), "return_frames": false}),
+    )
+    .await;
+    assert_eq!(status, 200, "{v}");
+    assert_eq!(v["trajectory"].as_array().map(|a| a.len()), Some(15), "{v}");
+    let (status, v) = post_json(
+        &client,
+        &url,
+        &json!({"frames": frames_b64(), "points": points(), "mode": "chunked"}),
+    )
+    .await;
+    assert_eq!((status, v["error_type"].as_str()), (422, Some("validation")), "{v}");
+    assert!(v["error"].as_str().unwrap().contains("this model has oneshot"), "{v}");
+
+    // A PNG cut short is refused, naming the frame.
+    let mut frames = frames_b64();
+    let whole = frame(10.0, 10.0, false, 160, 90);
+    frames[2] = base64::engine::general_purpose::STANDARD.encode(&whole[..whole.len() - 30]);
+    let (status, v) = post_json(&client, &url, &json!({"frames": frames, "points": points()})).await;
+    assert_eq!(status, 422, "{v}");
+    let msg = v["error"].as_str().unwrap();
+    assert!(msg.contains("frame 2") && msg.contains("cut short"), "{v}");
+    s.stop().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_model_that_computes_infinity_answers_500_not_null_points() {
+    let (model, vars) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    // Finite weights whose forecast overflows: the trajectory head's last layer scaled to 1e38.
+    for (name, var) in vars.chunked.data().lock().unwrap().iter() {
+        if name.starts_with("traj_head.mlp") && name.ends_with("weight") {
+            var.set(&var.as_tensor().affine(0.0, 1e38).unwrap()).unwrap();
+        }
+    }
+    let (s, url) = start_model(args(), model).await;
+    let (status, v) = post_json(&reqwest::Client::new(), &url, &body()).await;
+    assert_eq!(
+        (status, v["error_type"].as_str()),
+        (500, Some("non_finite_output")),
+        "{v}"
+    );
+    assert!(v["error"].as_str().unwrap().contains("non-finite"), "{v}");
+    s.stop().await.unwrap();
+}
+
+/// A PNG whose header declares `w` x `h` pixels, with no image data: what a decompression bomb's
+/// header looks like (nothing past it is read).
+fn png_header_only(w: u32, h: u32) -> Vec<u8> {
+    let mut out = vec![0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
+    let mut chunk = |kind: &[u8], data: &[u8]| {
+        out.extend_from_slice(&(data.len() as u32).to_be_bytes());
+        let mut body = kind.to_vec();
+        body.extend_from_slice(data);
+        out.extend_from_slice(&body);
+        out.extend_from_slice(&crc32fast::hash(&body).to_be_bytes());
+    };
+    let mut ihdr = Vec::new();
+    ihdr.extend_from_slice(&w.to_be_bytes());
+    ihdr.extend_from_slice(&h.to_be_bytes());
+    ihdr.extend_from_slice(&[8, 2, 0, 0, 0]); // 8-bit RGB
+    chunk(b"IHDR", &ihdr);
+    chunk(b"IEND", &[]);
+    out
+}
+
+#[tokio::test]
+async fn frame_sizes_are_bounded_from_the_header_before_any_decoding() {
+    let client = reqwest::Client::new();
+    let (s, url) = start(ServeArgs {
+        max_output_pixels: 10_000,
+        ..args()
+    })
+    .await;
+    let with_frame = |bytes: Vec<u8>| {
+        let mut frames = frames_b64();
+        frames[0] = base64::engine::general_purpose::STANDARD.encode(bytes);
+        json!({"frames": frames, "points": points()})
+    };
+    let started = std::time::Instant::now();
+    let (status, v) = post_json(&client, &url, &with_frame(png_header_only(13_000, 13_000))).await;
+    assert_eq!(
+        (status, v["error_type"].as_str()),
+        (413, Some("frame_too_large")),
+        "{v}"
+    );
+    let msg = v["error"].as_str().unwrap();
+    assert!(msg.contains("13000x13000") && msg.contains("16777216"), "{v}");
+    // Refused from 41 bytes of header: no 169-megapixel decode happened.
+    assert!(started.elapsed() < Duration::from_secs(5));
+
+    let (status, v) = post_json(&client, &url, &with_frame(frame(0.0, 0.0, false, 1, 1))).await;
+    assert_eq!(status, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("at least 16 pixels"), "{v}");
+
+    // 160 x 90 = 14,400 pixels: over this server's output limit of 10,000 for output_size=input only.
+    let mut b = body();
+    b["output_size"] = json!("input");
+    b["return_frames"] = json!(true);
+    let (status, v) = post_json(&client, &url, &b).await;
+    assert_eq!(status, 422, "{v}");
+    assert!(v["error"].as_str().unwrap().contains("--max-output-pixels"), "{v}");
+    let (status, v) = post_json(&client, &url, &body()).await;
     assert_eq!(status, 200, "{v}");
     s.stop().await.unwrap();
 }

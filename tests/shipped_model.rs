@@ -68,13 +68,7 @@ fn example_forecast() -> Vec<(surgwam::model::RolloutMode, Vec<[f32; 2]>)> {
     let frames: Vec<Vec<u8>> = (1..=5)
         .map(|i| std::fs::read(root().join(format!("examples/frame_{i}.png"))).unwrap())
         .collect();
-    let cfg = &model.cfg;
-    let spec = InputSpec {
-        history: cfg.rollout.history,
-        side: cfg.encoder.image_size,
-        chunk: cfg.rollout.chunk,
-        max_horizon: cfg.rollout.horizon,
-    };
+    let spec = InputSpec::for_model(&model);
     [
         surgwam::model::RolloutMode::Chunked,
         surgwam::model::RolloutMode::Oneshot,

@@ -88,6 +88,7 @@ fn args(out: &Path, bundle: &Path) -> RunArgs {
         resume: false,
         progress: false,
         stop_after_epochs: None,
+        interrupt: None,
     }
 }
 
@@ -214,6 +215,18 @@ fn corrupt_or_truncated_checkpoints_are_refused_whole() {
     flipped[8..16].copy_from_slice(b"garbage!");
     std::fs::write(&latest, &flipped).unwrap();
     assert!(checkpoint::load(&latest).is_err(), "a damaged header must be refused");
+
+    // One bit flipped inside the tensor data (a weight or an Adam moment): the checksum refuses it.
+    for at in [good.len() - 17, good.len() / 2 + 3] {
+        let mut bit = good.clone();
+        bit[at] ^= 0x01;
+        std::fs::write(&latest, &bit).unwrap();
+        let msg = format!(
+            "{:#}",
+            checkpoint::load(&latest).err().expect("a flipped bit must be refused")
+        );
+        assert!(msg.contains("damaged") && msg.contains("sha256"), "{msg}");
+    }
 
     // Written with another config: refused rather than silently mixed.
     std::fs::write(&latest, &good).unwrap();
@@ -388,4 +401,115 @@ fn frames_stream_from_a_cache_built_once_and_rebuilt_when_truncated() {
     assert_eq!(std::fs::metadata(train_file).unwrap().len(), len);
     assert_eq!(scores(&first), scores(&third));
     assert_eq!(frame_cache_files(&c.data.cache), files, "no temporary files are left");
+}
+
+#[test]
+fn a_signal_stops_the_run_keeping_the_last_epoch_and_exporting_the_best() {
+    use std::sync::atomic::AtomicBool;
+    use std::sync::Arc;
+    let dir = tmp("interrupt");
+    let bundle = autoencoder_bundle(&dir);
+    let c = config(Stage::Predictor, &dir, 3);
+    let run = dir.join("run");
+    let mut first = args(&run, &bundle);
+    first.stop_after_epochs = Some(1);
+    let o = surgwam::train::run(&c, &first).unwrap();
+    assert!(o.paused && !o.interrupted && o.epochs_completed == 1);
+    // Remove the export, to see the interrupted run write it again.
+    let exported = bundle.join("predictor_chunked.safetensors");
+    std::fs::remove_file(&exported).unwrap();
+    std::fs::remove_file(bundle.join(surgwam::model::bundle::CHECKSUMS)).unwrap();
+    // The signal arrives before the first step of epoch 2.
+    let mut second = args(&run, &bundle);
+    second.resume = true;
+    second.interrupt = Some(Arc::new(AtomicBool::new(true)));
+    let o = surgwam::train::run(&c, &second).unwrap();
+    assert!(o.interrupted && !o.paused, "not reported as interrupted");
+    assert_eq!(o.epochs_completed, 1, "the unfinished epoch must not count");
+    assert!(exported.exists(), "the best weights were not exported");
+    assert!(run.join("loss_curve.png").exists());
+    assert_eq!(train_losses(&run).len(), 1);
+    // And the run goes on from the last finished epoch.
+    let mut third = args(&run, &bundle);
+    third.resume = true;
+    let o = surgwam::train::run(&c, &third).unwrap();
+    assert_eq!(o.epochs_completed, 3);
+    assert_eq!(train_losses(&run).len(), 3);
+}
+
+#[test]
+fn a_diverging_run_stops_without_writing_a_checkpoint_it_cannot_resume_from() {
+    let dir = tmp("diverge");
+    let mut c = config(Stage::Autoencoder, &dir, 2);
+    c.optim.lr = 1e30;
+    let run = dir.join("run");
+    let err = surgwam::train::run(&c, &args(&run, &dir.join("bundle")))
+        .err()
+        .expect("a diverging run must stop");
+    let msg = format!("{err:#}");
+    assert!(msg.contains("stopping"), "{msg}");
+    // Nothing non-finite or diverged was saved: the first epoch never finished.
+    for f in ["latest.ckpt.safetensors", "best.safetensors"] {
+        assert!(!run.join(f).exists(), "{f} was written by a diverged run: {msg}");
+    }
+}
+
+#[test]
+fn a_second_run_on_the_same_directory_is_refused_naming_the_holder() {
+    let dir = tmp("lock");
+    let run = dir.join("ae");
+    std::fs::create_dir_all(&run).unwrap();
+    // Another process holds the run: simulated by holding the lock file here.
+    let held = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .write(true)
+        .open(run.join(".lock"))
+        .unwrap();
+    held.try_lock().unwrap();
+    std::fs::write(run.join(".lock"), "4242").unwrap();
+    let c = config(Stage::Autoencoder, &dir, 1);
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&c, &args(&run, &dir.join("bundle")))
+            .err()
+            .expect("a second run must be refused")
+    );
+    assert!(msg.contains("in use by another training process (pid 4242)"), "{msg}");
+    assert!(
+        !run.join("metrics.jsonl").exists(),
+        "the refused run wrote into the directory"
+    );
+    drop(held);
+    surgwam::train::run(&c, &args(&run, &dir.join("bundle"))).unwrap();
+}
+
+#[test]
+fn a_predictor_resume_against_other_frozen_weights_is_refused() {
+    let dir = tmp("frozen");
+    let bundle = autoencoder_bundle(&dir);
+    let c = config(Stage::Predictor, &dir, 2);
+    let run = dir.join("run");
+    let mut first = args(&run, &bundle);
+    first.stop_after_epochs = Some(1);
+    surgwam::train::run(&c, &first).unwrap();
+    // The bundle's decoder is replaced by another one (a retrained autoencoder's).
+    let other = dir.join("other");
+    let mut c2 = config(Stage::Autoencoder, &dir, 1);
+    c2.seed = 99;
+    surgwam::train::run(&c2, &args(&dir.join("ae2"), &other)).unwrap();
+    std::fs::copy(other.join("decoder.safetensors"), bundle.join("decoder.safetensors")).unwrap();
+    surgwam::model::bundle::write_checksums(&bundle).unwrap();
+    let mut resumed = args(&run, &bundle);
+    resumed.resume = true;
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&c, &resumed)
+            .err()
+            .expect("other frozen weights must be refused")
+    );
+    assert!(
+        msg.contains("other frozen weights") && msg.contains("decoder.safetensors"),
+        "{msg}"
+    );
 }

@@ -154,7 +154,8 @@ pub fn stream(model: &WorldModel, seed: u64, runs: usize) -> anyhow::Result<Valu
         let (frames, points) = window(r)?;
         let t = Instant::now();
         let (history, counts) = model.encode_history_cached(&frames, &points, &mut cache)?;
-        let out = model.forecast_from(&history, RolloutMode::Chunked, h, true)?;
+        let last_frame = frames.narrow(1, k - 1, 1)?.squeeze(1)?;
+        let out = model.forecast_from(&history, RolloutMode::Chunked, h, Some(&last_frame))?;
         if r > 0 {
             times.push(t.elapsed().as_secs_f64());
             encoded += counts.encoded;

@@ -23,6 +23,7 @@ pub fn share(m: &WorldModel) -> WorldModel {
         chunked: m.chunked.clone(),
         oneshot: m.oneshot.clone(),
         weights_sha256: m.weights_sha256.clone(),
+        verified: m.verified.clone(),
     }
 }
 

@@ -119,6 +119,7 @@ impl TrainSetup {
             chunked: None,
             oneshot: None,
             weights_sha256: Vec::new(),
+            verified: None,
         };
         let vars = VarMap::new();
         // Built over the variables it creates; the redraw updates them in place.

@@ -85,6 +85,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         resume: cli.resume,
         progress: !cli.no_progress,
         stop_after_epochs: cli.stop_after,
+        interrupt: Some(surgwam::train::interrupt::on_signal()?),
     };
     let started = std::time::Instant::now();
     let outcome = surgwam::train::run(&cfg, &args)?;
@@ -92,7 +93,9 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     println!(
         "done: {} epochs ({}), best epoch {:?} score {:?}, {:.1} s per epoch, {:.0} s in all, peak RSS {:.0} MB",
         outcome.epochs_completed,
-        if outcome.stopped_early {
+        if outcome.interrupted {
+            "interrupted by a signal"
+        } else if outcome.stopped_early {
             "early stop"
         } else if outcome.paused {
             "paused as asked"
@@ -105,5 +108,11 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         started.elapsed().as_secs_f64(),
         outcome.peak_rss_mb.unwrap_or(f64::NAN)
     );
+    if outcome.interrupted {
+        anyhow::bail!(
+            "interrupted: the best weights so far are exported to {}; continue the run with --resume",
+            args.bundle.display()
+        );
+    }
     Ok(())
 }

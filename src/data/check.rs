@@ -24,9 +24,18 @@ impl Report {
     }
 }
 
-/// Checks every manifest, every clip it lists, every frame of those clips, and that no source video
-/// is in two of train / val / test.
-pub fn check_dataset(root: &Path) -> Report {
+/// How much of each anchor frame `check_dataset` reads.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FrameCheck {
+    /// Every anchor frame read whole and decoded (`frame_file`): a file cut short is a problem.
+    Decode,
+    /// Only each frame's header (its size): the quick pass.
+    Header,
+}
+
+/// Checks every manifest, every clip it lists, every anchor frame of those clips, and that no
+/// source video is in two of train / val / test.
+pub fn check_dataset(root: &Path, frames: FrameCheck) -> Report {
     let mut report = Report::default();
     let mut seen = HashSet::new();
     let mut video_splits: BTreeMap<String, BTreeSet<Split>> = BTreeMap::new();
@@ -71,7 +80,13 @@ pub fn check_dataset(root: &Path) -> Report {
             }
             if let Some(clip) = clip {
                 for (k, f) in clip.anchor_frames.iter().enumerate() {
-                    match image::image_dimensions(f) {
+                    let dims = match frames {
+                        FrameCheck::Header => image::image_dimensions(f).map_err(|e| format!("unreadable frame: {e}")),
+                        FrameCheck::Decode => super::frame_file::decode(f)
+                            .map(|img| (img.width(), img.height()))
+                            .map_err(|e| format!("unreadable frame: {e:#}")),
+                    };
+                    match dims {
                         Ok(dims) if dims == clip.original_size => {}
                         Ok((w, h)) => {
                             ok = false;
@@ -87,7 +102,7 @@ pub fn check_dataset(root: &Path) -> Report {
                         }
                         Err(e) => {
                             ok = false;
-                            report.push(&mut seen, Problem::new(f, "", format!("unreadable frame: {e}")));
+                            report.push(&mut seen, Problem::new(f, "", e));
                         }
                     }
                 }

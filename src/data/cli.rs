@@ -34,8 +34,15 @@ pub struct SynthArgs {
 
 #[derive(Debug, Subcommand)]
 pub enum DataCommand {
-    /// Walk a dataset and report every problem with its file and field.
-    Check { dir: PathBuf },
+    /// Walk a dataset and report every problem with its file and field. Every anchor frame is
+    /// decoded whole (a PNG or JPEG cut short is a problem).
+    Check {
+        dir: PathBuf,
+        /// Read only each frame's header (its size), not the whole file: fast, but blind to frames
+        /// cut short.
+        #[arg(long)]
+        quick: bool,
+    },
     /// Clip counts and the constant-velocity and copy-last ADE / FDE per segment, in original pixels.
     Stats {
         dir: PathBuf,
@@ -97,8 +104,13 @@ pub fn run_synth(args: SynthArgs) -> anyhow::Result<()> {
 
 pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
-        DataCommand::Check { dir } => {
-            let report = check::check_dataset(&dir);
+        DataCommand::Check { dir, quick } => {
+            let depth = if quick {
+                check::FrameCheck::Header
+            } else {
+                check::FrameCheck::Decode
+            };
+            let report = check::check_dataset(&dir, depth);
             for p in &report.problems {
                 println!("{p}");
             }

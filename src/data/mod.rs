@@ -25,6 +25,7 @@ pub mod cache;
 pub mod check;
 pub mod cli;
 pub mod frame_cache;
+pub mod frame_file;
 pub mod layout;
 pub mod montage;
 pub mod reader;

@@ -47,7 +47,7 @@ pub fn write_montage(clip: &ClipInfo, tile_width: u32, out: &Path) -> anyhow::Re
     let mut grid = RgbImage::new(COLUMNS * tw, rows * th);
     let s = tw as f64 / w as f64;
     for (k, path) in clip.anchor_frames.iter().enumerate() {
-        let frame = image::open(path).with_context(|| format!("{}: cannot decode frame", path.display()))?;
+        let frame = crate::data::frame_file::decode(path)?;
         let mut tile = image::imageops::resize(&frame.into_rgb8(), tw, th, FilterType::Triangle);
         for p in &clip.points_px[..k] {
             dot(&mut tile, p[0] * s, p[1] * s, [255, 40, 40]);

@@ -9,7 +9,6 @@
 
 use std::path::{Path, PathBuf};
 
-use anyhow::Context;
 use candle_core::{Device, Tensor};
 use image::imageops::FilterType;
 
@@ -138,7 +137,7 @@ impl Dataset {
 
 /// Decodes one frame and resizes it to `size` x `size`: RGB u8, row-major HWC.
 pub fn load_frame_rgb(path: &Path, size: usize, expect: Option<(u32, u32)>) -> anyhow::Result<Vec<u8>> {
-    let img = image::open(path).with_context(|| format!("{}: cannot decode frame", path.display()))?;
+    let img = super::frame_file::decode(path)?;
     if let Some((w, h)) = expect {
         if (img.width(), img.height()) != (w, h) {
             anyhow::bail!(

@@ -70,6 +70,13 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = crate::data::baselines::NeighbourBaseline::DEFAULT_K,
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     pub neighbours: usize,
+    /// How forecast latents become frames, overriding the bundle's `decoder.composition`:
+    /// direct (the paper) or last_frame_residual (docs/EVALUATION.md).
+    #[arg(long)]
+    pub composition: Option<crate::model::FrameComposition>,
+    /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
+    #[arg(long)]
+    pub composition_deadband: Option<f32>,
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     #[arg(long, default_value_t = 1)]
     pub figure_clips: usize,

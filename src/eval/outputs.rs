@@ -125,6 +125,7 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "bundle": a.weights,
             "preset": eval.preset,
             "image_size": eval.image_size,
+            "frame_composition": eval.composition.as_str(),
             "weights_sha256": eval.weights_sha256.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
             "device": "cpu",
         },

@@ -153,6 +153,7 @@ pub struct Evaluation {
     pub lpips: LpipsStatus,
     pub image_size: usize,
     pub preset: String,
+    pub composition: crate::model::FrameComposition,
     pub weights_sha256: Vec<(String, String)>,
     pub dataset_clips: usize,
     pub cache_dir: Option<PathBuf>,
@@ -173,8 +174,19 @@ impl Evaluation {
 pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
     let start = Instant::now();
     let dev = Device::Cpu;
-    let model = WorldModel::load(&args.weights, None, &dev)
+    let mut model = WorldModel::load(&args.weights, None, &dev)
         .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
+    if let Some(c) = args.composition {
+        model.cfg.decoder.composition = c;
+    }
+    if let Some(b) = args.composition_deadband {
+        ensure!(
+            b.is_finite() && b >= 0.0,
+            "--composition-deadband must be a finite number >= 0, got {b}"
+        );
+        model.cfg.decoder.composition_deadband = b;
+    }
+    let model = model;
     let cfg = &model.cfg;
     ensure!(
         cfg.rollout.history == HISTORY && cfg.rollout.horizon >= TARGETS && TARGETS.is_multiple_of(cfg.rollout.chunk),
@@ -258,6 +270,8 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
         let (history_norm, truth_norm) = norm.split_at(HISTORY);
         // Truth frames (anchors 6-20) and the last observed frame, at the scoring resolution.
         let model_res = tensor_to_images(&sample.frames)?;
+        // [1, 3, size, size]: what a forecast's frames are composed onto (`FrameComposition`).
+        let last_model_frame = sample.frames.narrow(0, HISTORY - 1, 1)?;
         let (truth, last_frame) = match args.score_at {
             ScoreAt::Model => (model_res[HISTORY..].to_vec(), model_res[HISTORY - 1].clone()),
             ScoreAt::Original => (
@@ -287,8 +301,9 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                 continue;
             }
             let mut r = ClipRow::default();
-            let frames_of = |r: &mut ClipRow, state: &LatentState| -> Result<Vec<ImageF32>> {
-                let frames = tensor_to_images(&model.decode(state)?.get(0)?)?;
+            // Frames [1, steps, 3, size, size] in [0, 1]: written, then scored.
+            let frames_of = |r: &mut ClipRow, rendered: Tensor| -> Result<Vec<ImageF32>> {
+                let frames = tensor_to_images(&rendered.get(0)?)?;
                 for (k, f) in frames.iter().enumerate() {
                     let rel = format!("{clip_dir}/{}_t+{:02}.png", row.kind.key(), k + 1);
                     to_rgb(f)
@@ -309,7 +324,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                 RowKind::Model(mode) => {
                     let pred = rollout(model.predictor(mode)?, &cfg.rollout, &history, TARGETS)?;
                     set_points(&mut r, state_points(&pred)?);
-                    let frames = frames_of(&mut r, &pred)?;
+                    let frames = frames_of(&mut r, model.render(&pred, &history, &last_model_frame)?)?;
                     if want_figure {
                         fig_preds.push((row.kind, Some(frames)));
                     }
@@ -323,10 +338,10 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                         feed,
                     )?;
                     set_points(&mut r, state_points(&pred)?);
-                    frames_of(&mut r, &pred)?;
+                    frames_of(&mut r, model.render(&pred, &history, &last_model_frame)?)?;
                 }
                 RowKind::DecoderCeiling => {
-                    frames_of(&mut r, &truth_of()?.narrow_steps(HISTORY, TARGETS)?)?;
+                    frames_of(&mut r, model.decode(&truth_of()?.narrow_steps(HISTORY, TARGETS)?)?)?;
                 }
                 RowKind::NearestNeighbour { .. } => {
                     let fit = neighbours.as_ref().map_err(|e| anyhow::anyhow!("{e}"))?;
@@ -402,6 +417,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
         lpips,
         image_size: cfg.encoder.image_size,
         preset: cfg.preset.clone(),
+        composition: cfg.decoder.composition,
         weights_sha256: model.weights_sha256.clone(),
         dataset_clips: ds.len(),
         cache_dir: cache.map(|c| c.dir().to_path_buf()),
@@ -587,9 +603,7 @@ fn to_px(norm: &[Point], w: u32, h: u32) -> Vec<Point> {
 
 /// Reads an original frame file as a planar RGB image in [0, 1] (no resize).
 pub fn load_original(path: &Path) -> Result<ImageF32> {
-    let img = image::open(path)
-        .with_context(|| format!("{}: cannot decode frame", path.display()))?
-        .into_rgb8();
+    let img = crate::data::frame_file::decode(path)?.into_rgb8();
     let (w, h) = (img.width() as usize, img.height() as usize);
     let mut data = vec![0f32; 3 * w * h];
     for (i, px) in img.pixels().enumerate() {

@@ -136,6 +136,48 @@ pub struct DecoderConfig {
     /// projection leaves disappear; at most half the patch.
     #[serde(default)]
     pub patch_overlap: usize,
+    /// How forecast latents become frames. The paper decodes each predicted latent on its own
+    /// (`direct`); `last_frame_residual` adds the decoded change to the last observed frame.
+    #[serde(default)]
+    pub composition: FrameComposition,
+    /// With `last_frame_residual`: the decoded change is shrunk towards zero by this much per channel
+    /// (soft threshold, RGB in [0, 1]), so the decoder's small reconstruction differences between
+    /// the predicted and the observed latent do not blur a still frame. 0 keeps the whole change.
+    #[serde(default)]
+    pub composition_deadband: f32,
+}
+
+/// How a forecast's latents become frames (`DecoderConfig::composition`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum FrameComposition {
+    /// The paper: frame_{K+j} = D(Z_hat_{K+j}).
+    #[default]
+    Direct,
+    /// frame_{K+j} = x_K + D(Z_hat_{K+j}) - D(Z_K): the decoded change since the last observed
+    /// frame, added to that frame. Where the forecast keeps the latent, the frame stays the sharp
+    /// observed one, so the decoder's reconstruction error no longer caps still regions.
+    LastFrameResidual,
+}
+
+impl FrameComposition {
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FrameComposition::Direct => "direct",
+            FrameComposition::LastFrameResidual => "last_frame_residual",
+        }
+    }
+}
+
+impl std::str::FromStr for FrameComposition {
+    type Err = anyhow::Error;
+    fn from_str(s: &str) -> anyhow::Result<Self> {
+        match s {
+            "direct" => Ok(FrameComposition::Direct),
+            "last_frame_residual" => Ok(FrameComposition::LastFrameResidual),
+            other => anyhow::bail!("unknown frame composition {other:?} (direct or last_frame_residual)"),
+        }
+    }
 }
 
 /// The rollout protocol. Defaults are the paper's.
@@ -232,6 +274,8 @@ impl ModelConfig {
                 mlp_hidden_size: 768,
                 layer_norm_eps: 1e-6,
                 patch_overlap: 4,
+                composition: FrameComposition::Direct,
+                composition_deadband: 0.0,
             },
             rollout: RolloutConfig::default(),
         }
@@ -279,6 +323,8 @@ impl ModelConfig {
                 mlp_hidden_size: 2048,
                 layer_norm_eps: 1e-6,
                 patch_overlap: 4,
+                composition: FrameComposition::Direct,
+                composition_deadband: 0.0,
             },
             rollout: RolloutConfig::default(),
         }
@@ -334,6 +380,12 @@ impl ModelConfig {
         }
         if self.causal_rule == CausalRule::PreviousAndCurrent && e.tubelet_size != 2 {
             problems.push("causal_rule previous_and_current needs encoder.tubelet_size 2".to_string());
+        }
+        if !(d.composition_deadband.is_finite() && d.composition_deadband >= 0.0) {
+            problems.push(format!(
+                "decoder.composition_deadband {} must be a finite number >= 0",
+                d.composition_deadband
+            ));
         }
         if 2 * d.patch_overlap > e.patch_size {
             problems.push(format!(

@@ -18,19 +18,109 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 use candle_nn::{VarBuilder, VarMap};
 
-pub use config::{ModelConfig, RolloutMode};
+pub use config::{FrameComposition, ModelConfig, RolloutMode};
 pub use decoder::Decoder;
 pub use encoder::Encoder;
 pub use predictor::Predictor;
 pub use state::LatentState;
 
-/// File names inside a model bundle directory (e.g. `weights/`).
+/// File names inside a model bundle directory (e.g. `weights/`), and its checksum list.
 pub mod bundle {
+    use std::collections::BTreeMap;
+    use std::path::{Path, PathBuf};
+
+    use anyhow::Context;
+
     pub const CONFIG: &str = "config.toml";
     pub const ENCODER: &str = "encoder.safetensors";
     pub const DECODER: &str = "decoder.safetensors";
+    /// sha256 of every file of the bundle, in `sha256sum` format (`sha256sum -c SHA256SUMS` checks it).
+    pub const CHECKSUMS: &str = "SHA256SUMS";
     pub fn predictor(mode: super::RolloutMode) -> String {
         format!("predictor_{}.safetensors", mode.as_str())
+    }
+
+    /// The files a bundle's checksum list covers: config.toml and every `.safetensors` file.
+    fn bundle_files(dir: &Path) -> anyhow::Result<Vec<String>> {
+        let mut names: Vec<String> = std::fs::read_dir(dir)
+            .with_context(|| format!("cannot read {}", dir.display()))?
+            .filter_map(|e| e.ok().map(|e| e.file_name().to_string_lossy().into_owned()))
+            .filter(|n| n == CONFIG || n.ends_with(".safetensors"))
+            .collect();
+        names.sort();
+        Ok(names)
+    }
+
+    /// (Re)writes `dir/SHA256SUMS` over config.toml and every `.safetensors` file there.
+    pub fn write_checksums(dir: &Path) -> anyhow::Result<PathBuf> {
+        let mut text = String::new();
+        for name in bundle_files(dir)? {
+            text.push_str(&format!("{}  {name}\n", super::sha256_file(&dir.join(&name))?));
+        }
+        let path = dir.join(CHECKSUMS);
+        crate::files::write_atomic(&path, text.as_bytes())?;
+        Ok(path)
+    }
+
+    /// Checks a bundle against its `SHA256SUMS`: every listed file must exist and match, and every
+    /// weights file or config must be listed. Returns the verified hashes by file name, or `None`
+    /// when the bundle has no checksum list (nothing to verify against).
+    pub fn verify_checksums(dir: &Path) -> anyhow::Result<Option<BTreeMap<String, String>>> {
+        let list = dir.join(CHECKSUMS);
+        let text = match std::fs::read_to_string(&list) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(e).with_context(|| format!("cannot read {}", list.display())),
+        };
+        let mut want = BTreeMap::new();
+        for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+            let (hash, name) = line
+                .split_once("  ")
+                .or_else(|| line.split_once(" *"))
+                .filter(|(h, n)| h.len() == 64 && h.bytes().all(|b| b.is_ascii_hexdigit()) && !n.is_empty())
+                .with_context(|| {
+                    format!(
+                        "{} line {}: expected '<sha256>  <file>', got {line:?}",
+                        list.display(),
+                        i + 1
+                    )
+                })?;
+            anyhow::ensure!(
+                !name.contains('/') && !name.contains(".."),
+                "{} line {}: {name:?} is not a file of the bundle",
+                list.display(),
+                i + 1
+            );
+            want.insert(name.to_string(), hash.to_ascii_lowercase());
+        }
+        let mut got = BTreeMap::new();
+        for (name, hash) in &want {
+            let path = dir.join(name);
+            anyhow::ensure!(
+                path.exists(),
+                "{} lists {name}, which is missing from the bundle",
+                list.display()
+            );
+            let actual = super::sha256_file(&path)?;
+            anyhow::ensure!(
+                &actual == hash,
+                "{}: sha256 is {actual} but {} says {hash}: the file is damaged or was replaced. Restore it, \
+                 or if the change is intended, regenerate the list (sha256sum config.toml *.safetensors > {CHECKSUMS})",
+                path.display(),
+                list.display()
+            );
+            got.insert(name.clone(), actual);
+        }
+        for name in bundle_files(dir)? {
+            anyhow::ensure!(
+                want.contains_key(&name),
+                "{} is not listed in {}: an unverified file in a checksummed bundle. Regenerate the list \
+                 (sha256sum config.toml *.safetensors > {CHECKSUMS}) if it belongs there",
+                dir.join(&name).display(),
+                list.display()
+            );
+        }
+        Ok(Some(got))
     }
 }
 
@@ -57,6 +147,9 @@ pub struct WorldModel {
     pub oneshot: Option<Predictor>,
     /// sha256 of each weights file the model was loaded from, by file name.
     pub weights_sha256: Vec<(String, String)>,
+    /// The bundle's files as verified against its `SHA256SUMS` at load; `None`: not verified (no
+    /// list, or not loaded from a bundle).
+    pub verified: Option<std::collections::BTreeMap<String, String>>,
 }
 
 /// Trainable variables of a freshly initialised model, one map per component so each saves to its
@@ -84,6 +177,7 @@ impl WorldModel {
             chunked: chunked.map(|vb| predictor(vb, RolloutMode::Chunked)).transpose()?,
             oneshot: oneshot.map(|vb| predictor(vb, RolloutMode::Oneshot)).transpose()?,
             weights_sha256: Vec::new(),
+            verified: None,
         })
     }
 
@@ -148,7 +242,11 @@ impl WorldModel {
                 device,
                 |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
             )?;
-            model.weights_sha256.push((bundle::predictor(mode), sha256_file(&p)?));
+            let hash = match model.verified.as_ref().and_then(|v| v.get(&bundle::predictor(mode))) {
+                Some(h) => h.clone(),
+                None => sha256_file(&p)?,
+            };
+            model.weights_sha256.push((bundle::predictor(mode), hash));
             match mode {
                 RolloutMode::Chunked => model.chunked = Some(predictor),
                 RolloutMode::Oneshot => model.oneshot = Some(predictor),
@@ -168,6 +266,14 @@ impl WorldModel {
     /// Loads the frozen parts of a bundle (config, encoder, decoder) without predictors: what the
     /// predictor stage of training and the latent cache need.
     pub fn load_frozen(dir: &Path, encoder_override: Option<&Path>, device: &Device) -> anyhow::Result<Self> {
+        let verified = bundle::verify_checksums(dir)?;
+        if verified.is_none() {
+            tracing::warn!(
+                dir = %dir.display(),
+                "the bundle has no {}: its files are not verified against damage",
+                bundle::CHECKSUMS
+            );
+        }
         let cfg_path = dir.join(bundle::CONFIG);
         let text = std::fs::read_to_string(&cfg_path)
             .with_context(|| format!("cannot read model config {}", cfg_path.display()))?;
@@ -191,9 +297,21 @@ impl WorldModel {
             |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
         )?;
         let file_name = |p: &Path| p.file_name().unwrap_or_default().to_string_lossy().into_owned();
+        // Hashes the checksum list already verified are not computed twice (a ViT-L is 1.2 GB).
+        let hash_of = |p: &Path| -> anyhow::Result<String> {
+            let in_bundle = p.parent() == Some(dir);
+            match verified
+                .as_ref()
+                .and_then(|v| v.get(&file_name(p)))
+                .filter(|_| in_bundle)
+            {
+                Some(h) => Ok(h.clone()),
+                None => sha256_file(p),
+            }
+        };
         let weights_sha256 = vec![
-            (file_name(&enc_path), sha256_file(&enc_path)?),
-            (file_name(&dec_path), sha256_file(&dec_path)?),
+            (file_name(&enc_path), hash_of(&enc_path)?),
+            (file_name(&dec_path), hash_of(&dec_path)?),
         ];
         Ok(Self {
             cfg,
@@ -202,6 +320,7 @@ impl WorldModel {
             chunked: None,
             oneshot: None,
             weights_sha256,
+            verified,
         })
     }
 
@@ -229,6 +348,8 @@ impl WorldModel {
         })
     }
 
+    /// Encodes `frames` [batch, K, 3, size, size] and `points` [batch, K, 2] and rolls out `horizon`
+    /// steps; with `decode`, also the frames, composed as the config says.
     pub fn forecast(
         &self,
         frames: &Tensor,
@@ -237,25 +358,67 @@ impl WorldModel {
         horizon: usize,
         decode: bool,
     ) -> anyhow::Result<Forecast> {
-        self.forecast_from(&self.encode_history(frames, points)?, mode, horizon, decode)
+        let last_frame = if decode {
+            let k = frames.dim(1)?;
+            Some(frames.narrow(1, k - 1, 1)?.squeeze(1)?)
+        } else {
+            None
+        };
+        self.forecast_from(
+            &self.encode_history(frames, points)?,
+            mode,
+            horizon,
+            last_frame.as_ref(),
+        )
     }
 
-    /// `forecast` from an already encoded history (e.g. `encode_history_cached`).
+    /// `forecast` from an already encoded history (e.g. `encode_history_cached`). Frames are decoded
+    /// when `last_frame`, the history's latest frame [batch, 3, size, size], is given.
     pub fn forecast_from(
         &self,
         history: &LatentState,
         mode: RolloutMode,
         horizon: usize,
-        decode: bool,
+        last_frame: Option<&Tensor>,
     ) -> anyhow::Result<Forecast> {
         let latents = rollout::rollout(self.predictor(mode)?, &self.cfg.rollout, history, horizon)?;
-        let frames = if decode { Some(self.decode(&latents)?) } else { None };
+        let frames = match last_frame {
+            Some(last) => Some(self.render(&latents, history, last)?),
+            None => None,
+        };
         Ok(Forecast { latents, frames })
     }
 
     /// Decodes every step of a state into RGB [batch, steps, 3, size, size], clamped to [0, 1].
     pub fn decode(&self, state: &LatentState) -> candle_core::Result<Tensor> {
         self.decoder.decode_steps(&state.grids()?)?.clamp(0f32, 1f32)
+    }
+
+    /// The frames of a forecast `future` made from the window `history`, whose latest observed frame
+    /// is `last_frame` [batch, 3, size, size]: [batch, steps, 3, size, size] in [0, 1], composed as
+    /// `DecoderConfig::composition` says.
+    pub fn render(
+        &self,
+        future: &LatentState,
+        history: &LatentState,
+        last_frame: &Tensor,
+    ) -> candle_core::Result<Tensor> {
+        match self.cfg.decoder.composition {
+            FrameComposition::Direct => self.decode(future),
+            FrameComposition::LastFrameResidual => {
+                let k = history.steps()?;
+                let decoded = self.decoder.decode_steps(&future.grids()?)?;
+                let anchor = self.decoder.decode_steps(&history.narrow_steps(k - 1, 1)?.grids()?)?;
+                let mut change = decoded.broadcast_sub(&anchor)?;
+                let band = self.cfg.decoder.composition_deadband;
+                if band > 0.0 {
+                    // Soft threshold: sign(d) max(|d| - band, 0).
+                    let shrunk = change.abs()?.affine(1.0, -(band as f64))?.relu()?;
+                    change = change.sign()?.mul(&shrunk)?;
+                }
+                change.broadcast_add(&last_frame.unsqueeze(1)?)?.clamp(0f32, 1f32)
+            }
+        }
     }
 }
 

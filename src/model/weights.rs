@@ -251,6 +251,18 @@ pub fn load_component<T>(
 ) -> anyhow::Result<T> {
     let expected = expected_shapes(&build)?;
     check_tensors(component, path, &expected, &tensors)?;
+    for (name, _) in &expected {
+        let t = &tensors[name.as_str()];
+        let values = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+            bail!(
+                "{component} weights {}: tensor {name} holds a non-finite value ({} at element {bad}); \
+                 the file is damaged or the run that wrote it diverged",
+                path.display(),
+                values[bad]
+            );
+        }
+    }
     let wanted: std::collections::HashSet<&str> = expected.iter().map(|(n, _)| n.as_str()).collect();
     let mut extra: Vec<&String> = tensors.keys().filter(|k| !wanted.contains(k.as_str())).collect();
     if !extra.is_empty() {
@@ -300,5 +312,6 @@ pub fn convert_bundle(src: &Path, dst: &Path, dtype: DType) -> anyhow::Result<Ve
         }
         written.push(to);
     }
+    written.push(super::bundle::write_checksums(dst)?);
     Ok(written)
 }

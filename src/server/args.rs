@@ -42,6 +42,14 @@ pub struct ServeArgs {
     /// window pays for its new frames only (ViT-L: 2 MB per clip). 0 turns the cache off.
     #[arg(long, env = "SURGWAM_STEP_CACHE", default_value_t = 64)]
     pub step_cache: usize,
+    /// Largest frame accepted, in pixels (width x height, read from the header before any decoding);
+    /// larger frames get 413.
+    #[arg(long, env = "SURGWAM_MAX_FRAME_PIXELS", default_value_t = crate::server::input::DEFAULT_MAX_FRAME_PIXELS)]
+    pub max_frame_pixels: u64,
+    /// Largest frame returned with `output_size=input`, in pixels; larger inputs get 422 for it
+    /// (`output_size=model` always works).
+    #[arg(long, env = "SURGWAM_MAX_OUTPUT_PIXELS", default_value_t = crate::server::input::DEFAULT_MAX_OUTPUT_PIXELS)]
+    pub max_output_pixels: u64,
     /// Require `Authorization: Bearer <key>` on every route but /health.
     #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,

@@ -48,6 +48,10 @@ impl ApiError {
             format!("request body exceeds the limit of {limit} bytes"),
         )
     }
+    /// A frame over the pixel limit, refused from its header.
+    pub fn frame_too_large(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::PAYLOAD_TOO_LARGE, "frame_too_large", message)
+    }
     pub fn overloaded(retry_after: u64) -> Self {
         Self {
             retry_after: Some(retry_after),
@@ -88,6 +92,10 @@ impl ApiError {
     /// The model failed on valid input: our fault, not the client's.
     pub fn backend(message: impl Into<String>) -> Self {
         Self::new(StatusCode::INTERNAL_SERVER_ERROR, "backend", message)
+    }
+    /// The model produced NaN or infinity (damaged or diverged weights): never served as a forecast.
+    pub fn non_finite_output(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::INTERNAL_SERVER_ERROR, "non_finite_output", message)
     }
 }
 

@@ -56,6 +56,39 @@ pub struct InputSpec {
     pub side: usize,
     pub chunk: usize,
     pub max_horizon: usize,
+    /// The rollout modes the model has predictors for; the first is the default.
+    pub modes: Vec<RolloutMode>,
+    /// Frames over this many pixels are refused from their header, before decoding (413).
+    pub max_frame_pixels: u64,
+    /// `output_size=input` is refused for frames over this many pixels (422).
+    pub max_output_pixels: u64,
+}
+
+/// 16.8 megapixels (4096 x 4096): well above endoscopic video (1920 x 1080), and a decoded RGB frame
+/// of at most 50 MB.
+pub const DEFAULT_MAX_FRAME_PIXELS: u64 = 4096 * 4096;
+/// 1920 x 1080: fifteen such frames are 93 MB of RGB before PNG encoding.
+pub const DEFAULT_MAX_OUTPUT_PIXELS: u64 = 1920 * 1080;
+/// Frames smaller than this on a side carry no usable image (a 1 x 1 "frame" is refused).
+pub const MIN_FRAME_SIDE: u32 = 16;
+
+impl InputSpec {
+    pub fn for_model(model: &crate::model::WorldModel) -> Self {
+        let cfg = &model.cfg;
+        let modes = [RolloutMode::Chunked, RolloutMode::Oneshot]
+            .into_iter()
+            .filter(|&m| model.predictor(m).is_ok())
+            .collect();
+        Self {
+            history: cfg.rollout.history,
+            side: cfg.encoder.image_size,
+            chunk: cfg.rollout.chunk,
+            max_horizon: cfg.rollout.horizon,
+            modes,
+            max_frame_pixels: DEFAULT_MAX_FRAME_PIXELS,
+            max_output_pixels: DEFAULT_MAX_OUTPUT_PIXELS,
+        }
+    }
 }
 
 #[derive(Debug, Deserialize)]
@@ -191,12 +224,23 @@ fn options(
     return_frames: Option<bool>,
     output_size: Option<OutputSize>,
 ) -> Result<ForecastOptions, ApiError> {
+    let available = || spec.modes.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", ");
     let mode = match mode {
-        None => RolloutMode::Chunked,
+        None => *spec
+            .modes
+            .first()
+            .ok_or_else(|| ApiError::backend("the model has no predictor"))?,
         Some(m) => m
             .parse::<RolloutMode>()
             .map_err(|e| ApiError::validation(e.to_string()))?,
     };
+    if !spec.modes.contains(&mode) {
+        return Err(ApiError::validation(format!(
+            "mode '{}' is not available: this model has {}",
+            mode.as_str(),
+            available()
+        )));
+    }
     let horizon = horizon.unwrap_or(spec.max_horizon);
     if horizon == 0 || !horizon.is_multiple_of(spec.chunk) || horizon > spec.max_horizon {
         return Err(ApiError::validation(format!(
@@ -250,13 +294,37 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
         )));
     }
     let points = parse_points(&points, spec.history)?;
-    let mut images = Vec::with_capacity(frames.len());
+    // Sizes from the headers first: nothing is decoded for a request that will be refused.
     for (i, bytes) in frames.iter().enumerate() {
         if bytes.is_empty() {
             return Err(ApiError::validation(format!("frame {i} is empty")));
         }
-        let img = image::load_from_memory(bytes)
-            .map_err(|e| ApiError::validation(format!("frame {i} does not decode as PNG or JPEG: {e}")))?;
+        let (w, h) = crate::data::frame_file::header_dimensions(bytes)
+            .map_err(|e| ApiError::validation(format!("frame {i}: {e}")))?;
+        let pixels = w as u64 * h as u64;
+        if pixels > spec.max_frame_pixels {
+            return Err(ApiError::frame_too_large(format!(
+                "frame {i} is {w}x{h} = {pixels} pixels, over the limit of {} pixels (--max-frame-pixels)",
+                spec.max_frame_pixels
+            )));
+        }
+        if w < MIN_FRAME_SIDE || h < MIN_FRAME_SIDE {
+            return Err(ApiError::validation(format!(
+                "frame {i} is {w}x{h}; frames must be at least {MIN_FRAME_SIDE} pixels on each side"
+            )));
+        }
+        if options.output_size == OutputSize::Input && pixels > spec.max_output_pixels {
+            return Err(ApiError::validation(format!(
+                "output_size=input would return frames of {w}x{h} = {pixels} pixels, over the limit of {} \
+                 (--max-output-pixels); ask for output_size=model",
+                spec.max_output_pixels
+            )));
+        }
+    }
+    let mut images = Vec::with_capacity(frames.len());
+    for (i, bytes) in frames.iter().enumerate() {
+        let img = crate::data::frame_file::decode_bytes(bytes)
+            .map_err(|e| ApiError::validation(format!("frame {i}: {e}")))?;
         images.push(img.to_rgb8());
     }
     let (w, h) = images[0].dimensions();

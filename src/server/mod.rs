@@ -112,14 +112,20 @@ impl RunningServer {
 
 /// Starts the service on `args.host:args.port` with a loaded model (tests call this directly).
 pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow::Result<RunningServer> {
+    if args.api_key.as_deref().is_some_and(|k| k.trim().is_empty()) {
+        anyhow::bail!(
+            "the API key (--api-key / SURGWAM_API_KEY) is set but empty: refusing to start, because an \
+             empty key would silently turn authentication off. Unset it to serve without authentication, \
+             or set a non-empty key"
+        );
+    }
     let cfg = model.cfg.clone();
-    let mut modes = Vec::new();
-    if model.chunked.is_some() {
-        modes.push("chunked".to_string());
-    }
-    if model.oneshot.is_some() {
-        modes.push("oneshot".to_string());
-    }
+    let spec = input::InputSpec {
+        max_frame_pixels: args.max_frame_pixels,
+        max_output_pixels: args.max_output_pixels,
+        ..input::InputSpec::for_model(&model)
+    };
+    let modes = spec.modes.iter().map(|m| m.as_str().to_string()).collect();
     let info = http::ModelInfo {
         model: identity(&model, trained),
         input_size: cfg.encoder.image_size,
@@ -138,14 +144,9 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
     worker::spawn(model, batches, worker_alive.clone(), args.step_cache)?;
     let state = Arc::new(http::AppState {
         queue,
-        spec: input::InputSpec {
-            history: cfg.rollout.history,
-            side: cfg.encoder.image_size,
-            chunk: cfg.rollout.chunk,
-            max_horizon: cfg.rollout.horizon,
-        },
+        spec,
         info,
-        api_key: args.api_key.clone().filter(|k| !k.is_empty()),
+        api_key: args.api_key.clone(),
         request_timeout: Duration::from_secs_f64(args.request_timeout_s.max(0.001)),
         max_body_bytes: args.max_body_bytes,
         worker_alive,

@@ -67,12 +67,7 @@ pub fn run(args: ForecastArgs) -> anyhow::Result<()> {
             OutputSize::Model
         },
     };
-    let spec = InputSpec {
-        history: cfg.rollout.history,
-        side: cfg.encoder.image_size,
-        chunk: cfg.rollout.chunk,
-        max_horizon: cfg.rollout.horizon,
-    };
+    let spec = InputSpec::for_model(&model);
     let raw = RawRequest {
         frames: frames.clone(),
         points,

@@ -66,7 +66,10 @@ pub fn spawn(
             }
             let result = match result {
                 Ok(Ok(outs)) => Ok(outs),
-                Ok(Err(e)) => Err(ApiError::backend(format!("model failed: {e:#}"))),
+                Ok(Err(e)) => Err(match e.downcast_ref::<NonFiniteOutput>() {
+                    Some(n) => ApiError::non_finite_output(n.to_string()),
+                    None => ApiError::backend(format!("model failed: {e:#}")),
+                }),
                 Err(_) => Err(ApiError::backend("model panicked on this batch")),
             };
             let n = batch.len();
@@ -89,6 +92,23 @@ pub fn spawn(
         alive.store(false, Ordering::SeqCst);
     })
 }
+
+/// The model computed NaN or infinity: the weights are damaged or diverged.
+#[derive(Debug)]
+pub struct NonFiniteOutput(&'static str);
+
+impl std::fmt::Display for NonFiniteOutput {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "the model produced non-finite values in its {}: its weights are damaged or diverged; \
+             nothing is returned rather than a wrong forecast",
+            self.0
+        )
+    }
+}
+
+impl std::error::Error for NonFiniteOutput {}
 
 /// Runs requests of one mode as one batch: the longest horizon asked for, each request then keeping
 /// its own prefix (a chunked rollout's first steps do not depend on how far it goes on). With a
@@ -134,9 +154,23 @@ pub fn run_batch(
     let t1 = Instant::now();
     let future = crate::model::rollout::rollout(model.predictor(mode)?, &cfg.rollout, &history, horizon)?;
     let pred_points = future.points.to_vec3::<f32>()?;
+    if pred_points.iter().flatten().flatten().any(|v| !v.is_finite()) {
+        return Err(NonFiniteOutput("predicted trajectory").into());
+    }
+    // The frames are clamped to [0, 1] after decoding, which would hide a NaN: check the latents.
+    if future
+        .grids()?
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .iter()
+        .any(|v| !v.is_finite())
+    {
+        return Err(NonFiniteOutput("predicted latents").into());
+    }
     let t2 = Instant::now();
     let decoded = if inputs.iter().any(|i| i.options.return_frames) {
-        let rgb = (model.decode(&future)? * 255.0)?
+        let last_frame = frames.narrow(1, k - 1, 1)?.squeeze(1)?;
+        let rgb = (model.render(&future, &history, &last_frame)? * 255.0)?
             .round()?
             .clamp(0f32, 255f32)?
             .to_dtype(candle_core::DType::U8)?;

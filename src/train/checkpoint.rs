@@ -3,7 +3,6 @@
 //! leaves the previous checkpoint whole. Loading validates everything before touching the model.
 
 use std::collections::HashMap;
-use std::io::Write;
 use std::path::Path;
 
 use anyhow::{bail, Context};
@@ -13,7 +12,9 @@ use serde::{Deserialize, Serialize};
 
 use super::adamw::AdamW;
 
-const FORMAT: &str = "surgwam-checkpoint-v1";
+/// v2 adds `data_sha256`, the SHA-256 of the file's tensor data, checked on load.
+const FORMAT: &str = "surgwam-checkpoint-v2";
+const FORMAT_V1: &str = "surgwam-checkpoint-v1";
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct TrainState {
@@ -28,6 +29,10 @@ pub struct TrainState {
     pub bad_epochs: usize,
     /// The training config the run was started with, as TOML.
     pub config_toml: String,
+    /// sha256 of the frozen files the run trains on (file name, hash): the predictor stage's encoder
+    /// and decoder, the decoder stage's encoder. A resume against other frozen weights is refused.
+    #[serde(default)]
+    pub frozen_sha256: Vec<(String, String)>,
 }
 
 pub struct Checkpoint {
@@ -43,30 +48,24 @@ struct Meta {
     format: String,
     adam_step: u64,
     state: TrainState,
+    /// SHA-256 (hex) of every byte after the safetensors header: all weights and moments.
+    #[serde(default)]
+    data_sha256: Option<String>,
 }
 
-/// Writes `bytes` to `path` atomically.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let tmp = dir.join(format!(
-        ".{}.tmp",
-        path.file_name().unwrap_or_default().to_string_lossy()
-    ));
-    {
-        let mut f = std::fs::File::create(&tmp).with_context(|| format!("cannot write {}", tmp.display()))?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-    }
-    std::fs::rename(&tmp, path).with_context(|| format!("cannot move {} to {}", tmp.display(), path.display()))?;
-    if let Ok(d) = std::fs::File::open(dir) {
-        let _ = d.sync_all();
-    }
-    Ok(())
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    format!("{:x}", sha2::Sha256::digest(bytes))
 }
+
+/// Splits a safetensors file into its header length field + header, and its tensor data.
+fn split_safetensors(bytes: &[u8]) -> Option<(usize, &[u8])> {
+    let n = u64::from_le_bytes(bytes.get(..8)?.try_into().ok()?) as usize;
+    let data = bytes.get(8usize.checked_add(n)?..)?;
+    Some((n, data))
+}
+
+pub use crate::files::write_atomic;
 
 pub fn save(path: &Path, vars: &VarMap, opt: &AdamW, state: &TrainState) -> anyhow::Result<()> {
     let (m, v, adam_step) = opt.state();
@@ -77,14 +76,27 @@ pub fn save(path: &Path, vars: &VarMap, opt: &AdamW, state: &TrainState) -> anyh
     tensors.extend(m.into_iter().map(|(k, t)| (format!("adam_m/{k}"), t)));
     tensors.extend(v.into_iter().map(|(k, t)| (format!("adam_v/{k}"), t)));
     tensors.sort_by(|a, b| a.0.cmp(&b.0));
-    let meta = Meta {
+    let mut meta = Meta {
         format: FORMAT.into(),
         adam_step,
         state: state.clone(),
+        data_sha256: None,
     };
+    // The data section does not depend on the metadata (offsets are relative to it): serialize once,
+    // hash the data, and write the header again with the hash in it.
     let info = HashMap::from([("surgwam".to_string(), serde_json::to_string(&meta)?)]);
     let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), Some(info))?;
-    write_atomic(path, &bytes)
+    let (n, data) = split_safetensors(&bytes).context("safetensors wrote an unreadable header")?;
+    meta.data_sha256 = Some(sha256_hex(data));
+    let mut header: serde_json::Value = serde_json::from_slice(&bytes[8..8 + n])?;
+    header["__metadata__"]["surgwam"] = serde_json::Value::String(serde_json::to_string(&meta)?);
+    let mut header = serde_json::to_vec(&header)?;
+    header.resize(header.len().div_ceil(8) * 8, b' ');
+    let mut out = Vec::with_capacity(8 + header.len() + data.len());
+    out.extend_from_slice(&(header.len() as u64).to_le_bytes());
+    out.extend_from_slice(&header);
+    out.extend_from_slice(data);
+    write_atomic(path, &out)
 }
 
 pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
@@ -103,12 +115,29 @@ pub fn load(path: &Path) -> anyhow::Result<Checkpoint> {
         .with_context(|| format!("{} is a safetensors file but not a surgwam checkpoint", path.display()))?;
     let meta: Meta = serde_json::from_str(meta_text)
         .with_context(|| format!("checkpoint {} has unreadable metadata", path.display()))?;
-    if meta.format != FORMAT {
-        bail!(
-            "checkpoint {} has format {}, expected {FORMAT}",
+    match (meta.format.as_str(), &meta.data_sha256) {
+        (FORMAT, Some(want)) => {
+            let (_, data) = split_safetensors(&bytes).context("unreadable header")?;
+            let got = sha256_hex(data);
+            if &got != want {
+                bail!(
+                    "checkpoint {} is damaged: its tensor data has sha256 {got}, but it was written with {want}; \
+                     it cannot be resumed from (restore it, or start a new run directory)",
+                    path.display()
+                );
+            }
+        }
+        (FORMAT_V1, _) => {
+            eprintln!(
+                "warning: checkpoint {} is format v1, without a data checksum: it is not verified",
+                path.display()
+            );
+        }
+        _ => bail!(
+            "checkpoint {} has format {} (or no checksum), expected {FORMAT}",
             path.display(),
             meta.format
-        );
+        ),
     }
     let (mut params, mut adam_m, mut adam_v) = (HashMap::new(), HashMap::new(), HashMap::new());
     for (name, view) in st.tensors() {

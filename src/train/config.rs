@@ -164,7 +164,8 @@ pub struct TrainConfig {
     pub batch_size: usize,
     pub seed: u64,
     /// Decoder stage: start from the bundle's decoder (fine-tuning on the frozen encoder) instead of
-    /// a freshly seeded one.
+    /// a freshly seeded one. Predictor stage: start from the bundle's predictor of this mode (a longer
+    /// schedule run as a second stage).
     pub init_from_bundle: bool,
     pub optim: OptimConfig,
     pub schedule: ScheduleConfig,

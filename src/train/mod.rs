@@ -5,6 +5,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod curve;
+pub mod interrupt;
 pub mod losses;
 pub mod objective;
 pub mod schedule;

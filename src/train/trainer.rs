@@ -35,6 +35,10 @@ pub struct RunArgs {
     /// Stop after this many epochs in this invocation, as if the process were killed at an epoch
     /// boundary (the run continues with `resume`); the best weights so far are still exported.
     pub stop_after_epochs: Option<usize>,
+    /// Set (by SIGTERM / SIGINT, `interrupt::on_signal`) to stop at the next step: the unfinished
+    /// epoch is dropped, the last finished one stays the checkpoint, and the best weights so far
+    /// are exported.
+    pub interrupt: Option<std::sync::Arc<std::sync::atomic::AtomicBool>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -58,6 +62,8 @@ pub struct Outcome {
     pub stopped_early: bool,
     /// Stopped by `stop_after_epochs` before the epoch limit.
     pub paused: bool,
+    /// Stopped by `RunArgs::interrupt` (a signal) in the middle of an epoch.
+    pub interrupted: bool,
     pub seconds_per_epoch: Vec<f64>,
     pub peak_rss_mb: Option<f64>,
 }
@@ -107,6 +113,12 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             let model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
             let c = &model.cfg;
             let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?;
+            if cfg.init_from_bundle {
+                let path = args.bundle.join(bundle::predictor(cfg.mode));
+                let tensors = candle_core::safetensors::load(&path, device)
+                    .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
+                set_vars(&vars, &tensors, "").with_context(|| format!("init_from_bundle: {}", path.display()))?;
+            }
             Ok(Setup {
                 model,
                 predictor: Some(predictor),
@@ -154,7 +166,72 @@ pub fn export(
         Stage::Decoder => write(bundle::DECODER.into(), "decoder.")?,
         Stage::Predictor => write(bundle::predictor(cfg.mode), "")?,
     }
+    written.push(bundle::write_checksums(bundle_dir)?);
     Ok(written)
+}
+
+/// Takes the exclusive lock of a run directory (`<out>/.lock`, holding the owner's PID), or says which
+/// process holds it.
+fn lock_run_dir(out: &Path) -> anyhow::Result<std::fs::File> {
+    let path = out.join(".lock");
+    let mut f = std::fs::OpenOptions::new()
+        .create(true)
+        .truncate(false)
+        .read(true)
+        .write(true)
+        .open(&path)
+        .with_context(|| format!("cannot open the run lock {}", path.display()))?;
+    match f.try_lock() {
+        Ok(()) => {}
+        Err(std::fs::TryLockError::WouldBlock) => {
+            let holder = std::fs::read_to_string(&path).unwrap_or_default();
+            bail!(
+                "the run directory {} is in use by another training process (pid {}); two runs must not share \
+                 an --out directory. Wait for it, stop it, or choose another --out",
+                out.display(),
+                holder.trim()
+            );
+        }
+        Err(std::fs::TryLockError::Error(e)) => {
+            return Err(e).with_context(|| format!("cannot lock {}", path.display()));
+        }
+    }
+    use std::io::Seek;
+    f.set_len(0)?;
+    f.seek(std::io::SeekFrom::Start(0))?;
+    write!(f, "{}", std::process::id())?;
+    f.flush()?;
+    Ok(f)
+}
+
+/// The frozen weights a stage trains on, by file name and sha256 (the checkpoint keeps them):
+/// `load_frozen` lists the encoder first and the decoder second.
+fn frozen_sha256(cfg: &TrainConfig, model: &WorldModel) -> Vec<(String, String)> {
+    let frozen = match cfg.stage {
+        Stage::Autoencoder => 0,
+        Stage::Decoder => 1,
+        Stage::Predictor => 2,
+    };
+    model.weights_sha256.iter().take(frozen).cloned().collect()
+}
+
+/// The first (by name) variable holding NaN or infinity.
+fn first_non_finite_var(vars: &VarMap) -> anyhow::Result<Option<String>> {
+    let data = vars.data().lock().unwrap();
+    let mut names: Vec<&String> = data.keys().collect();
+    names.sort();
+    for name in names {
+        let t = data[name].as_tensor();
+        if t.flatten_all()?
+            .to_dtype(candle_core::DType::F32)?
+            .to_vec1::<f32>()?
+            .iter()
+            .any(|v| !v.is_finite())
+        {
+            return Ok(Some(name.clone()));
+        }
+    }
+    Ok(None)
 }
 
 fn var_tensors(vars: &VarMap) -> std::collections::HashMap<String, Tensor> {
@@ -200,6 +277,8 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     let device = Device::Cpu;
     let config_toml = toml::to_string_pretty(cfg)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("cannot create {}", args.out.display()))?;
+    // One run per directory: held until this function returns (the OS drops it if the process dies).
+    let _lock = lock_run_dir(&args.out)?;
     let latest = args.out.join("latest.ckpt.safetensors");
     let best = args.out.join("best.safetensors");
     let metrics_path = args.out.join("metrics.jsonl");
@@ -216,6 +295,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         best_epoch: None,
         bad_epochs: 0,
         config_toml: config_toml.clone(),
+        frozen_sha256: frozen_sha256(cfg, &model),
     };
     if args.resume && latest.exists() {
         let ckpt = checkpoint::load(&latest)?;
@@ -232,6 +312,19 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             eprintln!(
                 "resuming with max_epochs {} (was {}) and patience {} (was {}): the learning-rate schedule follows the new length",
                 cfg.schedule.max_epochs, saved.schedule.max_epochs, cfg.schedule.patience, saved.schedule.patience
+            );
+        }
+        let frozen = frozen_sha256(cfg, &model);
+        if !ckpt.state.frozen_sha256.is_empty() && ckpt.state.frozen_sha256 != frozen {
+            let show =
+                |v: &[(String, String)]| v.iter().map(|(f, h)| format!("{f} {h}")).collect::<Vec<_>>().join(", ");
+            bail!(
+                "{} was trained on other frozen weights than the bundle {} holds now:\n  checkpoint: {}\n  bundle:     {}\n\
+                 resume against the bundle the run started with, or start a new run directory",
+                latest.display(),
+                args.bundle.display(),
+                show(&ckpt.state.frozen_sha256),
+                show(&frozen)
             );
         }
         ckpt.restore(&vars, &mut opt)?;
@@ -302,6 +395,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         best_score: state.best_score,
         stopped_early: false,
         paused: false,
+        interrupted: false,
         seconds_per_epoch: Vec::new(),
         peak_rss_mb: None,
     };
@@ -312,6 +406,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
                 "stopping after {} epochs as asked; continue with --resume",
                 epoch - first_epoch
             );
+            outcome.paused = true;
             break;
         }
         let started = Instant::now();
@@ -323,6 +418,21 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         let mut sum = LossTerms::default();
         let mut lr = 0.0;
         for (step, clips) in order.chunks(cfg.batch_size).enumerate() {
+            if args
+                .interrupt
+                .as_ref()
+                .is_some_and(|f| f.load(std::sync::atomic::Ordering::SeqCst))
+            {
+                outcome.interrupted = true;
+                eprintln!(
+                    "interrupted at epoch {} step {}: that epoch is dropped, {} holds epoch {}",
+                    epoch + 1,
+                    step + 1,
+                    latest.display(),
+                    state.epoch
+                );
+                break;
+            }
             lr = schedule::learning_rate_at_step(cfg.optim.lr, epoch, step, steps_per_epoch, &cfg.schedule);
             let (loss, terms) = match (&predictor, &caches) {
                 (Some(p), Some((train_cache, _))) => {
@@ -383,6 +493,9 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         if let Some(bar) = &bar {
             bar.finish_and_clear();
         }
+        if outcome.interrupted {
+            break;
+        }
         sum.scale(1.0 / steps_per_epoch as f64);
         state.rng_state = rng.state();
 
@@ -393,6 +506,27 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             }
             _ => validate::validate_reconstruction(&model, &val_frames, cfg)?,
         };
+        // Never save what diverged: a NaN score would be stored as "best" null, and NaN or huge
+        // weights would be resumed from.
+        if !val.score.is_finite() {
+            bail!(
+                "the validation score became {} at epoch {}; stopping without saving it. The last good \
+                 checkpoint is {} (epoch {})",
+                val.score,
+                epoch + 1,
+                latest.display(),
+                state.epoch
+            );
+        }
+        if let Some(name) = first_non_finite_var(&vars)? {
+            bail!(
+                "variable {name} became non-finite at epoch {}; stopping without saving it. The last good \
+                 checkpoint is {} (epoch {})",
+                epoch + 1,
+                latest.display(),
+                state.epoch
+            );
+        }
         let improved = state.best_score.is_none_or(|b| val.score < b);
         if improved {
             state.best_score = Some(val.score);

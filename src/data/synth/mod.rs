@@ -314,7 +314,7 @@ fn write_metadata(cfg: &SynthConfig, out: &Path, specs: &[ClipSpec], rows: &[Man
         })
         .collect();
     writer::write_json(&meta.join("source_videos.json"), &videos, true)?;
-    let report = super::check::check_dataset(out);
+    let report = super::check::check_dataset(out, super::check::FrameCheck::Header);
     let problems: Vec<String> = report
         .problems
         .iter()
