@@ -513,3 +513,29 @@ fn a_predictor_resume_against_other_frozen_weights_is_refused() {
         "{msg}"
     );
 }
+
+#[test]
+fn the_predictor_stage_can_start_from_the_bundles_predictor() {
+    let dir = tmp("predictor-init");
+    let bundle = autoencoder_bundle(&dir);
+    let c = config(Stage::Predictor, &dir, 1);
+    surgwam::train::run(&c, &args(&dir.join("first"), &bundle)).unwrap();
+    let file = bundle.join("predictor_chunked.safetensors");
+    let trained = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
+    // A second stage at learning rate 0 from the bundle exports what it started from.
+    let mut again = c.clone();
+    again.optim.lr = 0.0;
+    again.init_from_bundle = true;
+    surgwam::train::run(&again, &args(&dir.join("second"), &bundle)).unwrap();
+    let exported = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
+    assert_eq!(trained.len(), exported.len());
+    for (k, t) in &trained {
+        assert_eq!(max_abs_diff(t, &exported[k]), 0.0, "{k} changed");
+    }
+    // Without it the run starts from a seeded draw, not the bundle's weights.
+    let mut seeded = again.clone();
+    seeded.init_from_bundle = false;
+    surgwam::train::run(&seeded, &args(&dir.join("third"), &bundle)).unwrap();
+    let fresh = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
+    assert!(trained.iter().any(|(k, t)| max_abs_diff(t, &fresh[k]) > 0.0));
+}
