@@ -92,6 +92,21 @@ fn cache_matches_direct_encoding_and_is_never_stale() {
     assert_eq!(rebuilt.key().encoder_sha256, "hash-a");
     assert!(max_abs_diff(&rebuilt.get(0).unwrap().mid, &cache.get(0).unwrap().mid) < 1e-6);
 
+    // A clip file deleted from a complete entry: refused, then rebuilt.
+    let clip0 = std::fs::read_dir(rebuilt.dir())
+        .unwrap()
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .find(|p| p.file_name().is_some_and(|n| n.to_string_lossy().starts_with("clip_")))
+        .expect("a clip file");
+    std::fs::remove_file(&clip0).unwrap();
+    let err = LatentCache::open(&root, &ds, &model, "hash-a", &dev)
+        .err()
+        .expect("a cache missing a clip file was used");
+    assert!(format!("{err:#}").contains("missing or empty"), "{err:#}");
+    let rebuilt = LatentCache::open_or_build(&root, &ds, &model, "hash-a", &dev).unwrap();
+    assert!(clip0.exists(), "the deleted file was not rebuilt");
+    assert!(max_abs_diff(&rebuilt.get(0).unwrap().mid, &cache.get(0).unwrap().mid) < 1e-6);
+
     // An edited annotation changes the key too.
     let ann = &ds.clip(0).unwrap().annotation_path;
     let text = std::fs::read_to_string(ann).unwrap();

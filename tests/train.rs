@@ -539,3 +539,29 @@ fn the_predictor_stage_can_start_from_the_bundles_predictor() {
     let fresh = candle_core::safetensors::load(&file, &candle_core::Device::Cpu).unwrap();
     assert!(trained.iter().any(|(k, t)| max_abs_diff(t, &fresh[k]) > 0.0));
 }
+
+#[test]
+fn metrics_lost_after_the_checkpoint_are_rebuilt_from_it_on_resume() {
+    let dir = tmp("metrics");
+    let c = config(Stage::Autoencoder, &dir, 2);
+    let run = dir.join("ae");
+    let mut first = args(&run, &dir.join("bundle"));
+    first.stop_after_epochs = Some(1);
+    surgwam::train::run(&c, &first).unwrap();
+    let metrics = run.join("metrics.jsonl");
+    let line = std::fs::read_to_string(&metrics).unwrap();
+    assert_eq!(line.lines().count(), 1);
+    // A kill right after the checkpoint's rename, before the line reached the file: 0 bytes.
+    std::fs::write(&metrics, "").unwrap();
+    let mut resumed = args(&run, &dir.join("bundle"));
+    resumed.resume = true;
+    surgwam::train::run(&c, &resumed).unwrap();
+    let text = std::fs::read_to_string(&metrics).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 2, "{text}");
+    assert_eq!(
+        format!("{}\n", lines[0]),
+        line,
+        "epoch 1's line was not restored as written"
+    );
+}

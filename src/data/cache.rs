@@ -146,6 +146,12 @@ impl LatentCache {
                 serde_json::to_string(&key)?
             );
         }
+        // key.json marks a complete entry, but a clip file may have been deleted or emptied since.
+        for i in 0..key.num_clips {
+            let path = dir.join(clip_file(i));
+            let len = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
+            anyhow::ensure!(len > 0, "{}: latent cache file missing or empty", path.display());
+        }
         Ok(Self {
             dir,
             key,

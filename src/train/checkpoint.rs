@@ -33,6 +33,9 @@ pub struct TrainState {
     /// and decoder, the decoder stage's encoder. A resume against other frozen weights is refused.
     #[serde(default)]
     pub frozen_sha256: Vec<(String, String)>,
+    /// Every completed epoch's metrics.jsonl line, so the file can be rebuilt whole on resume.
+    #[serde(default)]
+    pub log: Vec<String>,
 }
 
 pub struct Checkpoint {

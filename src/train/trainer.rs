@@ -296,6 +296,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         bad_epochs: 0,
         config_toml: config_toml.clone(),
         frozen_sha256: frozen_sha256(cfg, &model),
+        log: Vec::new(),
     };
     if args.resume && latest.exists() {
         let ckpt = checkpoint::load(&latest)?;
@@ -336,20 +337,29 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     } else if args.resume {
         eprintln!("no checkpoint at {}: starting from scratch", latest.display());
     }
-    // Keep only the metrics of completed epochs (a killed run may have logged nothing past them).
-    let kept: Vec<String> = std::fs::read_to_string(&metrics_path)
-        .unwrap_or_default()
-        .lines()
-        .filter(|l| {
-            serde_json::from_str::<serde_json::Value>(l)
-                .ok()
-                .and_then(|v| v["epoch"].as_u64())
-                .is_some_and(|e| (e as usize) <= state.epoch)
-        })
-        .map(str::to_string)
-        .collect();
-    std::fs::write(&metrics_path, kept.iter().map(|l| format!("{l}\n")).collect::<String>())?;
-    std::fs::write(args.out.join("train.toml"), &config_toml)?;
+    // metrics.jsonl holds exactly the completed epochs: rebuilt (atomically) from the checkpoint,
+    // which carries every epoch's line; a checkpoint written before it did keeps the file's lines of
+    // the epochs it completed.
+    let kept: Vec<String> = if !state.log.is_empty() || state.epoch == 0 {
+        state.log.clone()
+    } else {
+        std::fs::read_to_string(&metrics_path)
+            .unwrap_or_default()
+            .lines()
+            .filter(|l| {
+                serde_json::from_str::<serde_json::Value>(l)
+                    .ok()
+                    .and_then(|v| v["epoch"].as_u64())
+                    .is_some_and(|e| (e as usize) <= state.epoch)
+            })
+            .map(str::to_string)
+            .collect()
+    };
+    checkpoint::write_atomic(
+        &metrics_path,
+        kept.iter().map(|l| format!("{l}\n")).collect::<String>().as_bytes(),
+    )?;
+    checkpoint::write_atomic(&args.out.join("train.toml"), config_toml.as_bytes())?;
 
     // Data.
     let root = &cfg.data.root;
@@ -539,7 +549,6 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             state.bad_epochs += 1;
         }
         state.epoch = epoch + 1;
-        checkpoint::save(&latest, &vars, &opt, &state)?;
         let seconds = started.elapsed().as_secs_f64();
         outcome.seconds_per_epoch.push(seconds);
         let val_seconds = val_started.elapsed().as_secs_f64();
@@ -555,11 +564,18 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             val: &val,
             best_epoch: state.best_epoch,
         };
+        // The line goes into the checkpoint first, so a kill between the two writes loses nothing: a
+        // resume rebuilds metrics.jsonl from the checkpoint.
+        let line = serde_json::to_string(&log)?;
+        state.log.push(line.clone());
+        checkpoint::save(&latest, &vars, &opt, &state)?;
         let mut f = std::fs::OpenOptions::new()
             .create(true)
             .append(true)
-            .open(&metrics_path)?;
-        writeln!(f, "{}", serde_json::to_string(&log)?)?;
+            .open(&metrics_path)
+            .with_context(|| format!("cannot append to {}", metrics_path.display()))?;
+        writeln!(f, "{line}").with_context(|| format!("cannot append to {}", metrics_path.display()))?;
+        f.sync_all()?;
         eprintln!(
             "epoch {:>3}/{}  train {:.4}  val {:.4}{}{}  lr {:.2e}  rho {:.2}  {:.1} s{}",
             epoch + 1,
