@@ -249,6 +249,11 @@ async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
         ),
         ("negative", with(&|b| b["points"][0] = json!([-1.0, 20.0])), "outside"),
         (
+            "huge number, echoed short",
+            with(&|b| b["points"][0] = json!([1e308, 20.0])),
+            "[1e308, 20] lies outside",
+        ),
+        (
             "infinite",
             json!({"frames": frames_b64(), "points": "[[1e999, 1]]"}),
             "points must be",
@@ -351,6 +356,41 @@ async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
         415,
         "unsupported_media_type",
         "text/plain",
+    )
+    .await;
+    // A media type that only starts like JSON is not JSON.
+    expect_error(
+        post()
+            .body(serde_json::to_vec(&body()).unwrap())
+            .header("content-type", "application/json-patch+json")
+            .send()
+            .await
+            .unwrap(),
+        415,
+        "unsupported_media_type",
+        "application/json-patch+json",
+    )
+    .await;
+    // JSON with a charset parameter is still JSON.
+    let r = post()
+        .body(serde_json::to_vec(&body()).unwrap())
+        .header("content-type", "application/json; charset=utf-8")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200, "json with charset");
+    // A repeated option field is refused, not last-wins.
+    let twice = multipart_form(
+        (0..5).map(|_| good_png.clone()).collect(),
+        &serde_json::to_string(&points()).unwrap(),
+    )
+    .text("mode", "chunked")
+    .text("mode", "oneshot");
+    expect_error(
+        post().multipart(twice).send().await.unwrap(),
+        422,
+        "validation",
+        "repeated mode",
     )
     .await;
     expect_error(
@@ -930,5 +970,32 @@ async fn frame_sizes_are_bounded_from_the_header_before_any_decoding() {
     assert!(v["error"].as_str().unwrap().contains("--max-output-pixels"), "{v}");
     let (status, v) = post_json(&client, &url, &body()).await;
     assert_eq!(status, 200, "{v}");
+    s.stop().await.unwrap();
+}
+
+#[tokio::test]
+async fn every_response_carries_a_request_id_the_client_may_choose() {
+    let (s, url) = start(args()).await;
+    let c = reqwest::Client::new();
+    let r = c
+        .get(format!("{url}/health"))
+        .header("x-request-id", "trace-42")
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.headers()["x-request-id"], "trace-42");
+    // Made by the server when absent (or unusable), and different per request.
+    let id = |r: &reqwest::Response| r.headers()["x-request-id"].to_str().unwrap().to_string();
+    let a = c.get(format!("{url}/health")).send().await.unwrap();
+    let b = c.get(format!("{url}/nope")).send().await.unwrap();
+    assert_eq!(b.status(), 404);
+    assert!(!id(&a).is_empty() && id(&a) != id(&b), "{} {}", id(&a), id(&b));
+    let bad = c
+        .get(format!("{url}/health"))
+        .header("x-request-id", "x".repeat(500))
+        .send()
+        .await
+        .unwrap();
+    assert!(id(&bad).len() < 100);
     s.stop().await.unwrap();
 }

@@ -74,17 +74,49 @@ pub fn router(state: Arc<AppState>) -> Router {
         .with_state(state)
 }
 
+/// The request's id: the client's `x-request-id` when it is 1-128 visible ASCII characters,
+/// otherwise one made here (process start time and a counter).
+fn request_id(req: &Request) -> String {
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    static EPOCH: std::sync::OnceLock<u64> = std::sync::OnceLock::new();
+    let given = req
+        .headers()
+        .get("x-request-id")
+        .and_then(|v| v.to_str().ok())
+        .filter(|v| !v.is_empty() && v.len() <= 128 && v.bytes().all(|b| b.is_ascii_graphic()));
+    match given {
+        Some(v) => v.to_string(),
+        None => {
+            let epoch = *EPOCH.get_or_init(|| {
+                std::time::SystemTime::now()
+                    .duration_since(std::time::UNIX_EPOCH)
+                    .map(|d| d.as_secs())
+                    .unwrap_or(0)
+            });
+            format!("{epoch:x}-{:06x}", NEXT.fetch_add(1, Ordering::Relaxed))
+        }
+    }
+}
+
+/// Metrics and one access-log line per request, under a request id that the response echoes.
 async fn track(req: Request, next: Next) -> Response {
     let route = req
         .extensions()
         .get::<MatchedPath>()
         .map(|p| p.as_str().to_owned())
         .unwrap_or_else(|| "unmatched".into());
+    let id = request_id(&req);
+    let (method, path) = (req.method().clone(), req.uri().path().to_owned());
     let start = Instant::now();
-    let res = next.run(req).await;
-    let status = res.status().as_u16().to_string();
-    metrics::counter!("surgwam_requests_total", "route" => route.clone(), "status" => status).increment(1);
-    metrics::histogram!("surgwam_request_seconds", "route" => route).record(start.elapsed().as_secs_f64());
+    let mut res = next.run(req).await;
+    let status = res.status().as_u16();
+    let seconds = start.elapsed().as_secs_f64();
+    metrics::counter!("surgwam_requests_total", "route" => route.clone(), "status" => status.to_string()).increment(1);
+    metrics::histogram!("surgwam_request_seconds", "route" => route).record(seconds);
+    tracing::info!(request_id = %id, %method, path, status, ms = seconds * 1e3, "request");
+    if let Ok(v) = axum::http::HeaderValue::from_str(&id) {
+        res.headers_mut().insert("x-request-id", v);
+    }
     res
 }
 
@@ -98,6 +130,10 @@ async fn auth(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Resp
             .and_then(|v| v.strip_prefix("Bearer "))
             .is_some_and(|token| constant_time_eq(token.as_bytes(), key.as_bytes()));
         if !public && !ok {
+            tracing::warn!(
+                path = req.uri().path(),
+                "authentication failed: missing or wrong bearer token"
+            );
             return ApiError::unauthorized().into_response();
         }
     }
@@ -159,11 +195,14 @@ async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Respo
         .and_then(|v| v.to_str().ok())
         .unwrap_or("")
         .to_ascii_lowercase();
-    let raw = if content_type.starts_with("application/json") {
+    // The media type must match exactly (parameters such as charset or boundary aside):
+    // `application/json-patch+json` is not JSON forecast input.
+    let media = content_type.split(';').next().unwrap_or("").trim().to_string();
+    let raw = if media == "application/json" {
         let (parts, body) = req.into_parts();
         let bytes = read_body(body, &parts.headers, st.max_body_bytes).await?;
         input::parse_json(&bytes, &st.spec)?
-    } else if content_type.starts_with("multipart/form-data") {
+    } else if media == "multipart/form-data" {
         let mp = Multipart::from_request(req, &())
             .await
             .map_err(|e| ApiError::bad_request(format!("bad multipart request: {}", e.body_text())))?;

@@ -150,9 +150,16 @@ pub async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawR
     let mut frames = Vec::new();
     let (mut points, mut mode, mut horizon, mut return_frames, mut output_size) = (None, None, None, None, None);
     let mut any = false;
+    let mut seen = std::collections::HashSet::new();
     while let Some(field) = mp.next_field().await.map_err(multipart_error)? {
         any = true;
         let name = field.name().unwrap_or("").to_string();
+        // One value per option field: a repeated one would silently be last-wins.
+        if !matches!(name.as_str(), "frame" | "frames") && !seen.insert(name.clone()) {
+            return Err(ApiError::validation(format!(
+                "multipart field '{name}' is given more than once"
+            )));
+        }
         let data = field.bytes().await.map_err(multipart_error)?;
         let text = || {
             String::from_utf8(data.to_vec())
@@ -164,11 +171,9 @@ pub async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawR
             "mode" => mode = Some(text()?),
             "horizon" => {
                 let t = text()?;
-                horizon = Some(
-                    t.trim()
-                        .parse::<usize>()
-                        .map_err(|_| ApiError::validation(format!("horizon must be a whole number, got '{t}'")))?,
-                );
+                horizon = Some(t.trim().parse::<usize>().map_err(|_| {
+                    ApiError::validation(format!("horizon must be a whole number, got '{}'", clipped(&t)))
+                })?);
             }
             "return_frames" => {
                 let t = text()?;
@@ -177,7 +182,8 @@ pub async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawR
                     "false" | "0" => false,
                     _ => {
                         return Err(ApiError::validation(format!(
-                            "return_frames must be true or false, got '{t}'"
+                            "return_frames must be true or false, got '{}'",
+                            clipped(&t)
                         )))
                     }
                 });
@@ -189,7 +195,8 @@ pub async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawR
                     "input" => OutputSize::Input,
                     _ => {
                         return Err(ApiError::validation(format!(
-                            "output_size must be 'model' or 'input', got '{t}'"
+                            "output_size must be 'model' or 'input', got '{}'",
+                            clipped(&t)
                         )))
                     }
                 });
@@ -279,6 +286,25 @@ fn parse_points(v: &serde_json::Value, history: usize) -> Result<Vec<[f64; 2]>, 
         .collect()
 }
 
+/// A number for an error message: plain when short, in exponent form when huge (1e308 would print
+/// as 309 digits).
+fn shown(x: f64) -> String {
+    if x.abs() < 1e9 {
+        format!("{x}")
+    } else {
+        format!("{x:e}")
+    }
+}
+
+/// A client's text for an error message, cut to 40 characters.
+fn clipped(t: &str) -> String {
+    let t = t.trim();
+    match t.char_indices().nth(40) {
+        Some((i, _)) => format!("{}...", &t[..i]),
+        None => t.to_string(),
+    }
+}
+
 /// Decodes, checks and resizes the frames; checks and normalises the points.
 pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiError> {
     let RawRequest {
@@ -342,7 +368,9 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
         }
         if x < 0.0 || y < 0.0 || x > w as f64 || y > h as f64 {
             return Err(ApiError::validation(format!(
-                "points[{i}] = [{x}, {y}] lies outside the {w}x{h} frame"
+                "points[{i}] = [{}, {}] lies outside the {w}x{h} frame",
+                shown(x),
+                shown(y)
             )));
         }
         norm.push([(x / w as f64) as f32, (y / h as f64) as f32]);
