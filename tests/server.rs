@@ -999,3 +999,61 @@ async fn every_response_carries_a_request_id_the_client_may_choose() {
     assert!(id(&bad).len() < 100);
     s.stop().await.unwrap();
 }
+
+/// Opens a connection that sends a forecast request's headers, promising `len` body bytes, and then
+/// only 10 of them (blocking I/O: the test's tokio has no io-util).
+fn stalled_request(addr: std::net::SocketAddr, len: usize) -> std::net::TcpStream {
+    use std::io::Write;
+    let mut conn = std::net::TcpStream::connect(addr).unwrap();
+    let head = format!(
+        "POST /forecast HTTP/1.1\r\nHost: x\r\nContent-Type: application/json\r\nContent-Length: {len}\r\n\r\n{{\"frames\":"
+    );
+    conn.write_all(head.as_bytes()).unwrap();
+    conn
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn an_overloaded_server_answers_429_before_reading_and_a_stalled_body_gets_504() {
+    let (s, url) = start(ServeArgs {
+        queue_capacity: 1,
+        max_batch_size: 1,
+        request_timeout_s: 3.0,
+        ..args()
+    })
+    .await;
+    // Two clients that never finish their bodies take both admission slots (queue 1 + batch 1).
+    let stalled: Vec<std::net::TcpStream> = (0..2).map(|_| stalled_request(s.addr, 100_000)).collect();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let started = std::time::Instant::now();
+    let (status, v) = post_json(&reqwest::Client::new(), &url, &body()).await;
+    assert_eq!((status, v["error_type"].as_str()), (429, Some("overloaded")), "{v}");
+    assert!(
+        started.elapsed() < Duration::from_secs(1),
+        "the 429 was not cheap: {:?}",
+        started.elapsed()
+    );
+    // The stalled bodies are cut off by the request timeout, not left hanging.
+    let answers = tokio::task::spawn_blocking(move || {
+        stalled
+            .into_iter()
+            .map(|mut conn| {
+                use std::io::Read;
+                conn.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+                let mut buf = vec![0u8; 4096];
+                let n = conn
+                    .read(&mut buf)
+                    .expect("a stalled body must not hang past the request timeout");
+                String::from_utf8_lossy(&buf[..n]).into_owned()
+            })
+            .collect::<Vec<_>>()
+    })
+    .await
+    .unwrap();
+    for text in answers {
+        assert!(text.starts_with("HTTP/1.1 504"), "{text}");
+    }
+    // And the server serves again.
+    let (status, _) = post_json(&reqwest::Client::new(), &url, &body()).await;
+    assert_eq!(status, 200);
+    s.stop().await.unwrap();
+}

@@ -53,6 +53,11 @@ pub struct AppState {
     pub max_body_bytes: usize,
     pub worker_alive: Arc<AtomicBool>,
     pub metrics: PrometheusHandle,
+    /// Forecast requests admitted at once (read, decoded, queued or running): the queue's capacity
+    /// plus the batch the model runs. Taken before the body is read, so a 429 costs nothing.
+    pub admission: Arc<tokio::sync::Semaphore>,
+    /// Requests decoding their frames at once (CPU and memory for decoded frames are bounded).
+    pub decode_slots: Arc<tokio::sync::Semaphore>,
 }
 
 pub fn router(state: Arc<AppState>) -> Router {
@@ -189,6 +194,18 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<axum
 
 async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
     let arrived = Instant::now();
+    // Admission first: an overloaded server answers 429 before reading or decoding anything.
+    let Ok(_admitted) = st.admission.clone().try_acquire_owned() else {
+        return Err(ApiError::overloaded(1));
+    };
+    // The timeout covers everything: reading the body, decoding, the queue, the model, encoding.
+    match tokio::time::timeout(st.request_timeout, forecast_admitted(st.clone(), req, arrived)).await {
+        Ok(result) => result,
+        Err(_) => Err(ApiError::timeout(st.request_timeout.as_secs_f64())),
+    }
+}
+
+async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) -> Result<Response, ApiError> {
     let content_type = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -226,9 +243,19 @@ async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Respo
     };
 
     let spec = st.spec.clone();
-    let input = tokio::task::spawn_blocking(move || input::build(&spec, raw))
+    let slot = st
+        .decode_slots
+        .clone()
+        .acquire_owned()
         .await
-        .map_err(|_| ApiError::backend("input decoding task failed"))??;
+        .map_err(|_| ApiError::backend("the decode pool is closed"))?;
+    // The slot moves into the task: a request that times out still holds it until its decode ends.
+    let input = tokio::task::spawn_blocking(move || {
+        let _slot = slot;
+        input::build(&spec, raw)
+    })
+    .await
+    .map_err(|_| ApiError::backend("input decoding task failed"))??;
     let (input_size, options) = (input.input_size, input.options.clone());
     let rx = st.queue.submit(input)?;
     let out = match tokio::time::timeout(st.request_timeout.saturating_sub(arrived.elapsed()), rx).await {

@@ -151,6 +151,12 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         max_body_bytes: args.max_body_bytes,
         worker_alive,
         metrics: metrics_handle(),
+        admission: Arc::new(tokio::sync::Semaphore::new(
+            args.queue_capacity.max(1) + args.max_batch_size.max(1),
+        )),
+        decode_slots: Arc::new(tokio::sync::Semaphore::new(
+            std::thread::available_parallelism().map_or(2, |n| n.get()),
+        )),
     });
     let app = http::router(state);
     let listener = tokio::net::TcpListener::bind((args.host.as_str(), args.port))
