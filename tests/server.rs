@@ -24,6 +24,7 @@ fn args() -> ServeArgs {
         api_key: None,
         max_frame_pixels: surgwam::server::input::DEFAULT_MAX_FRAME_PIXELS,
         max_output_pixels: surgwam::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
+        shutdown_timeout_s: 30.0,
     }
 }
 
@@ -326,21 +327,30 @@ async fn every_bad_input_gets_a_clear_4xx_and_the_server_keeps_serving() {
     )
     .await;
 
+    // The server answers an oversize body before reading all of it; a client still writing may then
+    // see the connection closed instead of the answer (broken pipe), so an attempt may be repeated.
+    async fn answered(send: impl Fn() -> reqwest::RequestBuilder) -> reqwest::Response {
+        for _ in 0..4 {
+            if let Ok(r) = send().send().await {
+                return r;
+            }
+        }
+        panic!("no answer to an oversize request in 4 attempts");
+    }
     expect_error(
-        post()
-            .body(vec![b'x'; 300 * 1024])
-            .header("content-type", "application/json")
-            .send()
-            .await
-            .unwrap(),
+        answered(|| {
+            post()
+                .body(vec![b'x'; 300 * 1024])
+                .header("content-type", "application/json")
+        })
+        .await,
         413,
         "payload_too_large",
         "oversize json",
     )
     .await;
-    let big = multipart_form((0..5).map(|_| vec![7u8; 80 * 1024]).collect(), "[]");
     expect_error(
-        post().multipart(big).send().await.unwrap(),
+        answered(|| post().multipart(multipart_form((0..5).map(|_| vec![7u8; 80 * 1024]).collect(), "[]"))).await,
         413,
         "payload_too_large",
         "oversize multipart",
@@ -1056,4 +1066,25 @@ async fn an_overloaded_server_answers_429_before_reading_and_a_stalled_body_gets
     let (status, _) = post_json(&reqwest::Client::new(), &url, &body()).await;
     assert_eq!(status, 200);
     s.stop().await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stuck_client_does_not_keep_the_server_alive_past_the_shutdown_deadline() {
+    let (s, _url) = start(ServeArgs {
+        shutdown_timeout_s: 1.0,
+        ..args()
+    })
+    .await;
+    let _stuck = stalled_request(s.addr, 100_000);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let started = std::time::Instant::now();
+    tokio::time::timeout(Duration::from_secs(10), s.stop())
+        .await
+        .expect("the server waited for a stuck client past its shutdown deadline")
+        .unwrap();
+    assert!(
+        started.elapsed() >= Duration::from_millis(900),
+        "{:?}",
+        started.elapsed()
+    );
 }

@@ -50,6 +50,10 @@ pub struct ServeArgs {
     /// (`output_size=model` always works).
     #[arg(long, env = "SURGWAM_MAX_OUTPUT_PIXELS", default_value_t = crate::server::input::DEFAULT_MAX_OUTPUT_PIXELS)]
     pub max_output_pixels: u64,
+    /// After SIGTERM / ctrl-c, how long in-flight requests may take to finish before open connections
+    /// are dropped and the process exits.
+    #[arg(long, env = "SURGWAM_SHUTDOWN_TIMEOUT_S", default_value_t = 30.0)]
+    pub shutdown_timeout_s: f64,
     /// Require `Authorization: Bearer <key>` on every route but /health.
     #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,

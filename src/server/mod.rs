@@ -164,16 +164,35 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         .with_context(|| format!("cannot listen on {}:{}", args.host, args.port))?;
     let addr = listener.local_addr()?;
     let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
+    let deadline = Duration::from_secs_f64(args.shutdown_timeout_s.max(0.0));
     let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                tokio::select! {
-                    _ = stop => {},
-                    _ = shutdown_signal() => {},
+        let (stopping, stopped) = tokio::sync::oneshot::channel::<()>();
+        let serve = axum::serve(listener, app).with_graceful_shutdown(async move {
+            tokio::select! {
+                _ = stop => {},
+                _ = shutdown_signal() => {},
+            }
+            tracing::info!(
+                deadline_s = deadline.as_secs_f64(),
+                "shutting down: finishing in-flight requests"
+            );
+            let _ = stopping.send(());
+        });
+        let serve = std::future::IntoFuture::into_future(serve);
+        // A client that never finishes its request must not keep the process alive.
+        tokio::select! {
+            done = serve => done,
+            _ = async {
+                if stopped.await.is_ok() {
+                    tokio::time::sleep(deadline).await;
+                } else {
+                    std::future::pending::<()>().await;
                 }
-                tracing::info!("shutting down: finishing in-flight requests");
-            })
-            .await
+            } => {
+                tracing::warn!("shutdown deadline passed: dropping the connections still open");
+                Ok(())
+            }
+        }
     });
     Ok(RunningServer { addr, shutdown, task })
 }
