@@ -81,3 +81,43 @@ fn checker_reports_each_problem_type() {
     assert!(report.good_rows < report.rows);
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn nan_and_a_byte_order_mark_are_named_and_the_file_once() {
+    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-check-nan-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+    // What Python's json.dump writes for a NaN coordinate.
+    let a = root.join(ANN_A);
+    let text = std::fs::read_to_string(&a).unwrap();
+    let mut v: serde_json::Value = serde_json::from_str(&text).unwrap();
+    v["human_anchors"][3]["coord_px"][0] = serde_json::json!(123456.0);
+    let pretty = serde_json::to_string_pretty(&v).unwrap().replace("123456.0", "NaN");
+    std::fs::write(&a, pretty).unwrap();
+    let b = root.join(ANN_B);
+    let text = std::fs::read_to_string(&b).unwrap();
+    std::fs::write(&b, format!("\u{feff}{text}")).unwrap();
+
+    let report = check_dataset(&root, FrameCheck::Header);
+    let find = |file: &str| {
+        report
+            .problems
+            .iter()
+            .find(|p| p.file.to_string_lossy().ends_with(file))
+            .unwrap_or_else(|| panic!("no problem for {file}: {:?}", report.problems))
+            .to_string()
+    };
+    let nan = find(ANN_A);
+    assert!(
+        nan.contains("NaN at line") && nan.contains("not a JSON number"),
+        "{nan}"
+    );
+    assert_eq!(
+        nan.matches("annotation.json").count(),
+        1,
+        "the file is named twice: {nan}"
+    );
+    let bom = find(ANN_B);
+    assert!(bom.contains("byte-order mark"), "{bom}");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -238,6 +238,15 @@ fn end_to_end_writes_every_output_file() {
             .join(c["predictions"]["decoded_last_latent"]["frames"][0].as_str().unwrap())
             .is_file());
         assert_eq!(c["truth"]["points_px"].as_array().unwrap().len(), TARGETS);
+        // Dataset files are absolute paths: predictions.json reads the same from any directory.
+        for part in ["history", "truth"] {
+            for f in c[part]["frames"].as_array().unwrap() {
+                let p = Path::new(f.as_str().unwrap());
+                assert!(p.is_absolute() && p.is_file(), "{part} frame {}", p.display());
+            }
+        }
+        let last = c["predictions"]["last_frame"]["frames"][0].as_str().unwrap();
+        assert!(Path::new(last).is_absolute(), "{last}");
     }
     let fig = image::open(r.out.join("figure_qualitative.png")).unwrap();
     assert!(
@@ -950,5 +959,36 @@ fn a_frame_cut_short_is_refused_by_data_check_and_eval() {
             msg.contains(rel.to_str().unwrap()) && msg.contains("cut short"),
             "{name}: {msg}"
         );
+    }
+}
+
+#[test]
+fn predictions_name_dataset_files_by_absolute_path_even_for_a_relative_data_root() {
+    let f = fixture();
+    let cwd = std::env::current_dir().unwrap();
+    let Ok(relative) = f.data.strip_prefix(&cwd) else {
+        eprintln!("skipped: the fixture is not below the working directory");
+        return;
+    };
+    let r = eval_run_on(
+        "relative-root",
+        relative,
+        &f.full,
+        &[
+            "--max-clips",
+            "1",
+            "--modes",
+            "chunked",
+            "--figure-clips",
+            "0",
+            "--no-lpips",
+        ],
+    );
+    let c = &predictions(&r)["clips"][0];
+    for part in ["history", "truth"] {
+        for p in c[part]["frames"].as_array().unwrap() {
+            let p = Path::new(p.as_str().unwrap());
+            assert!(p.is_absolute() && p.is_file(), "{part} frame {}", p.display());
+        }
     }
 }

@@ -218,8 +218,39 @@ pub fn resolve(root: &Path, rel: &str) -> Option<PathBuf> {
 
 /// Parses a JSON file into `T`; the error names the file and serde's reason (which names the field).
 pub fn read_json<T: serde::de::DeserializeOwned>(path: &Path) -> anyhow::Result<T> {
-    let text = std::fs::read_to_string(path).map_err(|e| anyhow::anyhow!("{}: cannot read: {e}", path.display()))?;
-    serde_json::from_str(&text).map_err(|e| anyhow::anyhow!("{}: invalid JSON: {e}", path.display()))
+    read_json_reason(path).map_err(|e| anyhow::anyhow!("{}: invalid JSON: {e}", path.display()))
+}
+
+/// `read_json` whose error is the reason alone, for callers that name the file themselves.
+pub fn read_json_reason<T: serde::de::DeserializeOwned>(path: &Path) -> Result<T, String> {
+    let text = std::fs::read_to_string(path).map_err(|e| format!("cannot read: {e}"))?;
+    serde_json::from_str(&text).map_err(|e| json_reason(&text, &e))
+}
+
+/// serde's reason, with the two causes it does not name: a UTF-8 byte-order mark in front, and
+/// `NaN` / `Infinity` (which Python's json module writes, and JSON does not allow).
+pub fn json_reason(text: &str, e: &serde_json::Error) -> String {
+    if text.starts_with('\u{feff}') {
+        return "the file starts with a UTF-8 byte-order mark (BOM), which JSON does not allow; save it without one"
+            .into();
+    }
+    if e.is_syntax() && e.line() > 0 {
+        let at = text
+            .lines()
+            .nth(e.line() - 1)
+            .and_then(|l| l.get(e.column().saturating_sub(1)..))
+            .unwrap_or("");
+        let at = at.trim_start_matches('-');
+        if let Some(token) = ["NaN", "Infinity"].into_iter().find(|t| at.starts_with(t)) {
+            return format!(
+                "{token} at line {} column {} is not a JSON number (a value was not finite when \
+                 the file was written)",
+                e.line(),
+                e.column()
+            );
+        }
+    }
+    e.to_string()
 }
 
 /// Reads a manifest: one result per non-empty line, with its 1-based line number. A line that does
@@ -231,8 +262,10 @@ pub fn read_manifest(path: &Path) -> anyhow::Result<Vec<(usize, anyhow::Result<M
         .enumerate()
         .filter(|(_, l)| !l.trim().is_empty())
         .map(|(i, l)| {
-            let row = serde_json::from_str::<ManifestRow>(l)
-                .map_err(|e| anyhow::anyhow!("{} line {}: invalid manifest row: {e}", path.display(), i + 1));
+            let row = serde_json::from_str::<ManifestRow>(l).map_err(|e| {
+                let reason = json_reason(l, &e);
+                anyhow::anyhow!("{} line {}: invalid manifest row: {reason}", path.display(), i + 1)
+            });
             (i + 1, row)
         })
         .collect())

@@ -150,10 +150,10 @@ pub fn check_clip(root: &Path, manifest: &Path, line: usize, row: &ManifestRow) 
         ));
         return (None, out);
     };
-    let ann: Annotation = match layout::read_json(&ann_path) {
+    let ann: Annotation = match layout::read_json_reason(&ann_path) {
         Ok(a) => a,
         Err(e) => {
-            out.push(Problem::new(&ann_path, "", format!("unreadable JSON: {e:#}")));
+            out.push(Problem::new(&ann_path, "", format!("unreadable JSON: {e}")));
             return (None, out);
         }
     };

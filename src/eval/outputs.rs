@@ -262,11 +262,19 @@ fn clip_json(eval: &Evaluation, c: &ClipResult) -> Value {
         "difficulty": c.difficulty,
         "original_size": [c.original_size.0, c.original_size.1],
         "history": {"points_norm": pts(&c.history_norm), "points_px": pts(&c.history_px),
-                    "frames": c.anchor_frames[..c.history_px.len()].iter().map(|p| p.display().to_string()).collect::<Vec<_>>()},
+                    "frames": c.anchor_frames[..c.history_px.len()].iter().map(|p| absolute(p)).collect::<Vec<_>>()},
         "truth": {"points_norm": pts(&c.truth_norm), "points_px": pts(&c.truth_px),
-                  "frames": c.anchor_frames[c.history_px.len()..].iter().map(|p| p.display().to_string()).collect::<Vec<_>>()},
+                  "frames": c.anchor_frames[c.history_px.len()..].iter().map(|p| absolute(p)).collect::<Vec<_>>()},
         "predictions": preds,
     })
+}
+
+/// A dataset file as an absolute path, so predictions.json reads the same from any directory.
+pub(crate) fn absolute(p: &std::path::Path) -> String {
+    std::path::absolute(p)
+        .unwrap_or_else(|_| p.to_path_buf())
+        .display()
+        .to_string()
 }
 
 fn predictions_json(eval: &Evaluation) -> Value {
@@ -274,7 +282,7 @@ fn predictions_json(eval: &Evaluation) -> Value {
         "schema": PREDICTIONS_SCHEMA,
         "image_size": eval.image_size,
         "frames_note": "predicted frames are PNG at model resolution, paths relative to this file's directory; \
-                        last_frame and truth frames are the dataset's original files",
+                        last_frame, history and truth frames are the dataset's original files, as absolute paths",
         "clips": eval.clips.iter().map(|c| clip_json(eval, c)).collect::<Vec<_>>(),
     })
 }

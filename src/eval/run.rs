@@ -366,7 +366,7 @@ pub fn evaluate(args: &EvalArgs, out_dir: &Path) -> Result<Evaluation> {
                     r.points_px = Some(px);
                 }
                 RowKind::LastFrame => {
-                    r.frames = vec![info.anchor_frames[HISTORY - 1].display().to_string(); TARGETS];
+                    r.frames = vec![super::outputs::absolute(&info.anchor_frames[HISTORY - 1]); TARGETS];
                     (r.psnr, r.ssim, r.lpips) = scorer.score(&[&last_frame; TARGETS])?;
                 }
                 RowKind::DecodedLast => {
