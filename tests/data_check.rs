@@ -121,3 +121,29 @@ fn nan_and_a_byte_order_mark_are_named_and_the_file_once() {
     assert!(bom.contains("byte-order mark"), "{bom}");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn data_stats_counts_clips_without_a_difficulty_label() {
+    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-stats-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+    let m = root.join("manifests/test.jsonl");
+    let text = std::fs::read_to_string(&m).unwrap();
+    let stripped = text.replace("\"difficulty\": \"medium\", ", "");
+    assert_ne!(stripped, text, "the fixture's test row has a difficulty to remove");
+    std::fs::write(&m, stripped).unwrap();
+    let out = std::process::Command::new(env!("CARGO_BIN_EXE_surgwam"))
+        .args(["data", "stats"])
+        .arg(&root)
+        .args(["--split", "test"])
+        .output()
+        .unwrap();
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("difficulty (none): 1"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&root);
+}

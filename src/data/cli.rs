@@ -131,8 +131,15 @@ pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
         DataCommand::Stats { dir, split } => {
             let ds = Dataset::open(&dir, split, 1)?;
             println!("{} split: {} clips", split, ds.len());
+            // Every label the clips carry, and the unlabelled ones, so the counts add up to the split.
+            let mut by_label = std::collections::BTreeMap::<&str, usize>::new();
+            for c in ds.clips() {
+                *by_label.entry(c.difficulty.as_deref().unwrap_or("(none)")).or_default() += 1;
+            }
             for d in ["low", "medium", "high"] {
-                let n = ds.clips().iter().filter(|c| c.difficulty.as_deref() == Some(d)).count();
+                println!("  difficulty {d}: {}", by_label.remove(d).unwrap_or(0));
+            }
+            for (d, n) in by_label {
                 println!("  difficulty {d}: {n}");
             }
             anyhow::ensure!(!ds.is_empty(), "no clips to score");
