@@ -75,10 +75,24 @@ fn checker_reports_each_problem_type() {
         let hit = report
             .problems
             .iter()
+            .chain(&report.warnings)
             .any(|p| p.file.to_string_lossy().ends_with(file) && p.field == field && p.message.contains(msg));
         assert!(hit, "no problem ({file}, {field}, {msg}) in:\n{text}");
     }
     assert!(report.good_rows < report.rows);
+    // Patient leakage is a warning, not a failed check (the benchmark's toy generator does it).
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|w| w.message.contains("more than one split")),
+        "{:?}",
+        report.warnings
+    );
+    assert!(!report
+        .problems
+        .iter()
+        .any(|p| p.message.contains("more than one split")));
     let _ = std::fs::remove_dir_all(&root);
 }
 
@@ -145,5 +159,37 @@ fn data_stats_counts_clips_without_a_difficulty_label() {
         String::from_utf8_lossy(&out.stderr)
     );
     assert!(stdout.contains("difficulty (none): 1"), "{stdout}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn an_anchor_just_outside_the_border_is_clamped_onto_it_and_further_out_is_refused() {
+    use surgwam::data::{Dataset, Split};
+    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-border-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+    let set = |x: f64| {
+        edit_json(&root.join(ANN_A), |v| {
+            let y = v["human_anchors"][3]["coord_px"][1].as_f64().unwrap();
+            v["human_anchors"][3]["coord_px"] = serde_json::json!([x, y]);
+            v["human_anchors"][3]["coord_norm"] = serde_json::json!([x / 32.0, y / 18.0]);
+        })
+    };
+    // 1.5 px right of a 32 px wide image: annotation noise, taken and clamped to x = 32.
+    set(33.5);
+    let report = check_dataset(&root, FrameCheck::Header);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    let ds = Dataset::open(&root, Split::All, 64).unwrap();
+    let clip = ds
+        .clips()
+        .iter()
+        .find(|c| c.annotation_path.ends_with(ANN_A))
+        .expect("clip A");
+    assert_eq!(clip.points_px[3][0], 32.0);
+    // 5 px out is not noise: refused, naming the tolerance.
+    set(37.0);
+    let report = check_dataset(&root, FrameCheck::Header);
+    let text: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+    assert!(text.iter().any(|t| t.contains("border tolerance")), "{text:?}");
     let _ = std::fs::remove_dir_all(&root);
 }

@@ -42,6 +42,9 @@ pub enum DataCommand {
         /// cut short.
         #[arg(long)]
         quick: bool,
+        /// Fail on warnings too (a source video in more than one split).
+        #[arg(long)]
+        strict: bool,
     },
     /// Clip counts and the constant-velocity and copy-last ADE / FDE per segment, in original pixels.
     Stats {
@@ -104,7 +107,7 @@ pub fn run_synth(args: SynthArgs) -> anyhow::Result<()> {
 
 pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
     match cmd {
-        DataCommand::Check { dir, quick } => {
+        DataCommand::Check { dir, quick, strict } => {
             let depth = if quick {
                 check::FrameCheck::Header
             } else {
@@ -114,16 +117,26 @@ pub fn run_data(cmd: DataCommand) -> anyhow::Result<()> {
             for p in &report.problems {
                 println!("{p}");
             }
+            for w in &report.warnings {
+                println!("WARNING: {w}");
+            }
             println!(
-                "checked {} manifest rows: {} good, {} problems",
+                "checked {} manifest rows: {} good, {} problems, {} warnings",
                 report.rows,
                 report.good_rows,
-                report.problems.len()
+                report.problems.len(),
+                report.warnings.len()
             );
             anyhow::ensure!(
                 report.problems.is_empty(),
                 "{} problems in {}",
                 report.problems.len(),
+                dir.display()
+            );
+            anyhow::ensure!(
+                !strict || report.warnings.is_empty(),
+                "{} warnings in {} (--strict)",
+                report.warnings.len(),
                 dir.display()
             );
             Ok(())

@@ -95,8 +95,13 @@ fn check_indices(file: &Path, field: &str, idx: &[i64], num_frames: usize, out: 
     }
 }
 
+/// How far outside the image an annotated point may lie and still be taken (clamped onto the image
+/// border): annotation noise at the edge is real, and one such anchor must not void a split.
+pub const BORDER_TOLERANCE_PX: f64 = 2.0;
+
 fn inside(p: [f64; 2], w: f64, h: f64) -> bool {
-    p[0].is_finite() && p[1].is_finite() && (0.0..=w).contains(&p[0]) && (0.0..=h).contains(&p[1])
+    let t = BORDER_TOLERANCE_PX;
+    p[0].is_finite() && p[1].is_finite() && (-t..=w + t).contains(&p[0]) && (-t..=h + t).contains(&p[1])
 }
 
 fn check_point(file: &Path, field: &str, px: [f64; 2], norm: Option<[f64; 2]>, w: f64, h: f64, out: &mut Vec<Problem>) {
@@ -104,7 +109,10 @@ fn check_point(file: &Path, field: &str, px: [f64; 2], norm: Option<[f64; 2]>, w
         out.push(Problem::new(
             file,
             format!("{field}.coord_px"),
-            format!("[{}, {}] is outside the {w}x{h} image", px[0], px[1]),
+            format!(
+                "[{}, {}] is outside the {w}x{h} image (by more than the {BORDER_TOLERANCE_PX} px border tolerance)",
+                px[0], px[1]
+            ),
         ));
     }
     if let Some(n) = norm {
@@ -266,7 +274,12 @@ pub fn check_clip(root: &Path, manifest: &Path, line: usize, row: &ManifestRow) 
                 .map(|&i| frame_files[i].clone().unwrap_or_default())
                 .collect(),
             sampled_indices: sampled,
-            points_px: ann.human_anchors.iter().map(|a| a.coord_px).collect(),
+            // Within the border tolerance, onto the image.
+            points_px: ann
+                .human_anchors
+                .iter()
+                .map(|a| [a.coord_px[0].clamp(0.0, w), a.coord_px[1].clamp(0.0, h)])
+                .collect(),
             annotation_path: ann_path.clone(),
         }
     });
