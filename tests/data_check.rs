@@ -20,6 +20,8 @@ fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
 fn checker_passes_the_fixture() {
     let report = check_dataset(Path::new(FIXTURE), FrameCheck::Decode);
     assert!(report.problems.is_empty(), "{:?}", report.problems);
+    // Its val split is empty on purpose: a warning, not a problem.
+    assert_eq!(report.warnings.len(), 1, "{:?}", report.warnings);
     assert_eq!((report.rows, report.good_rows), (4, 4));
 }
 
@@ -191,5 +193,23 @@ fn an_anchor_just_outside_the_border_is_clamped_onto_it_and_further_out_is_refus
     let report = check_dataset(&root, FrameCheck::Header);
     let text: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
     assert!(text.iter().any(|t| t.contains("border tolerance")), "{text:?}");
+    let _ = std::fs::remove_dir_all(&root);
+}
+
+#[test]
+fn an_empty_or_whitespace_only_manifest_is_a_warning() {
+    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-empty-manifest-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+    std::fs::write(root.join("manifests/val.jsonl"), "  \n\n \t\n").unwrap();
+    let report = check_dataset(&root, FrameCheck::Header);
+    assert!(
+        report
+            .warnings
+            .iter()
+            .any(|p| p.file.ends_with("manifests/val.jsonl") && p.message.contains("manifest is empty")),
+        "{:?}",
+        report.warnings
+    );
     let _ = std::fs::remove_dir_all(&root);
 }

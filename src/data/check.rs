@@ -14,7 +14,8 @@ pub struct Report {
     pub good_rows: usize,
     pub problems: Vec<Problem>,
     /// Worth a loud warning, not a failed check (`--strict` makes them problems): a source video in
-    /// more than one split (patient leakage). The benchmark's own toy generator does this.
+    /// more than one split (patient leakage; the benchmark's own toy generator does this), and an
+    /// empty manifest.
     pub warnings: Vec<Problem>,
 }
 
@@ -55,6 +56,15 @@ pub fn check_dataset(root: &Path, frames: FrameCheck) -> Report {
                 continue;
             }
         };
+        if rows.is_empty() {
+            // A dataset may leave a split empty, but nothing can run on it.
+            report.warnings.push(Problem::new(
+                &manifest,
+                "",
+                "the manifest is empty (no rows, or only whitespace): eval and the benchmark's loader refuse this split",
+            ));
+            continue;
+        }
         for (line, row) in rows {
             report.rows += 1;
             let row = match row {
