@@ -208,7 +208,8 @@ fn end_to_end_writes_every_output_file() {
         "fde_norm",
         "frechet_px",
         "hausdorff_px",
-        "path_length_error_px",
+        "trajectory_length_error_px",
+        "path_length_error_from_p5_px",
     ] {
         assert!(r.out.join(format!("plot_{m}.png")).is_file(), "plot_{m}.png is missing");
     }
@@ -352,6 +353,9 @@ fn baselines_equal_their_formulas() {
     let ds = test_split();
     for seg in [SEGMENTS[1], SEGMENTS[4]] {
         let (mut cv_ade, mut cv_fde, mut last_ade) = (vec![], vec![], vec![]);
+        // Copy-last does not move: the benchmark's trajectory length error is the true path's length
+        // over the span, and the from-p5 variant adds the move from anchor 5 into the span.
+        let (mut last_tle, mut last_ple) = (vec![], vec![]);
         for c in ds.clips() {
             let p = &c.points_px;
             let (w, h) = (c.original_size.0 as f64, c.original_size.1 as f64);
@@ -367,12 +371,18 @@ fn baselines_equal_their_formulas() {
             cv_ade.push(mean(steps.iter().map(|&k| dist(cv(k), truth(k)))));
             cv_fde.push(dist(cv(seg.last), truth(seg.last)));
             last_ade.push(mean(steps.iter().map(|&k| dist(p5, truth(k)))));
+            let length = |pts: &[[f64; 2]]| pts.windows(2).map(|w| dist(w[0], w[1])).sum::<f64>();
+            let span: Vec<[f64; 2]> = steps.iter().map(|&k| truth(k)).collect();
+            last_tle.push(length(&span));
+            last_ple.push(length(&[&[p5][..], &span[..]].concat()));
         }
         let got = |row: &str, m: &str| num(&r.results, &["segments", row, seg.label, m]);
         let want = [
             ("constant_velocity", "ade_px", mean(cv_ade.into_iter())),
             ("constant_velocity", "fde_px", mean(cv_fde.into_iter())),
             ("copy_last", "ade_px", mean(last_ade.into_iter())),
+            ("copy_last", "trajectory_length_error_px", mean(last_tle.into_iter())),
+            ("copy_last", "path_length_error_from_p5_px", mean(last_ple.into_iter())),
         ];
         for (row, m, want) in want {
             let g = got(row, m);

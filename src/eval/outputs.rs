@@ -155,7 +155,8 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "image_aggregation": "per frame, mean over the span's steps, then mean over clips",
             "trajectory_units": "*_px: original-image pixels (normalised prediction times (W, H) of the clip); \
                                  *_norm: [x/W, y/H]",
-            "path_length_error": "paths prefixed with the last observed anchor (docs/METRICS.md)",
+            "trajectory_length_error": "the benchmark's: |L(pred) - L(truth)| over the span's points (docs/METRICS.md)",
+            "path_length_error_from_p5": "the same with both paths prefixed with the last observed anchor",
             "constant_velocity": "p5 + k (p5 - p4), clipped to [0, W] x [0, H] in pixels",
             "model_points": "the predictor's normalised points, not clipped",
             "last_frame": "anchor 5's frame repeated for the 15 steps",

@@ -19,10 +19,13 @@ pub enum Metric {
     FdeNorm,
     FrechetPx,
     HausdorffPx,
-    PathLengthErrorPx,
+    /// The benchmark's `trajectory_length_error`: `|L(pred) - L(truth)|` over the span's points.
+    TrajectoryLengthErrorPx,
+    /// Our variant: both paths start from the last observed anchor, so the first move counts.
+    PathLengthErrorFromP5Px,
 }
 
-pub const METRICS: [Metric; 10] = [
+pub const METRICS: [Metric; 11] = [
     Metric::Psnr,
     Metric::Ssim,
     Metric::Lpips,
@@ -32,7 +35,8 @@ pub const METRICS: [Metric; 10] = [
     Metric::FdeNorm,
     Metric::FrechetPx,
     Metric::HausdorffPx,
-    Metric::PathLengthErrorPx,
+    Metric::TrajectoryLengthErrorPx,
+    Metric::PathLengthErrorFromP5Px,
 ];
 
 /// The columns of the paper's Table 1.
@@ -50,7 +54,8 @@ impl Metric {
             Metric::FdeNorm => "fde_norm",
             Metric::FrechetPx => "frechet_px",
             Metric::HausdorffPx => "hausdorff_px",
-            Metric::PathLengthErrorPx => "path_length_error_px",
+            Metric::TrajectoryLengthErrorPx => "trajectory_length_error_px",
+            Metric::PathLengthErrorFromP5Px => "path_length_error_from_p5_px",
         }
     }
 
@@ -66,7 +71,8 @@ impl Metric {
             Metric::FdeNorm => "FDE norm ↓",
             Metric::FrechetPx => "Fréchet ↓",
             Metric::HausdorffPx => "Hausdorff ↓",
-            Metric::PathLengthErrorPx => "PLE ↓",
+            Metric::TrajectoryLengthErrorPx => "TLE ↓",
+            Metric::PathLengthErrorFromP5Px => "PLE p5 ↓",
         }
     }
 
@@ -151,7 +157,8 @@ fn clip_value(clip: &ClipResult, r: &ClipRow, m: Metric, span: Span) -> Result<O
         Metric::FdeNorm => traj(&r.points_norm, &clip.truth_norm, fde)?,
         Metric::FrechetPx => traj(&r.points_px, &clip.truth_px, discrete_frechet)?,
         Metric::HausdorffPx => traj(&r.points_px, &clip.truth_px, hausdorff)?,
-        Metric::PathLengthErrorPx => match &r.points_px {
+        Metric::TrajectoryLengthErrorPx => traj(&r.points_px, &clip.truth_px, path_length_error)?,
+        Metric::PathLengthErrorFromP5Px => match &r.points_px {
             None => None,
             Some(p) => {
                 // Both paths start from the last observed anchor (docs/METRICS.md).
