@@ -210,3 +210,28 @@ fn there_is_something_to_learn() {
     );
     let _ = std::fs::remove_dir_all(&out);
 }
+
+#[test]
+fn interpolation_files_use_the_benchmarks_field_names() {
+    let root = temp_dir("synth-interp");
+    synth::generate(&small(6, 9), &root).unwrap();
+    let all = files(&root);
+    let interp: Vec<&String> = all
+        .keys()
+        .filter(|k| k.starts_with("interpolations/") && k.ends_with(".json"))
+        .collect();
+    assert!(!interp.is_empty());
+    for k in interp {
+        let v: serde_json::Value = serde_json::from_slice(&all[k]).unwrap();
+        assert_eq!(v["interpolation_method"], "linear", "{k}");
+        assert_eq!(v["dataset_version"], "SurgWMBench", "{k}");
+        assert!(v.get("method").is_none(), "{k} still writes `method`");
+    }
+    // Files written by earlier versions, with `method`, still read.
+    let old: surgwam::data::layout::InterpolationFile = serde_json::from_str(
+        r#"{"patient_id": "p", "trajectory_id": "t", "method": "linear", "num_frames": 0, "coordinates": []}"#,
+    )
+    .unwrap();
+    assert_eq!(old.interpolation_method, "linear");
+    let _ = std::fs::remove_dir_all(&root);
+}

@@ -168,9 +168,14 @@ pub struct InterpolatedCoord {
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct InterpolationFile {
+    /// Written by the benchmark's own files; older synthetic sets lack it.
+    #[serde(default)]
+    pub dataset_version: String,
     pub patient_id: String,
     pub trajectory_id: String,
-    pub method: String,
+    /// The benchmark's field name; `method` (what earlier synthetic sets wrote) is read too.
+    #[serde(alias = "method")]
+    pub interpolation_method: String,
     pub num_frames: usize,
     pub coordinates: Vec<InterpolatedCoord>,
 }

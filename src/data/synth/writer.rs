@@ -125,9 +125,10 @@ pub fn write_clip(
     write_json(
         &out.join(interp_rel.replace(STAR_ALIAS, "*")),
         &InterpolationFile {
+            dataset_version: DATASET_VERSION.into(),
             patient_id: spec.patient_id.clone(),
             trajectory_id: spec.trajectory_id.clone(),
-            method: "linear".into(),
+            interpolation_method: "linear".into(),
             num_frames,
             coordinates,
         },
