@@ -187,7 +187,8 @@ pub fn canonical_id(id: &str) -> String {
 }
 
 /// Resolves a dataset-relative path on disk. Tries the path as written, then with U+F021 and `*`
-/// swapped (every public loader does), and for frames the other image extensions, because the
+/// swapped (some public loaders do; the benchmark's reference loader does not, so a dataset should
+/// spell the path as it is on disk), and for frames the other image extensions, because the
 /// benchmark's loaders accept .png, .jpg and .jpeg for the same frame. Returns None if nothing exists.
 pub fn resolve(root: &Path, rel: &str) -> Option<PathBuf> {
     let mut spellings = vec![rel.to_string()];
