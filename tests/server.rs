@@ -25,6 +25,7 @@ fn args() -> ServeArgs {
         max_frame_pixels: surgwam::server::input::DEFAULT_MAX_FRAME_PIXELS,
         max_output_pixels: surgwam::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
         shutdown_timeout_s: 30.0,
+        max_connections: 1024,
     }
 }
 
@@ -1087,4 +1088,32 @@ async fn a_stuck_client_does_not_keep_the_server_alive_past_the_shutdown_deadlin
         "{:?}",
         started.elapsed()
     );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn connections_beyond_the_limit_wait_for_a_free_slot() {
+    let (s, url) = start(ServeArgs {
+        max_connections: 1,
+        request_timeout_s: 2.0,
+        ..args()
+    })
+    .await;
+    // One client holds the only slot until its request times out (2 s) and the server closes it.
+    let stuck = stalled_request(s.addr, 100_000);
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let started = std::time::Instant::now();
+    let r = reqwest::Client::new()
+        .get(format!("{url}/health"))
+        .timeout(Duration::from_secs(20))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let waited = started.elapsed();
+    assert!(
+        waited >= Duration::from_millis(1200),
+        "the second connection did not wait: {waited:?}"
+    );
+    drop(stuck);
+    s.stop().await.unwrap();
 }

@@ -50,6 +50,9 @@ pub struct ServeArgs {
     /// (`output_size=model` always works).
     #[arg(long, env = "SURGWAM_MAX_OUTPUT_PIXELS", default_value_t = crate::server::input::DEFAULT_MAX_OUTPUT_PIXELS)]
     pub max_output_pixels: u64,
+    /// Open connections at most; further ones wait in the kernel's backlog until one closes.
+    #[arg(long, env = "SURGWAM_MAX_CONNECTIONS", default_value_t = 1024)]
+    pub max_connections: usize,
     /// After SIGTERM / ctrl-c, how long in-flight requests may take to finish before open connections
     /// are dropped and the process exits.
     #[arg(long, env = "SURGWAM_SHUTDOWN_TIMEOUT_S", default_value_t = 30.0)]

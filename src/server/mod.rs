@@ -5,6 +5,7 @@ pub mod args;
 pub mod error;
 pub mod http;
 pub mod input;
+mod limit;
 pub mod offline;
 pub mod output;
 pub mod queue;
@@ -163,6 +164,7 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         .await
         .with_context(|| format!("cannot listen on {}:{}", args.host, args.port))?;
     let addr = listener.local_addr()?;
+    let listener = limit::LimitedListener::new(listener, args.max_connections);
     let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
     let deadline = Duration::from_secs_f64(args.shutdown_timeout_s.max(0.0));
     let task = tokio::spawn(async move {
