@@ -6,9 +6,14 @@ info:
     Joint visual-state and instrument-trajectory forecasting (Towards Surgical World-Action Modeling).
     From five past endoscopic frames and the five matching instrument points, POST /forecast runs the
     model's rollout (five chunks of three by default) and returns the predicted trajectory and frames.
-    Every error has the same JSON shape, Error.
+    Every error has the same JSON shape, Error. An unknown route answers 404 and a known route with
+    another method 405, in that shape too. Every response carries x-request-id (the client's, when it
+    sends a usable one). With --api-key, every route but /health needs the bearer token.
 servers:
   - url: http://127.0.0.1:8080
+security:
+  - {}
+  - bearerAuth: []
 paths:
   /forecast:
     post:
@@ -58,6 +63,7 @@ paths:
     get:
       summary: Liveness of the service and its model worker (never needs a token).
       operationId: health
+      security: []
       responses:
         '200':
           description: Healthy.
@@ -102,7 +108,13 @@ paths:
           content:
             application/yaml:
               schema: {type: string}
+        '401': {$ref: '#/components/responses/Error'}
 components:
+  securitySchemes:
+    bearerAuth:
+      type: http
+      scheme: bearer
+      description: Required on every route but /health when the server runs with --api-key (SURGWAM_API_KEY).
   responses:
     Error:
       description: An error; error_type says which kind.
