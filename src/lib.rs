@@ -5,6 +5,7 @@ pub mod eval;
 pub mod files;
 pub mod model;
 pub mod server;
+pub mod signals;
 pub mod summary;
 pub mod train;
 pub mod viz;

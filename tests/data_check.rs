@@ -10,6 +10,14 @@ const FIXTURE: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/tests/fixtures/surgw
 const ANN_A: &str = "clips/video_01/traj_01/annotation.json";
 const ANN_B: &str = "clips/video_02/traj_02*a/annotation.json";
 
+/// A fresh copy of the fixture dataset under the temp directory, for a test to break.
+fn fixture_copy(name: &str) -> PathBuf {
+    let root = std::env::temp_dir().join(format!("surgwam-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&root);
+    copy_dir(Path::new(FIXTURE), &root);
+    root
+}
+
 fn edit_json(path: &Path, f: impl FnOnce(&mut serde_json::Value)) {
     let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
     f(&mut v);
@@ -27,9 +35,7 @@ fn checker_passes_the_fixture() {
 
 #[test]
 fn checker_reports_each_problem_type() {
-    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-check-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    copy_dir(Path::new(FIXTURE), &root);
+    let root = fixture_copy("check");
 
     std::fs::remove_file(root.join("clips/video_01/traj_01/frames/000011.png")).unwrap();
     edit_json(&root.join(ANN_A), |v| {
@@ -100,9 +106,7 @@ fn checker_reports_each_problem_type() {
 
 #[test]
 fn nan_and_a_byte_order_mark_are_named_and_the_file_once() {
-    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-check-nan-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    copy_dir(Path::new(FIXTURE), &root);
+    let root = fixture_copy("check-nan");
     // What Python's json.dump writes for a NaN coordinate.
     let a = root.join(ANN_A);
     let text = std::fs::read_to_string(&a).unwrap();
@@ -140,9 +144,7 @@ fn nan_and_a_byte_order_mark_are_named_and_the_file_once() {
 
 #[test]
 fn data_stats_counts_clips_without_a_difficulty_label() {
-    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-stats-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    copy_dir(Path::new(FIXTURE), &root);
+    let root = fixture_copy("stats");
     let m = root.join("manifests/test.jsonl");
     let text = std::fs::read_to_string(&m).unwrap();
     let stripped = text.replace("\"difficulty\": \"medium\", ", "");
@@ -167,9 +169,7 @@ fn data_stats_counts_clips_without_a_difficulty_label() {
 #[test]
 fn an_anchor_just_outside_the_border_is_clamped_onto_it_and_further_out_is_refused() {
     use surgwam::data::{Dataset, Split};
-    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-border-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    copy_dir(Path::new(FIXTURE), &root);
+    let root = fixture_copy("border");
     let set = |x: f64| {
         edit_json(&root.join(ANN_A), |v| {
             let y = v["human_anchors"][3]["coord_px"][1].as_f64().unwrap();
@@ -198,9 +198,7 @@ fn an_anchor_just_outside_the_border_is_clamped_onto_it_and_further_out_is_refus
 
 #[test]
 fn an_empty_or_whitespace_only_manifest_is_a_warning() {
-    let root: PathBuf = std::env::temp_dir().join(format!("surgwam-empty-manifest-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&root);
-    copy_dir(Path::new(FIXTURE), &root);
+    let root = fixture_copy("empty-manifest");
     std::fs::write(root.join("manifests/val.jsonl"), "  \n\n \t\n").unwrap();
     let report = check_dataset(&root, FrameCheck::Header);
     assert!(

@@ -565,3 +565,57 @@ fn metrics_lost_after_the_checkpoint_are_rebuilt_from_it_on_resume() {
         "epoch 1's line was not restored as written"
     );
 }
+
+#[test]
+fn a_real_sigterm_stops_the_training_binary_with_its_checkpoint_and_export() {
+    let dir = tmp("sigterm");
+    let bundle = autoencoder_bundle(&dir);
+    // The decoder stage trains a freshly seeded decoder: its export replaces the autoencoder's.
+    let decoder = bundle.join(surgwam::model::bundle::DECODER);
+    let before = std::fs::read(&decoder).unwrap();
+    let mut c = config(Stage::Decoder, &dir, 500);
+    c.schedule.patience = 500;
+    let toml_path = dir.join("decoder.toml");
+    std::fs::write(&toml_path, toml::to_string_pretty(&c).unwrap()).unwrap();
+    let run = dir.join("run");
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_surgwam-train"))
+        .arg("--config")
+        .arg(&toml_path)
+        .arg("--out")
+        .arg(&run)
+        .arg("--bundle")
+        .arg(&bundle)
+        .arg("--no-progress")
+        .stderr(std::process::Stdio::piped())
+        .stdout(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Once an epoch is finished, SIGTERM it.
+    let started = std::time::Instant::now();
+    while std::fs::read_to_string(run.join("metrics.jsonl")).map_or(0, |t| t.lines().count()) < 1 {
+        assert!(started.elapsed().as_secs() < 300, "no epoch finished in 5 minutes");
+        assert!(
+            child.try_wait().unwrap().is_none(),
+            "the run ended before it was signalled"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
+    let killed = std::process::Command::new("kill")
+        .args(["-TERM", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(killed.success());
+    let out = child.wait_with_output().unwrap();
+    let stderr = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        !out.status.success(),
+        "an interrupted run must exit non-zero:\n{stderr}"
+    );
+    assert!(stderr.contains("SIGTERM") && stderr.contains("--resume"), "{stderr}");
+    // Exported, and a checkpoint of a finished epoch to resume from.
+    assert_ne!(std::fs::read(&decoder).unwrap(), before, "no export:\n{stderr}");
+    assert!(bundle.join(surgwam::model::bundle::CHECKSUMS).exists());
+    let state = checkpoint::load(&run.join("latest.ckpt.safetensors")).unwrap().state;
+    assert!(state.epoch >= 1);
+    assert_eq!(train_losses(&run).len(), state.epoch);
+}

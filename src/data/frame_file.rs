@@ -13,8 +13,10 @@ use anyhow::Context;
 
 const PNG_MAGIC: [u8; 8] = [0x89, b'P', b'N', b'G', 0x0D, 0x0A, 0x1A, 0x0A];
 
-/// Checks that `bytes` hold a complete PNG or JPEG container. The error says what is missing.
-pub fn check_complete(bytes: &[u8]) -> Result<(), String> {
+/// Walks a PNG or JPEG container whole, without decoding it: the image's (width, height), from
+/// its header, when every part is there; otherwise what is missing or damaged. A size limit can
+/// therefore refuse a decompression bomb before any pixel is decoded.
+pub fn check_complete(bytes: &[u8]) -> Result<(u32, u32), String> {
     if bytes.starts_with(&PNG_MAGIC) {
         check_png(bytes)
     } else if bytes.starts_with(&[0xFF, 0xD8]) {
@@ -24,7 +26,16 @@ pub fn check_complete(bytes: &[u8]) -> Result<(), String> {
     }
 }
 
-fn check_png(bytes: &[u8]) -> Result<(), String> {
+fn check_png(bytes: &[u8]) -> Result<(u32, u32), String> {
+    let ihdr = bytes.get(8..24).ok_or("PNG is cut short inside its header")?;
+    if &ihdr[4..8] != b"IHDR" {
+        return Err(format!(
+            "PNG is damaged: its first chunk is {:?}, not IHDR",
+            String::from_utf8_lossy(&ihdr[4..8])
+        ));
+    }
+    let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
+    let dims = (be(&ihdr[8..12]), be(&ihdr[12..16]));
     let mut pos = PNG_MAGIC.len();
     loop {
         let Some(head) = bytes.get(pos..pos + 8) else {
@@ -33,7 +44,7 @@ fn check_png(bytes: &[u8]) -> Result<(), String> {
                 bytes.len()
             ));
         };
-        let len = u32::from_be_bytes([head[0], head[1], head[2], head[3]]) as usize;
+        let len = be(&head[..4]) as usize;
         let kind = String::from_utf8_lossy(&head[4..8]).into_owned();
         if !head[4..8].iter().all(u8::is_ascii_alphabetic) {
             return Err(format!(
@@ -49,19 +60,19 @@ fn check_png(bytes: &[u8]) -> Result<(), String> {
             ));
         };
         let (body, crc) = chunk.split_at(chunk.len() - 4);
-        let stored = u32::from_be_bytes([crc[0], crc[1], crc[2], crc[3]]);
-        if crc32fast::hash(body) != stored {
+        if crc32fast::hash(body) != be(crc) {
             return Err(format!("PNG chunk {kind:?} at byte {pos} fails its CRC (damaged data)"));
         }
         if kind == "IEND" {
-            return Ok(());
+            return Ok(dims);
         }
         pos += 12 + len;
     }
 }
 
-fn check_jpeg(bytes: &[u8]) -> Result<(), String> {
+fn check_jpeg(bytes: &[u8]) -> Result<(u32, u32), String> {
     let cut = |what: &str| format!("JPEG is cut short: {what} (no end-of-image marker FF D9)");
+    let mut dims = None;
     let mut pos = 2;
     loop {
         // A marker: one or more 0xFF fill bytes, then the code.
@@ -81,7 +92,7 @@ fn check_jpeg(bytes: &[u8]) -> Result<(), String> {
         };
         pos += 1;
         match code {
-            0xD9 => return Ok(()),
+            0xD9 => return dims.ok_or_else(|| "JPEG is damaged: it has no frame header".to_string()),
             0x01 | 0xD0..=0xD7 => continue,
             _ => {}
         }
@@ -101,6 +112,18 @@ fn check_jpeg(bytes: &[u8]) -> Result<(), String> {
                 bytes.len()
             )));
         }
+        // SOF0-SOF15 hold the size (height, then width, after the sample precision), except DHT
+        // (C4), JPG (C8) and DAC (CC).
+        if matches!(code, 0xC0..=0xCF) && !matches!(code, 0xC4 | 0xC8 | 0xCC) && dims.is_none() {
+            let sof = bytes
+                .get(pos + 3..pos + 7)
+                .filter(|_| len >= 7)
+                .ok_or("JPEG is damaged: its frame header is too short")?;
+            dims = Some((
+                u16::from_be_bytes([sof[2], sof[3]]) as u32,
+                u16::from_be_bytes([sof[0], sof[1]]) as u32,
+            ));
+        }
         pos += len;
         if code == 0xDA {
             // Entropy-coded scan data: runs until a marker other than stuffing (FF 00) or a restart.
@@ -116,56 +139,6 @@ fn check_jpeg(bytes: &[u8]) -> Result<(), String> {
                     Some(_) => pos += 1,
                 }
             }
-        }
-    }
-}
-
-/// (width, height) from a PNG's IHDR or a JPEG's frame header, without decoding anything (a size
-/// limit can refuse a decompression bomb from its first bytes).
-pub fn header_dimensions(bytes: &[u8]) -> Result<(u32, u32), String> {
-    if bytes.starts_with(&PNG_MAGIC) {
-        let ihdr = bytes.get(8..24).ok_or("PNG is cut short inside its header")?;
-        if &ihdr[4..8] != b"IHDR" {
-            return Err(format!(
-                "PNG is damaged: its first chunk is {:?}, not IHDR",
-                String::from_utf8_lossy(&ihdr[4..8])
-            ));
-        }
-        let be = |b: &[u8]| u32::from_be_bytes([b[0], b[1], b[2], b[3]]);
-        return Ok((be(&ihdr[8..12]), be(&ihdr[12..16])));
-    }
-    if !bytes.starts_with(&[0xFF, 0xD8]) {
-        return Err("neither a PNG nor a JPEG (unknown signature)".into());
-    }
-    let mut pos = 2;
-    loop {
-        while bytes.get(pos) == Some(&0xFF) {
-            pos += 1;
-        }
-        let code = *bytes.get(pos).ok_or("JPEG is cut short before its frame header")?;
-        pos += 1;
-        if matches!(code, 0x01 | 0xD0..=0xD7) {
-            continue;
-        }
-        let seg = bytes
-            .get(pos..pos + 2)
-            .ok_or("JPEG is cut short before its frame header")?;
-        let len = u16::from_be_bytes([seg[0], seg[1]]) as usize;
-        // SOF0-SOF15 hold the size, except DHT (C4), JPG (C8) and DAC (CC).
-        if matches!(code, 0xC0..=0xCF) && !matches!(code, 0xC4 | 0xC8 | 0xCC) {
-            let sof = bytes
-                .get(pos + 3..pos + 7)
-                .ok_or("JPEG is cut short inside its frame header")?;
-            let h = u16::from_be_bytes([sof[0], sof[1]]) as u32;
-            let w = u16::from_be_bytes([sof[2], sof[3]]) as u32;
-            return Ok((w, h));
-        }
-        if code == 0xDA || code == 0xD9 || len < 2 {
-            return Err("JPEG is damaged: no frame header before its scan data".into());
-        }
-        pos += len;
-        if bytes.get(pos) != Some(&0xFF) {
-            return Err(format!("JPEG is damaged: expected a marker at byte {pos}"));
         }
     }
 }
@@ -234,15 +207,15 @@ mod tests {
     }
 
     #[test]
-    fn header_dimensions_read_png_and_jpeg_sizes() {
+    fn the_walk_reads_png_and_jpeg_sizes() {
         for format in [image::ImageFormat::Png, image::ImageFormat::Jpeg] {
-            assert_eq!(header_dimensions(&encoded(format)), Ok((40, 24)), "{format:?}");
+            assert_eq!(check_complete(&encoded(format)), Ok((40, 24)), "{format:?}");
         }
-        assert!(header_dimensions(b"\x89PNG\r\n\x1a\nnot really")
+        assert!(check_complete(b"\x89PNG\r\n\x1a\nnot really")
             .unwrap_err()
             .contains("cut short"));
         let other_chunk = b"\x89PNG\r\n\x1a\n\0\0\0\x0dXXXX0123456789abcdef";
-        assert!(header_dimensions(other_chunk).unwrap_err().contains("not IHDR"));
+        assert!(check_complete(other_chunk).unwrap_err().contains("not IHDR"));
     }
 
     #[test]

@@ -242,10 +242,7 @@ impl WorldModel {
                 device,
                 |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
             )?;
-            let hash = match model.verified.as_ref().and_then(|v| v.get(&bundle::predictor(mode))) {
-                Some(h) => h.clone(),
-                None => sha256_file(&p)?,
-            };
+            let hash = loaded_sha256(dir, &p, model.verified.as_ref())?;
             model.weights_sha256.push((bundle::predictor(mode), hash));
             match mode {
                 RolloutMode::Chunked => model.chunked = Some(predictor),
@@ -296,22 +293,9 @@ impl WorldModel {
             device,
             |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
         )?;
-        let file_name = |p: &Path| p.file_name().unwrap_or_default().to_string_lossy().into_owned();
-        // Hashes the checksum list already verified are not computed twice (a ViT-L is 1.2 GB).
-        let hash_of = |p: &Path| -> anyhow::Result<String> {
-            let in_bundle = p.parent() == Some(dir);
-            match verified
-                .as_ref()
-                .and_then(|v| v.get(&file_name(p)))
-                .filter(|_| in_bundle)
-            {
-                Some(h) => Ok(h.clone()),
-                None => sha256_file(p),
-            }
-        };
         let weights_sha256 = vec![
-            (file_name(&enc_path), hash_of(&enc_path)?),
-            (file_name(&dec_path), hash_of(&dec_path)?),
+            (file_name(&enc_path), loaded_sha256(dir, &enc_path, verified.as_ref())?),
+            (file_name(&dec_path), loaded_sha256(dir, &dec_path, verified.as_ref())?),
         ];
         Ok(Self {
             cfg,
@@ -419,6 +403,26 @@ impl WorldModel {
                 change.broadcast_add(&last_frame.unsqueeze(1)?)?.clamp(0f32, 1f32)
             }
         }
+    }
+}
+
+fn file_name(p: &Path) -> String {
+    p.file_name().unwrap_or_default().to_string_lossy().into_owned()
+}
+
+/// sha256 of a weights file being loaded: the one `SHA256SUMS` already verified when the file is the
+/// bundle's own (a ViT-L is 1.2 GB: it is not hashed twice), computed otherwise.
+fn loaded_sha256(
+    dir: &Path,
+    path: &Path,
+    verified: Option<&std::collections::BTreeMap<String, String>>,
+) -> anyhow::Result<String> {
+    match verified
+        .filter(|_| path.parent() == Some(dir))
+        .and_then(|v| v.get(&file_name(path)))
+    {
+        Some(h) => Ok(h.clone()),
+        None => sha256_file(path),
     }
 }
 

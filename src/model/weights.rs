@@ -252,14 +252,11 @@ pub fn load_component<T>(
     let expected = expected_shapes(&build)?;
     check_tensors(component, path, &expected, &tensors)?;
     for (name, _) in &expected {
-        let t = &tensors[name.as_str()];
-        let values = t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-        if let Some(bad) = values.iter().position(|v| !v.is_finite()) {
+        if let Some((at, value)) = first_non_finite(&tensors[name.as_str()])? {
             bail!(
-                "{component} weights {}: tensor {name} holds a non-finite value ({} at element {bad}); \
+                "{component} weights {}: tensor {name} holds a non-finite value ({value} at element {at}); \
                  the file is damaged or the run that wrote it diverged",
                 path.display(),
-                values[bad]
             );
         }
     }
@@ -271,6 +268,13 @@ pub fn load_component<T>(
     }
     let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
     build(vb).with_context(|| format!("building {component} from {}", path.display()))
+}
+
+/// The first element of `t` that is NaN or infinite, as (flat index, value). Loading, training and
+/// the service all refuse to go on with such a tensor.
+pub fn first_non_finite(t: &Tensor) -> candle_core::Result<Option<(usize, f32)>> {
+    let values = t.flatten_all()?.to_dtype(DType::F32)?.to_vec1::<f32>()?;
+    Ok(values.iter().position(|v| !v.is_finite()).map(|i| (i, values[i])))
 }
 
 /// Reads an encoder checkpoint in any supported layout and returns tensors in the original layout.

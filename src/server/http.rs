@@ -258,11 +258,10 @@ async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) ->
     .map_err(|_| ApiError::backend("input decoding task failed"))??;
     let (input_size, options) = (input.input_size, input.options.clone());
     let rx = st.queue.submit(input)?;
-    let out = match tokio::time::timeout(st.request_timeout.saturating_sub(arrived.elapsed()), rx).await {
-        Err(_) => return Err(ApiError::timeout(st.request_timeout.as_secs_f64())),
-        Ok(Err(_)) => return Err(ApiError::backend("the model worker dropped the request")),
-        Ok(Ok(result)) => result?,
-    };
+    // The request timeout around this whole function bounds the wait.
+    let out = rx
+        .await
+        .map_err(|_| ApiError::backend("the model worker dropped the request"))??;
     let identity = st.info.model.clone();
     let (out, mut response) = tokio::task::spawn_blocking(move || {
         let r = output::build_response(&identity, input_size, &options, &out);

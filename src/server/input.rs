@@ -320,12 +320,13 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
         )));
     }
     let points = parse_points(&points, spec.history)?;
-    // Sizes from the headers first: nothing is decoded for a request that will be refused.
+    // Every frame's container walked whole first (a cut-short file refused) and its size taken
+    // from the header: nothing is decoded for a request that will be refused.
     for (i, bytes) in frames.iter().enumerate() {
         if bytes.is_empty() {
             return Err(ApiError::validation(format!("frame {i} is empty")));
         }
-        let (w, h) = crate::data::frame_file::header_dimensions(bytes)
+        let (w, h) = crate::data::frame_file::check_complete(bytes)
             .map_err(|e| ApiError::validation(format!("frame {i}: {e}")))?;
         let pixels = w as u64 * h as u64;
         if pixels > spec.max_frame_pixels {
@@ -349,8 +350,9 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
     }
     let mut images = Vec::with_capacity(frames.len());
     for (i, bytes) in frames.iter().enumerate() {
-        let img = crate::data::frame_file::decode_bytes(bytes)
-            .map_err(|e| ApiError::validation(format!("frame {i}: {e}")))?;
+        // Checked whole above; only the decode is left.
+        let img = image::load_from_memory(bytes)
+            .map_err(|e| ApiError::validation(format!("frame {i}: cannot be decoded: {e}")))?;
         images.push(img.to_rgb8());
     }
     let (w, h) = images[0].dimensions();

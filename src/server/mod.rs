@@ -172,7 +172,7 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         let serve = axum::serve(listener, app).with_graceful_shutdown(async move {
             tokio::select! {
                 _ = stop => {},
-                _ = shutdown_signal() => {},
+                signal = crate::signals::termination() => tracing::info!(signal, "termination signal"),
             }
             tracing::info!(
                 deadline_s = deadline.as_secs_f64(),
@@ -197,27 +197,6 @@ pub async fn start(args: &ServeArgs, model: WorldModel, trained: bool) -> anyhow
         }
     });
     Ok(RunningServer { addr, shutdown, task })
-}
-
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        let _ = tokio::signal::ctrl_c().await;
-    };
-    #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
-        }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {},
-        _ = term => {},
-    }
 }
 
 /// `surgwam serve`: load, start, and run until SIGTERM or ctrl-c.

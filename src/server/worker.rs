@@ -14,6 +14,7 @@ use tokio::sync::{mpsc, oneshot};
 use super::error::ApiError;
 use super::input::ForecastInput;
 use crate::model::step_cache::{StepCache, StepCounts};
+use crate::model::weights::first_non_finite;
 use crate::model::{RolloutMode, WorldModel};
 
 /// Seconds spent in each stage of a batch.
@@ -153,20 +154,14 @@ pub fn run_batch(
     metrics::counter!("surgwam_history_steps_total", "source" => "cache").increment(steps.reused as u64);
     let t1 = Instant::now();
     let future = crate::model::rollout::rollout(model.predictor(mode)?, &cfg.rollout, &history, horizon)?;
-    let pred_points = future.points.to_vec3::<f32>()?;
-    if pred_points.iter().flatten().flatten().any(|v| !v.is_finite()) {
+    if first_non_finite(&future.points)?.is_some() {
         return Err(NonFiniteOutput("predicted trajectory").into());
     }
     // The frames are clamped to [0, 1] after decoding, which would hide a NaN: check the latents.
-    if future
-        .grids()?
-        .flatten_all()?
-        .to_vec1::<f32>()?
-        .iter()
-        .any(|v| !v.is_finite())
-    {
+    if first_non_finite(&future.grids()?)?.is_some() {
         return Err(NonFiniteOutput("predicted latents").into());
     }
+    let pred_points = future.points.to_vec3::<f32>()?;
     let t2 = Instant::now();
     let decoded = if inputs.iter().any(|i| i.options.return_frames) {
         let last_frame = frames.narrow(1, k - 1, 1)?.squeeze(1)?;

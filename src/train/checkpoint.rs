@@ -68,7 +68,7 @@ fn split_safetensors(bytes: &[u8]) -> Option<(usize, &[u8])> {
     Some((n, data))
 }
 
-pub use crate::files::write_atomic;
+use crate::files::write_atomic;
 
 pub fn save(path: &Path, vars: &VarMap, opt: &AdamW, state: &TrainState) -> anyhow::Result<()> {
     let (m, v, adam_step) = opt.state();

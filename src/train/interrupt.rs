@@ -14,23 +14,10 @@ pub fn on_signal() -> anyhow::Result<Arc<AtomicBool>> {
         .name("surgwam-signals".into())
         .spawn(move || {
             runtime.block_on(async move {
-                let mut term = match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-                    Ok(s) => s,
-                    Err(e) => {
-                        eprintln!("warning: cannot watch SIGTERM ({e}); a SIGTERM will kill the run at once");
-                        return;
-                    }
-                };
-                let name = tokio::select! {
-                    _ = tokio::signal::ctrl_c() => "SIGINT",
-                    _ = term.recv() => "SIGTERM",
-                };
+                let name = crate::signals::termination().await;
                 eprintln!("{name}: stopping at the next step and saving (send it again to quit at once)");
                 set.store(true, Ordering::SeqCst);
-                let name = tokio::select! {
-                    _ = tokio::signal::ctrl_c() => "SIGINT",
-                    _ = term.recv() => "SIGTERM",
-                };
+                let name = crate::signals::termination().await;
                 eprintln!("{name} again: quitting now; resume from the last finished epoch with --resume");
                 std::process::exit(130);
             })

@@ -18,8 +18,10 @@ use super::schedule;
 use super::validate::{self, Validation};
 use crate::data::rng::Rng;
 use crate::data::{Dataset, FrameCache, LatentCache, Split};
+use crate::files::write_atomic;
 use crate::model::init::seeded_var_builder;
 use crate::model::state::LatentState;
+use crate::model::weights::first_non_finite;
 use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
 
 pub struct RunArgs {
@@ -97,11 +99,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             let mut model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
             model.decoder = Decoder::new(&model.cfg.decoder, &model.cfg.encoder, vb.pp("decoder"))?;
             if cfg.init_from_bundle {
-                let path = args.bundle.join(bundle::DECODER);
-                let tensors = candle_core::safetensors::load(&path, device)
-                    .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
-                set_vars(&vars, &tensors, "decoder.")
-                    .with_context(|| format!("init_from_bundle: {}", path.display()))?;
+                init_from_bundle(&vars, &args.bundle.join(bundle::DECODER), "decoder.", device)?;
             }
             Ok(Setup {
                 model,
@@ -114,10 +112,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             let c = &model.cfg;
             let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?;
             if cfg.init_from_bundle {
-                let path = args.bundle.join(bundle::predictor(cfg.mode));
-                let tensors = candle_core::safetensors::load(&path, device)
-                    .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
-                set_vars(&vars, &tensors, "").with_context(|| format!("init_from_bundle: {}", path.display()))?;
+                init_from_bundle(&vars, &args.bundle.join(bundle::predictor(cfg.mode)), "", device)?;
             }
             Ok(Setup {
                 model,
@@ -152,7 +147,7 @@ pub fn export(
         part.sort_by(|a, b| a.0.cmp(&b.0));
         let bytes = safetensors::serialize(part.iter().map(|(k, t)| (k.as_str(), *t)), None)?;
         let path = bundle_dir.join(file);
-        checkpoint::write_atomic(&path, &bytes)?;
+        write_atomic(&path, &bytes)?;
         written.push(path);
         Ok(())
     };
@@ -160,7 +155,7 @@ pub fn export(
         Stage::Autoencoder => {
             write(bundle::ENCODER.into(), "encoder.")?;
             write(bundle::DECODER.into(), "decoder.")?;
-            checkpoint::write_atomic(&bundle_dir.join(bundle::CONFIG), model_cfg.to_toml_string()?.as_bytes())?;
+            write_atomic(&bundle_dir.join(bundle::CONFIG), model_cfg.to_toml_string()?.as_bytes())?;
             written.push(bundle_dir.join(bundle::CONFIG));
         }
         Stage::Decoder => write(bundle::DECODER.into(), "decoder.")?,
@@ -221,13 +216,7 @@ fn first_non_finite_var(vars: &VarMap) -> anyhow::Result<Option<String>> {
     let mut names: Vec<&String> = data.keys().collect();
     names.sort();
     for name in names {
-        let t = data[name].as_tensor();
-        if t.flatten_all()?
-            .to_dtype(candle_core::DType::F32)?
-            .to_vec1::<f32>()?
-            .iter()
-            .any(|v| !v.is_finite())
-        {
+        if first_non_finite(data[name].as_tensor())?.is_some() {
             return Ok(Some(name.clone()));
         }
     }
@@ -241,6 +230,14 @@ fn var_tensors(vars: &VarMap) -> std::collections::HashMap<String, Tensor> {
         .iter()
         .map(|(k, v)| (k.clone(), v.as_tensor().detach()))
         .collect()
+}
+
+/// `init_from_bundle`: the stage's variables from the bundle's file of the component it trains
+/// (`prefix`: the variables' name prefix the file's keys lack).
+fn init_from_bundle(vars: &VarMap, path: &Path, prefix: &str, device: &Device) -> anyhow::Result<()> {
+    let tensors = candle_core::safetensors::load(path, device)
+        .with_context(|| format!("init_from_bundle: cannot read {}", path.display()))?;
+    set_vars(vars, &tensors, prefix).with_context(|| format!("init_from_bundle: {}", path.display()))
 }
 
 /// Sets every variable of `vars` from `tensors`, whose keys are the variable names without `prefix`
@@ -355,11 +352,11 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             .map(str::to_string)
             .collect()
     };
-    checkpoint::write_atomic(
+    write_atomic(
         &metrics_path,
         kept.iter().map(|l| format!("{l}\n")).collect::<String>().as_bytes(),
     )?;
-    checkpoint::write_atomic(&args.out.join("train.toml"), config_toml.as_bytes())?;
+    write_atomic(&args.out.join("train.toml"), config_toml.as_bytes())?;
 
     // Data.
     let root = &cfg.data.root;
@@ -544,7 +541,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
             state.bad_epochs = 0;
             let tensors = var_tensors(&vars);
             let bytes = safetensors::serialize(tensors.iter().map(|(k, t)| (k.as_str(), t)), None)?;
-            checkpoint::write_atomic(&best, &bytes)?;
+            write_atomic(&best, &bytes)?;
         } else {
             state.bad_epochs += 1;
         }
