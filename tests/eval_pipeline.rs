@@ -13,7 +13,8 @@ use surgwam::data::synth::{self, SynthConfig};
 use surgwam::data::{Dataset, Split};
 use surgwam::eval::baselines::NeighbourBaseline;
 use surgwam::eval::cli::EvalArgs;
-use surgwam::eval::run::{evaluate, fit_neighbours, load_original, LPIPS_UNAVAILABLE};
+use surgwam::eval::results::LPIPS_UNAVAILABLE;
+use surgwam::eval::run::{evaluate, fit_neighbours, load_original};
 use surgwam::eval::{outputs, table, ImageF32, SEGMENTS};
 use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
 

@@ -1063,9 +1063,16 @@ async fn an_overloaded_server_answers_429_before_reading_and_a_stalled_body_gets
     for text in answers {
         assert!(text.starts_with("HTTP/1.1 504"), "{text}");
     }
-    // And the server serves again.
-    let (status, _) = post_json(&reqwest::Client::new(), &url, &body()).await;
-    assert_eq!(status, 200);
+    // And the server serves again. A forecast on a loaded machine can itself take longer than this
+    // test's short timeout, so a 504 is retried: what must not happen is a 429 (slots still held) or a hang.
+    let mut answer = (0, serde_json::Value::Null);
+    for _ in 0..5 {
+        answer = post_json(&reqwest::Client::new(), &url, &body()).await;
+        if answer.0 != 504 {
+            break;
+        }
+    }
+    assert_eq!(answer.0, 200, "{}", answer.1);
     s.stop().await.unwrap();
 }
 

@@ -135,7 +135,7 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
     report(&eval, &args.out)
 }
 
-fn report(eval: &super::run::Evaluation, out: &std::path::Path) -> anyhow::Result<()> {
+fn report(eval: &super::results::Evaluation, out: &std::path::Path) -> anyhow::Result<()> {
     let written = super::outputs::write_all(eval, out)?;
     print!("{}", super::table::render_text(eval));
     println!();

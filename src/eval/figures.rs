@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use image::{Rgb, RgbImage};
 
 use super::image_metrics::ImageF32;
-use super::run::{to_rgb, Evaluation, FigureClip, RowKind};
+use super::results::{to_rgb, Evaluation, FigureClip, RowKind};
 use super::table::{self, horizon_span, span_result, Cell, METRICS};
 use super::trajectory_metrics::Point;
 use crate::data::layout::TARGETS;

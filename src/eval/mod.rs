@@ -8,8 +8,9 @@
 //!   paper's segments / the benchmark's horizons ([`SEGMENTS`], [`trajectory_metrics::HORIZONS`]).
 //! - [`resize`]: the bicubic upsample used by `--score-at original`.
 //! - [`baselines`]: constant velocity, copy-last and the nearest-neighbour baseline, per segment.
-//! - [`cli`] / [`settings`] / [`run`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the evaluation pipeline
-//!   (docs/EVALUATION.md): rows, segments, horizons, difficulty breakdown, files and figures.
+//! - [`cli`] / [`settings`] / [`run`] / [`results`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the
+//!   evaluation pipeline (docs/EVALUATION.md): `run` predicts and scores each row into `results`,
+//!   which `table`, `outputs` and `figures` read; rows, segments, horizons, difficulty breakdown, files and figures.
 //! - [`shard`]: `surgwam eval --shard I/N` and `surgwam eval merge`, one evaluation split across processes.
 //!
 //! Images are planar RGB (CHW) `f32` in [0, 1], as [`ImageView`](image_metrics::ImageView) / [`ImageF32`] or candle tensors shaped
@@ -23,6 +24,7 @@ pub mod image_metrics;
 pub mod lpips;
 pub mod outputs;
 pub mod resize;
+pub mod results;
 pub mod run;
 pub mod settings;
 pub mod shard;

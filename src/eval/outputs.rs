@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde_json::{json, Map, Value};
 
-use super::run::{ClipResult, Evaluation, LpipsRecord};
+use super::results::{to_rgb, ClipResult, Evaluation, Frames, LpipsRecord};
 use super::table::{self, horizon_span, span_result, Cell, METRICS};
 use super::trajectory_metrics::{Point, Span};
 use super::{HORIZONS, SEGMENTS};
@@ -281,5 +281,33 @@ fn predictions_json(eval: &Evaluation) -> Value {
         "frames_note": "predicted frames are PNG at model resolution, paths relative to this file's directory; \
                         last_frame, history and truth frames are the dataset's original files, as absolute paths",
         "clips": eval.clips.iter().map(|c| clip_json(eval, c)).collect::<Vec<_>>(),
+    })
+}
+
+/// Writes one row's predicted frames of one clip under `clip_dir` (relative to `out`) and returns
+/// their paths, one per predicted step: `{key}_t+NN.png` per step, one `{key}.png` for a frame held
+/// over every step, and for the last observed frame its own file (`last_observed`, made absolute).
+pub(crate) fn write_row_frames(
+    out: &Path,
+    clip_dir: &str,
+    key: &str,
+    frames: &Frames,
+    last_observed: &Path,
+) -> Result<Vec<String>> {
+    let write = |rel: String, img: &super::image_metrics::ImageF32| -> Result<String> {
+        to_rgb(img)
+            .save(out.join(&rel))
+            .with_context(|| format!("cannot write {rel}"))?;
+        Ok(rel)
+    };
+    Ok(match frames {
+        Frames::None => Vec::new(),
+        Frames::Steps(f) => f
+            .iter()
+            .enumerate()
+            .map(|(k, img)| write(format!("{clip_dir}/{key}_t+{:02}.png", k + 1), img))
+            .collect::<Result<_>>()?,
+        Frames::Held(img) => vec![write(format!("{clip_dir}/{key}.png"), img)?; TARGETS],
+        Frames::LastObserved => vec![crate::files::absolute(last_observed); TARGETS],
     })
 }

@@ -1,7 +1,8 @@
-//! The evaluation loop: every clip of the split through every row, scored per predicted step.
-//! Aggregation over steps and clips is in `table`; writing files in `outputs`.
+//! The evaluation loop: every clip of the split through every row (`predict`), its frames written
+//! (`outputs`) and scored per predicted step (`Scorer`), into the types of `results`. Aggregation over
+//! steps and clips is in `table`.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::{ensure, Context, Result};
@@ -10,6 +11,9 @@ use candle_core::{Device, Tensor};
 use super::image_metrics::{psnr, ssim, tensor_to_images, ImageF32};
 use super::lpips::{LpipsStatus, DEFAULT_WEIGHTS};
 use super::resize::resize_bicubic;
+use super::results::{
+    ClipResult, ClipRow, Evaluation, FigureClip, Frames, LpipsRecord, Row, RowKind, LPIPS_UNAVAILABLE,
+};
 use super::settings::{EvalSettings, ScoreAt};
 use super::trajectory_metrics::Point;
 use crate::data::layout::{HISTORY, TARGETS};
@@ -18,215 +22,16 @@ use crate::eval::baselines::{constant_velocity, copy_last, NeighbourBaseline};
 use crate::model::rollout::{rollout_with_feedback, Feedback};
 use crate::model::{LatentState, RolloutMode, WorldModel};
 
-/// The message the tables show for LPIPS when no weights were given.
-pub const LPIPS_UNAVAILABLE: &str = "unavailable (no LPIPS weights: pass --lpips FILE; see docs/METRICS.md)";
 /// Frames per LPIPS forward pass (bounds memory at original resolution).
 const LPIPS_BATCH: usize = 5;
 
-/// What a row of the table predicts.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-pub(crate) enum RowKind {
-    Model(RolloutMode),
-    /// The chunked predictor, with the true latents and / or true points of each chunk's steps slid into
-    /// the window after it instead of its own predictions (`--diagnose`).
-    Feedback(Feedback),
-    /// The decoder applied to the encoder's latents of the true frames of anchors 6-20 (`--diagnose`):
-    /// the upper bound of every image metric; no trajectory.
-    DecoderCeiling,
-    /// `p5 + k (p5 - p4)` clipped to the image (the benchmark's baseline); no images.
-    ConstantVelocity,
-    /// `p5` repeated; no images.
-    CopyLast,
-    /// The mean future (relative to p5) of the k nearest train-split histories, added to p5
-    /// (`eval::baselines::NeighbourBaseline`); no images.
-    NearestNeighbour {
-        k: usize,
-    },
-    /// Anchor 5's frame repeated; no trajectory.
-    LastFrame,
-    /// The decoder applied to the step-5 latent state, repeated; no trajectory.
-    DecodedLast,
-}
-
-impl RowKind {
-    pub(crate) fn key(self) -> &'static str {
-        match self {
-            RowKind::Model(RolloutMode::Chunked) => "chunked",
-            RowKind::Model(RolloutMode::Oneshot) => "oneshot",
-            RowKind::Feedback(f) => match (f.true_latents, f.true_points) {
-                (true, true) => "chunked_teacher_forced",
-                (false, true) => "chunked_true_points",
-                (true, false) => "chunked_true_latents",
-                (false, false) => "chunked_closed_loop",
-            },
-            RowKind::DecoderCeiling => "decoder_ceiling",
-            RowKind::ConstantVelocity => "constant_velocity",
-            RowKind::CopyLast => "copy_last",
-            RowKind::NearestNeighbour { .. } => "nearest_neighbour",
-            RowKind::LastFrame => "last_frame",
-            RowKind::DecodedLast => "decoded_last_latent",
-        }
-    }
-
-    pub(crate) fn name(self) -> String {
-        match self {
-            RowKind::Model(RolloutMode::Chunked) => "Chunked rollout",
-            RowKind::Model(RolloutMode::Oneshot) => "Direct one-shot prediction",
-            RowKind::Feedback(f) => match (f.true_latents, f.true_points) {
-                (true, true) => "Chunked, teacher forced",
-                (false, true) => "Chunked, true points fed back",
-                (true, false) => "Chunked, true latents fed back",
-                (false, false) => "Chunked, closed loop",
-            },
-            RowKind::DecoderCeiling => "Decoder ceiling",
-            RowKind::ConstantVelocity => "Constant velocity (clipped)",
-            RowKind::CopyLast => "Copy last point",
-            RowKind::NearestNeighbour { k } => return format!("Nearest neighbour (k={k}, train split)"),
-            RowKind::LastFrame => "Last observed frame",
-            RowKind::DecodedLast => "Decoded last latent",
-        }
-        .to_string()
-    }
-
-    pub(crate) fn has_images(self) -> bool {
-        !matches!(
-            self,
-            RowKind::ConstantVelocity | RowKind::CopyLast | RowKind::NearestNeighbour { .. }
-        )
-    }
-
-    pub(crate) fn has_trajectory(self) -> bool {
-        !matches!(
-            self,
-            RowKind::LastFrame | RowKind::DecodedLast | RowKind::DecoderCeiling
-        )
-    }
-}
-
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub(crate) struct Row {
-    pub(crate) kind: RowKind,
-    /// Why the row has no numbers (e.g. the bundle lacks that predictor).
-    pub(crate) unavailable: Option<String>,
-}
-
-/// One row's output on one clip: per predicted step (15).
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-pub(crate) struct ClipRow {
-    /// Infinite where a frame equals the truth; `super::floats` writes non-finite values as text.
-    #[serde(with = "super::floats")]
-    pub(crate) psnr: Vec<f64>,
-    #[serde(with = "super::floats")]
-    pub(crate) ssim: Vec<f64>,
-    #[serde(with = "super::floats::opt")]
-    pub(crate) lpips: Option<Vec<f64>>,
-    pub(crate) points_norm: Option<Vec<Point>>,
-    pub(crate) points_px: Option<Vec<Point>>,
-    /// Saved predicted frames (paths relative to the output directory), one per step.
-    pub(crate) frames: Vec<String>,
-}
-
-/// One evaluated clip: its ids, points and every row's prediction and scores.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub struct ClipResult {
-    pub(crate) index: usize,
-    pub(crate) clip_id: String,
-    pub(crate) difficulty: Option<String>,
-    pub(crate) original_size: (u32, u32),
-    pub(crate) history_norm: Vec<Point>,
-    pub(crate) history_px: Vec<Point>,
-    pub(crate) truth_norm: Vec<Point>,
-    pub(crate) truth_px: Vec<Point>,
-    /// Anchor frame files 1..=20 of the clip.
-    pub(crate) anchor_frames: Vec<PathBuf>,
-    /// Parallel to `Evaluation::rows`; None where the row is unavailable.
-    pub(crate) rows: Vec<Option<ClipRow>>,
-}
-
-/// Frames kept in memory for the qualitative figure (model resolution).
-pub(crate) struct FigureClip {
-    /// Position in `Evaluation::clips`.
-    pub(crate) clip: usize,
-    pub(crate) truth: Vec<ImageF32>,
-    pub(crate) preds: Vec<(RowKind, Option<Vec<ImageF32>>)>,
-}
-
-/// A finished evaluation: every row and clip, ready for the table, the files and the figures. It
-/// serialises whole but for the figures (`shard.json`, `super::shard`).
-#[derive(serde::Serialize, serde::Deserialize)]
-pub struct Evaluation {
-    pub(crate) settings: EvalSettings,
-    pub(crate) rows: Vec<Row>,
-    /// Every evaluated clip, in dataset order.
-    pub clips: Vec<ClipResult>,
-    #[serde(skip)]
-    pub(crate) figures: Vec<FigureClip>,
-    pub(crate) lpips: LpipsRecord,
-    pub(crate) image_size: usize,
-    pub(crate) preset: String,
-    pub(crate) composition: crate::model::FrameComposition,
-    pub(crate) weights_sha256: Vec<(String, String)>,
-    pub(crate) dataset_clips: usize,
-    /// Clips of the whole evaluation (the split, or `--max-clips` of it); more than `clips` holds in a
-    /// sharded run (`--shard`).
-    pub(crate) clips_total: usize,
-    pub(crate) cache_dir: Option<PathBuf>,
-    /// The nearest-neighbour baseline's fit: train clips it was fitted on (None when unavailable).
-    pub(crate) neighbour_train_clips: Option<usize>,
-    /// Evaluated clips that are also train clips: their own clip was left out of their neighbours.
-    pub(crate) neighbour_left_out: usize,
-    /// Wall time of the evaluation in seconds.
-    pub wall_s: f64,
-}
-
-impl Evaluation {
-    pub(crate) fn lpips_available(&self) -> bool {
-        matches!(self.lpips, LpipsRecord::Available { .. })
-    }
-}
-
-/// Whether LPIPS was scored, as the outputs report it (the network itself stays in `evaluate`).
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-pub(crate) enum LpipsRecord {
-    Available { path: PathBuf },
-    Unavailable { reason: String },
-}
-
-impl LpipsRecord {
-    fn of(status: &LpipsStatus) -> Self {
-        match status {
-            LpipsStatus::Available { path, .. } => Self::Available { path: path.clone() },
-            LpipsStatus::Unavailable { reason } => Self::Unavailable { reason: reason.clone() },
-        }
-    }
-}
-
-/// Loads the bundle onto `device` and the split, then evaluates every clip (see docs/EVALUATION.md).
+/// Loads the bundle onto `device` and the split, then evaluates every clip (see docs/EVALUATION.md):
+/// each row predicts (`predict`), its frames are written (`outputs::write_row_frames`), then scored
+/// (`Scorer::score_frames`).
 pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<Evaluation> {
     let start = Instant::now();
-    let dev = device.clone();
-    let mut model = WorldModel::load(&args.weights, None, &dev)
-        .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
-    if let Some(c) = args.composition {
-        model.cfg.decoder.composition = c;
-    }
-    if let Some(b) = args.composition_deadband {
-        ensure!(
-            b.is_finite() && b >= 0.0,
-            "--composition-deadband must be a finite number >= 0, got {b}"
-        );
-        model.cfg.decoder.composition_deadband = b;
-    }
-    let model = model;
+    let model = load_for_eval(args, device)?;
     let cfg = &model.cfg;
-    ensure!(
-        cfg.rollout.history == HISTORY && cfg.rollout.horizon >= TARGETS && TARGETS.is_multiple_of(cfg.rollout.chunk),
-        "the protocol needs history {HISTORY} and {TARGETS} predicted steps; the model has history {}, chunk {}, \
-         horizon {}",
-        cfg.rollout.history,
-        cfg.rollout.chunk,
-        cfg.rollout.horizon
-    );
     let ds = Dataset::open(&args.data, args.split, cfg.encoder.image_size)?;
     let n = args.max_clips.map_or(ds.len(), |m| m.min(ds.len()));
     ensure!(
@@ -248,14 +53,14 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
                 .encoder_sha256()
                 .context("the encoder's weights hash is unknown")?
                 .to_string();
-            Some(LatentCache::open_or_build(root, &ds, &model, &hash, &dev)?)
+            Some(LatentCache::open_or_build(root, &ds, &model, &hash, device)?)
         }
         None => None,
     };
     let lpips = if args.no_lpips {
         LpipsStatus::unavailable(LPIPS_UNAVAILABLE)
     } else {
-        match LpipsStatus::resolve_or_default(args.lpips.as_deref(), &dev)? {
+        match LpipsStatus::resolve_or_default(args.lpips.as_deref(), device)? {
             LpipsStatus::Unavailable { reason } => {
                 LpipsStatus::unavailable(format!("{LPIPS_UNAVAILABLE}; default {DEFAULT_WEIGHTS}: {reason}"))
             }
@@ -275,55 +80,12 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
     let mut clips = Vec::with_capacity(range.len());
     let mut figures = Vec::new();
     for i in range {
-        let sample = ds.get(i)?;
-        let info = &sample.info;
-        let (w, h) = info.original_size;
-        let cached = cache.as_ref().map(|c| c.get(i)).transpose()?;
-        let history = match &cached {
-            Some(cc) => LatentState {
-                mid: cc.mid.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
-                last: cc.last.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
-                points: sample.history_points()?.unsqueeze(0)?,
-            },
-            None => model.encode_history(
-                &sample.history_frames()?.unsqueeze(0)?,
-                &sample.history_points()?.unsqueeze(0)?,
-            )?,
-        };
-        // Every step's true latents and points (history, then anchors 6-20), for the diagnosis rows.
-        let truth_state = if diagnosis_rows {
-            Some(match &cached {
-                Some(cc) => LatentState {
-                    mid: cc.mid.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
-                    last: cc.last.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
-                    points: sample.points_norm.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
-                },
-                None => encode_truth(&model, &sample, &history)?,
-            })
-        } else {
-            None
-        };
-        let norm = info.points_norm();
-        let (history_px, truth_px) = info.points_px.split_at(HISTORY);
-        let (history_norm, truth_norm) = norm.split_at(HISTORY);
-        // Truth frames (anchors 6-20) and the last observed frame, at the scoring resolution.
-        let model_res = tensor_to_images(&sample.frames)?;
-        // [1, 3, size, size]: what a forecast's frames are composed onto (`FrameComposition`).
-        let last_model_frame = sample.frames.narrow(0, HISTORY - 1, 1)?;
-        let (truth, last_frame) = match args.score_at {
-            ScoreAt::Model => (model_res[HISTORY..].to_vec(), model_res[HISTORY - 1].clone()),
-            ScoreAt::Original => (
-                info.anchor_frames[HISTORY..]
-                    .iter()
-                    .map(|p| load_original(p))
-                    .collect::<Result<Vec<_>>>()?,
-                load_original(&info.anchor_frames[HISTORY - 1])?,
-            ),
-        };
+        let clip = ClipInputs::load(&model, &ds, cache.as_ref(), i, diagnosis_rows, args.score_at)?;
+        let info = &clip.sample.info;
         let clip_dir = format!("frames/{}", safe_name(&info.clip_id));
         std::fs::create_dir_all(out_dir.join(&clip_dir))?;
         let scorer = Scorer {
-            truth: &truth,
+            truth: &clip.truth,
             lpips: &lpips,
             variant: args.ssim,
         };
@@ -338,101 +100,42 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
                 }
                 continue;
             }
-            let mut r = ClipRow::default();
-            // Frames [1, steps, 3, size, size] in [0, 1]: written, then scored.
-            let frames_of = |r: &mut ClipRow, rendered: Tensor| -> Result<Vec<ImageF32>> {
-                let frames = tensor_to_images(&rendered.get(0)?)?;
-                for (k, f) in frames.iter().enumerate() {
-                    let rel = format!("{clip_dir}/{}_t+{:02}.png", row.kind.key(), k + 1);
-                    to_rgb(f)
-                        .save(out_dir.join(&rel))
-                        .with_context(|| format!("cannot write {rel}"))?;
-                    r.frames.push(rel);
-                }
-                let scored: Vec<ImageF32> = frames.iter().map(|f| scorer.at_truth_size(f)).collect::<Result<_>>()?;
-                (r.psnr, r.ssim, r.lpips) = scorer.score(&scored.iter().collect::<Vec<_>>())?;
-                Ok(frames)
+            let pred = predict(row.kind, &model, &clip, &neighbours)?;
+            if let RowKind::NearestNeighbour { .. } = row.kind {
+                neighbour_left_out += usize::from(pred.left_out);
+            }
+            let frames = super::outputs::write_row_frames(
+                out_dir,
+                &clip_dir,
+                row.kind.key(),
+                &pred.frames,
+                &info.anchor_frames[HISTORY - 1],
+            )?;
+            let mut r = ClipRow {
+                frames,
+                ..ClipRow::default()
             };
-            let set_points = |r: &mut ClipRow, pts: Vec<Point>| {
-                r.points_px = Some(to_px(&pts, w, h));
-                r.points_norm = Some(pts);
-            };
-            let truth_of = || truth_state.as_ref().context("the diagnosis rows need the true latents");
-            match row.kind {
-                RowKind::Model(mode) => {
-                    let pred = model.rollout(&history, mode, TARGETS)?;
-                    set_points(&mut r, state_points(&pred)?);
-                    let frames = frames_of(&mut r, model.render(&pred, &history, &last_model_frame)?)?;
-                    if want_figure {
-                        fig_preds.push((row.kind, Some(frames)));
-                    }
-                }
-                RowKind::Feedback(feed) => {
-                    let pred = rollout_with_feedback(
-                        model.predictor(RolloutMode::Chunked)?,
-                        &cfg.rollout,
-                        truth_of()?,
-                        TARGETS,
-                        feed,
-                    )?;
-                    set_points(&mut r, state_points(&pred)?);
-                    frames_of(&mut r, model.render(&pred, &history, &last_model_frame)?)?;
-                }
-                RowKind::DecoderCeiling => {
-                    frames_of(&mut r, model.decode(&truth_of()?.narrow_steps(HISTORY, TARGETS)?)?)?;
-                }
-                RowKind::NearestNeighbour { .. } => {
-                    let fit = neighbours.as_ref().map_err(|e| anyhow::anyhow!("{e}"))?;
-                    let skip = fit.train_index.get(&info.clip_id).copied();
-                    neighbour_left_out += usize::from(skip.is_some());
-                    // Clipped to the image, as the constant-velocity baseline is.
-                    let pts = fit
-                        .baseline
-                        .predict_excluding(history_norm, skip)?
-                        .into_iter()
-                        .map(|p| [p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)])
-                        .collect();
-                    set_points(&mut r, pts);
-                }
-                RowKind::ConstantVelocity | RowKind::CopyLast => {
-                    let px = if row.kind == RowKind::CopyLast {
-                        copy_last(history_px, TARGETS)
-                    } else {
-                        constant_velocity(history_px, TARGETS, (w, h))
-                    };
-                    r.points_norm = Some(px.iter().map(|p| [p[0] / w as f64, p[1] / h as f64]).collect());
-                    r.points_px = Some(px);
-                }
-                RowKind::LastFrame => {
-                    r.frames = vec![crate::files::absolute(&info.anchor_frames[HISTORY - 1]); TARGETS];
-                    (r.psnr, r.ssim, r.lpips) = scorer.score(&[&last_frame; TARGETS])?;
-                }
-                RowKind::DecodedLast => {
-                    let img =
-                        ImageF32::from_tensor(&model.decode(&history.narrow_steps(HISTORY - 1, 1)?)?.get(0)?.get(0)?)?;
-                    let rel = format!("{clip_dir}/{}.png", row.kind.key());
-                    to_rgb(&img)
-                        .save(out_dir.join(&rel))
-                        .with_context(|| format!("cannot write {rel}"))?;
-                    r.frames = vec![rel; TARGETS];
-                    let scored = scorer.at_truth_size(&img)?;
-                    (r.psnr, r.ssim, r.lpips) = scorer.score(&[&scored; TARGETS])?;
+            if let Some((psnr, ssim, lpips)) = scorer.score_frames(&pred.frames, &clip.last_frame)? {
+                (r.psnr, r.ssim, r.lpips) = (psnr, ssim, lpips);
+            }
+            if let Some((norm, px)) = pred.points {
+                (r.points_norm, r.points_px) = (Some(norm), Some(px));
+            }
+            if want_figure {
+                if let (RowKind::Model(_), Frames::Steps(f)) = (row.kind, pred.frames) {
+                    fig_preds.push((row.kind, Some(f)));
                 }
             }
             results.push(Some(r));
         }
-        if want_figure {
-            figures.push(FigureClip {
-                clip: clips.len(),
-                truth: model_res[HISTORY..].to_vec(),
-                preds: fig_preds,
-            });
-        }
+        let (history_px, truth_px) = info.points_px.split_at(HISTORY);
+        let norm = info.points_norm();
+        let (history_norm, truth_norm) = norm.split_at(HISTORY);
         clips.push(ClipResult {
             index: i,
             clip_id: info.clip_id.clone(),
             difficulty: info.difficulty.clone(),
-            original_size: (w, h),
+            original_size: info.original_size,
             history_norm: history_norm.to_vec(),
             history_px: history_px.to_vec(),
             truth_norm: truth_norm.to_vec(),
@@ -440,6 +143,13 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
             anchor_frames: info.anchor_frames.clone(),
             rows: results,
         });
+        if want_figure {
+            figures.push(FigureClip {
+                clip: clips.len() - 1,
+                truth: clip.model_res[HISTORY..].to_vec(),
+                preds: fig_preds,
+            });
+        }
         if let Some(b) = &bar {
             b.inc(1);
         }
@@ -463,6 +173,204 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
         neighbour_train_clips: neighbours.as_ref().ok().map(|f| f.baseline.len()),
         neighbour_left_out,
         wall_s: start.elapsed().as_secs_f64(),
+    })
+}
+
+/// The bundle with the evaluation's frame-composition overrides, checked against the protocol.
+fn load_for_eval(args: &EvalSettings, device: &Device) -> Result<WorldModel> {
+    let mut model = WorldModel::load(&args.weights, None, device)
+        .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
+    if let Some(c) = args.composition {
+        model.cfg.decoder.composition = c;
+    }
+    if let Some(b) = args.composition_deadband {
+        ensure!(
+            b.is_finite() && b >= 0.0,
+            "--composition-deadband must be a finite number >= 0, got {b}"
+        );
+        model.cfg.decoder.composition_deadband = b;
+    }
+    let r = &model.cfg.rollout;
+    ensure!(
+        r.history == HISTORY && r.horizon >= TARGETS && TARGETS.is_multiple_of(r.chunk),
+        "the protocol needs history {HISTORY} and {TARGETS} predicted steps; the model has history {}, chunk {}, \
+         horizon {}",
+        r.history,
+        r.chunk,
+        r.horizon
+    );
+    Ok(model)
+}
+
+/// One clip, ready for every row: its latents, its truth frames at model and scoring resolution.
+struct ClipInputs {
+    sample: crate::data::ClipSample,
+    /// The encoded history (steps 1-5).
+    history: LatentState,
+    /// Every step's true latents and points (history, then anchors 6-20), for the diagnosis rows.
+    truth_state: Option<LatentState>,
+    /// All 20 anchor frames at model resolution.
+    model_res: Vec<ImageF32>,
+    /// [1, 3, size, size]: what a forecast's frames are composed onto (`FrameComposition`).
+    last_model_frame: Tensor,
+    /// Anchors 6-20 at the scoring resolution.
+    truth: Vec<ImageF32>,
+    /// Anchor 5 at the scoring resolution.
+    last_frame: ImageF32,
+}
+
+impl ClipInputs {
+    fn load(
+        model: &WorldModel,
+        ds: &Dataset,
+        cache: Option<&LatentCache>,
+        i: usize,
+        with_truth: bool,
+        score_at: ScoreAt,
+    ) -> Result<Self> {
+        let sample = ds.get(i)?;
+        let cached = cache.map(|c| c.get(i)).transpose()?;
+        let history = match &cached {
+            Some(cc) => LatentState {
+                mid: cc.mid.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                last: cc.last.narrow(0, 0, HISTORY)?.unsqueeze(0)?,
+                points: sample.history_points()?.unsqueeze(0)?,
+            },
+            None => model.encode_history(
+                &sample.history_frames()?.unsqueeze(0)?,
+                &sample.history_points()?.unsqueeze(0)?,
+            )?,
+        };
+        let truth_state = if with_truth {
+            Some(match &cached {
+                Some(cc) => LatentState {
+                    mid: cc.mid.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                    last: cc.last.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                    points: sample.points_norm.narrow(0, 0, HISTORY + TARGETS)?.unsqueeze(0)?,
+                },
+                None => encode_truth(model, &sample, &history)?,
+            })
+        } else {
+            None
+        };
+        let model_res = tensor_to_images(&sample.frames)?;
+        let last_model_frame = sample.frames.narrow(0, HISTORY - 1, 1)?;
+        let info = &sample.info;
+        let (truth, last_frame) = match score_at {
+            ScoreAt::Model => (model_res[HISTORY..].to_vec(), model_res[HISTORY - 1].clone()),
+            ScoreAt::Original => (
+                info.anchor_frames[HISTORY..]
+                    .iter()
+                    .map(|p| load_original(p))
+                    .collect::<Result<Vec<_>>>()?,
+                load_original(&info.anchor_frames[HISTORY - 1])?,
+            ),
+        };
+        Ok(Self {
+            sample,
+            history,
+            truth_state,
+            model_res,
+            last_model_frame,
+            truth,
+            last_frame,
+        })
+    }
+
+    fn truth_state(&self) -> Result<&LatentState> {
+        self.truth_state
+            .as_ref()
+            .context("the diagnosis rows need the true latents")
+    }
+}
+
+/// What one row predicts for one clip, before it is written and scored.
+struct Prediction {
+    /// Normalised points and the same in original pixels, for the trajectory rows.
+    points: Option<(Vec<Point>, Vec<Point>)>,
+    frames: Frames,
+    /// The nearest-neighbour row left the clip's own train entry out of its neighbours.
+    left_out: bool,
+}
+
+impl Prediction {
+    fn new(points: Option<(Vec<Point>, Vec<Point>)>, frames: Frames) -> Self {
+        Self {
+            points,
+            frames,
+            left_out: false,
+        }
+    }
+}
+
+/// Row `kind`'s prediction for `clip`.
+fn predict(
+    kind: RowKind,
+    model: &WorldModel,
+    clip: &ClipInputs,
+    neighbours: &std::result::Result<NeighbourFit, String>,
+) -> Result<Prediction> {
+    let info = &clip.sample.info;
+    let (w, h) = info.original_size;
+    let with_px = |norm: Vec<Point>| {
+        let px = to_px(&norm, w, h);
+        Some((norm, px))
+    };
+    let model_frames = |pred: &LatentState| -> Result<Frames> {
+        let rendered = model.render(pred, &clip.history, &clip.last_model_frame)?;
+        Ok(Frames::Steps(tensor_to_images(&rendered.get(0)?)?))
+    };
+    let history_px = &info.points_px[..HISTORY];
+    Ok(match kind {
+        RowKind::Model(mode) => {
+            let pred = model.rollout(&clip.history, mode, TARGETS)?;
+            Prediction::new(with_px(state_points(&pred)?), model_frames(&pred)?)
+        }
+        RowKind::Feedback(feed) => {
+            let pred = rollout_with_feedback(
+                model.predictor(RolloutMode::Chunked)?,
+                &model.cfg.rollout,
+                clip.truth_state()?,
+                TARGETS,
+                feed,
+            )?;
+            Prediction::new(with_px(state_points(&pred)?), model_frames(&pred)?)
+        }
+        RowKind::DecoderCeiling => {
+            let decoded = model.decode(&clip.truth_state()?.narrow_steps(HISTORY, TARGETS)?)?;
+            Prediction::new(None, Frames::Steps(tensor_to_images(&decoded.get(0)?)?))
+        }
+        RowKind::NearestNeighbour { .. } => {
+            let fit = neighbours.as_ref().map_err(|e| anyhow::anyhow!("{e}"))?;
+            let skip = fit.train_index.get(&info.clip_id).copied();
+            let history_norm = &info.points_norm()[..HISTORY];
+            // Clipped to the image, as the constant-velocity baseline is.
+            let pts = fit
+                .baseline
+                .predict_excluding(history_norm, skip)?
+                .into_iter()
+                .map(|p| [p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)])
+                .collect();
+            Prediction {
+                left_out: skip.is_some(),
+                ..Prediction::new(with_px(pts), Frames::None)
+            }
+        }
+        RowKind::ConstantVelocity | RowKind::CopyLast => {
+            // Rules in pixels, as the benchmark states them.
+            let px = if kind == RowKind::CopyLast {
+                copy_last(history_px, TARGETS)
+            } else {
+                constant_velocity(history_px, TARGETS, (w, h))
+            };
+            let norm = px.iter().map(|p| [p[0] / w as f64, p[1] / h as f64]).collect();
+            Prediction::new(Some((norm, px)), Frames::None)
+        }
+        RowKind::LastFrame => Prediction::new(None, Frames::LastObserved),
+        RowKind::DecodedLast => {
+            let decoded = model.decode(&clip.history.narrow_steps(HISTORY - 1, 1)?)?;
+            Prediction::new(None, Frames::Held(ImageF32::from_tensor(&decoded.get(0)?.get(0)?)?))
+        }
     })
 }
 
@@ -613,6 +521,23 @@ impl Scorer<'_> {
         }
     }
 
+    /// The scores of a row's frames (None for a trajectory-only row); `last_frame` is anchor 5 at the
+    /// scoring resolution.
+    fn score_frames(&self, frames: &Frames, last_frame: &ImageF32) -> Result<Option<Scores>> {
+        Ok(match frames {
+            Frames::None => None,
+            Frames::Steps(f) => {
+                let scored: Vec<ImageF32> = f.iter().map(|x| self.at_truth_size(x)).collect::<Result<_>>()?;
+                Some(self.score(&scored.iter().collect::<Vec<_>>())?)
+            }
+            Frames::Held(img) => {
+                let scored = self.at_truth_size(img)?;
+                Some(self.score(&[&scored; TARGETS])?)
+            }
+            Frames::LastObserved => Some(self.score(&[last_frame; TARGETS])?),
+        })
+    }
+
     /// PSNR, SSIM and LPIPS of each predicted step against its truth frame.
     fn score(&self, preds: &[&ImageF32]) -> Result<Scores> {
         let mut p = Vec::with_capacity(preds.len());
@@ -652,16 +577,6 @@ pub fn load_original(path: &Path) -> Result<ImageF32> {
         }
     }
     ImageF32::new(data, 3, h, w)
-}
-
-/// A planar [0, 1] image as 8-bit RGB (rounded).
-pub(crate) fn to_rgb(img: &ImageF32) -> image::RgbImage {
-    let (w, h) = (img.width, img.height);
-    image::RgbImage::from_fn(w as u32, h as u32, |x, y| {
-        let i = y as usize * w + x as usize;
-        let v = |c: usize| (img.data[c * w * h + i].clamp(0.0, 1.0) * 255.0).round() as u8;
-        image::Rgb([v(0), v(1), v(2)])
-    })
 }
 
 /// A clip id usable as a directory name ('/' and '\' become '_').

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, ensure, Context, Result};
 use serde::{Deserialize, Serialize};
 
-use super::run::Evaluation;
+use super::results::Evaluation;
 use super::settings::EvalSettings;
 pub use super::settings::Shard;
 

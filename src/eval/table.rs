@@ -2,7 +2,7 @@
 
 use anyhow::Result;
 
-use super::run::{ClipResult, ClipRow, Evaluation, RowKind, LPIPS_UNAVAILABLE};
+use super::results::{ClipResult, ClipRow, Evaluation, RowKind, LPIPS_UNAVAILABLE};
 use super::trajectory_metrics::{ade, discrete_frechet, fde, hausdorff, path_length_error, Point, Span};
 use super::{HORIZONS, SEGMENTS};
 use crate::eval::baselines::NeighbourBaseline;

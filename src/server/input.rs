@@ -8,7 +8,7 @@ use axum::extract::multipart::{Multipart, MultipartError};
 use base64::Engine;
 use serde::Deserialize;
 
-use super::error::ApiError;
+use super::error::ForecastError;
 use crate::model::config::RolloutConfig;
 use crate::model::RolloutMode;
 
@@ -110,12 +110,12 @@ struct JsonRequest {
     output_size: Option<OutputSize>,
 }
 
-pub(crate) fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, ApiError> {
+pub(crate) fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, ForecastError> {
     if body.iter().all(u8::is_ascii_whitespace) {
-        return Err(ApiError::empty("request body is empty"));
+        return Err(ForecastError::Empty("request body is empty".into()));
     }
     let req: JsonRequest =
-        serde_json::from_slice(body).map_err(|e| ApiError::validation(format!("invalid JSON request: {e}")))?;
+        serde_json::from_slice(body).map_err(|e| ForecastError::Invalid(format!("invalid JSON request: {e}")))?;
     let frames = req
         .frames
         .iter()
@@ -124,14 +124,14 @@ pub(crate) fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, Ap
             let s = s.split_once("base64,").map(|(_, b)| b).unwrap_or(s);
             base64::engine::general_purpose::STANDARD
                 .decode(s.trim())
-                .map_err(|e| ApiError::validation(format!("frames[{i}] is not valid base64: {e}")))
+                .map_err(|e| ForecastError::Invalid(format!("frames[{i}] is not valid base64: {e}")))
         })
         .collect::<Result<Vec<_>, _>>()?;
     let horizon = match req.horizon {
         None => None,
         Some(v) => Some(
             v.as_u64()
-                .ok_or_else(|| ApiError::validation(format!("horizon must be a whole number, got {v}")))?
+                .ok_or_else(|| ForecastError::Invalid(format!("horizon must be a whole number, got {v}")))?
                 as usize,
         ),
     };
@@ -143,18 +143,15 @@ pub(crate) fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, Ap
     })
 }
 
-fn multipart_error(e: MultipartError) -> ApiError {
+fn multipart_error(e: MultipartError) -> ForecastError {
     if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
-        ApiError {
-            message: format!("request body too large: {e}"),
-            ..ApiError::payload_too_large(0)
-        }
+        ForecastError::BodyTooLarge(format!("request body too large: {e}"))
     } else {
-        ApiError::bad_request(format!("malformed multipart body: {}", e.body_text()))
+        ForecastError::Malformed(format!("malformed multipart body: {}", e.body_text()))
     }
 }
 
-pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawRequest, ApiError> {
+pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Result<RawRequest, ForecastError> {
     let mut frames = Vec::new();
     let (mut points, mut mode, mut horizon, mut return_frames, mut output_size) = (None, None, None, None, None);
     let mut any = false;
@@ -164,14 +161,14 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
         let name = field.name().unwrap_or("").to_string();
         // One value per option field: a repeated one would silently be last-wins.
         if !matches!(name.as_str(), "frame" | "frames") && !seen.insert(name.clone()) {
-            return Err(ApiError::validation(format!(
+            return Err(ForecastError::Invalid(format!(
                 "multipart field '{name}' is given more than once"
             )));
         }
         let data = field.bytes().await.map_err(multipart_error)?;
         let text = || {
             String::from_utf8(data.to_vec())
-                .map_err(|_| ApiError::validation(format!("field '{name}' is not UTF-8 text")))
+                .map_err(|_| ForecastError::Invalid(format!("field '{name}' is not UTF-8 text")))
         };
         match name.as_str() {
             "frame" | "frames" => frames.push(data.to_vec()),
@@ -180,7 +177,7 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
             "horizon" => {
                 let t = text()?;
                 horizon = Some(t.trim().parse::<usize>().map_err(|_| {
-                    ApiError::validation(format!("horizon must be a whole number, got '{}'", clipped(&t)))
+                    ForecastError::Invalid(format!("horizon must be a whole number, got '{}'", clipped(&t)))
                 })?);
             }
             "return_frames" => {
@@ -189,7 +186,7 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
                     "true" | "1" => true,
                     "false" | "0" => false,
                     _ => {
-                        return Err(ApiError::validation(format!(
+                        return Err(ForecastError::Invalid(format!(
                             "return_frames must be true or false, got '{}'",
                             clipped(&t)
                         )))
@@ -202,26 +199,26 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
                     "model" => OutputSize::Model,
                     "input" => OutputSize::Input,
                     _ => {
-                        return Err(ApiError::validation(format!(
+                        return Err(ForecastError::Invalid(format!(
                             "output_size must be 'model' or 'input', got '{}'",
                             clipped(&t)
                         )))
                     }
                 });
             }
-            other => return Err(ApiError::validation(format!("unknown multipart field '{other}'"))),
+            other => return Err(ForecastError::Invalid(format!("unknown multipart field '{other}'"))),
         }
     }
     if !any {
-        return Err(ApiError::empty("multipart body has no fields"));
+        return Err(ForecastError::Empty("multipart body has no fields".into()));
     }
-    let points = points.ok_or_else(|| ApiError::validation("missing field 'points'"))?;
+    let points = points.ok_or_else(|| ForecastError::Invalid("missing field 'points'".into()))?;
     let points: serde_json::Value = serde_json::from_str(&points).map_err(|e| {
         let lower = points.to_ascii_lowercase();
         if lower.contains("nan") || lower.contains("inf") {
-            ApiError::validation("points must be finite numbers (NaN and infinity are not allowed)")
+            ForecastError::Invalid("points must be finite numbers (NaN and infinity are not allowed)".into())
         } else {
-            ApiError::validation(format!("points is not valid JSON: {e}"))
+            ForecastError::Invalid(format!("points is not valid JSON: {e}"))
         }
     })?;
     let options = options(spec, mode.as_deref(), horizon, return_frames, output_size)?;
@@ -238,26 +235,26 @@ fn options(
     horizon: Option<usize>,
     return_frames: Option<bool>,
     output_size: Option<OutputSize>,
-) -> Result<ForecastOptions, ApiError> {
+) -> Result<ForecastOptions, ForecastError> {
     let available = || spec.modes.iter().map(|m| m.as_str()).collect::<Vec<_>>().join(", ");
     let mode = match mode {
         None => *spec
             .modes
             .first()
-            .ok_or_else(|| ApiError::backend("the model has no predictor"))?,
+            .ok_or_else(|| ForecastError::Model("the model has no predictor".into()))?,
         Some(m) => m
             .parse::<RolloutMode>()
-            .map_err(|e| ApiError::validation(e.to_string()))?,
+            .map_err(|e| ForecastError::Invalid(e.to_string()))?,
     };
     if !spec.modes.contains(&mode) {
-        return Err(ApiError::validation(format!(
+        return Err(ForecastError::Invalid(format!(
             "mode '{}' is not available: this model has {}",
             mode.as_str(),
             available()
         )));
     }
     let horizon = horizon.unwrap_or(spec.rollout.horizon);
-    spec.rollout.check_horizon(horizon).map_err(ApiError::validation)?;
+    spec.rollout.check_horizon(horizon).map_err(ForecastError::Invalid)?;
     Ok(ForecastOptions {
         mode,
         horizon,
@@ -266,11 +263,11 @@ fn options(
     })
 }
 
-fn parse_points(v: &serde_json::Value, history: usize) -> Result<Vec<[f64; 2]>, ApiError> {
-    let shape_err = || ApiError::validation(format!("points must be {history} pairs [x, y] in input pixels"));
+fn parse_points(v: &serde_json::Value, history: usize) -> Result<Vec<[f64; 2]>, ForecastError> {
+    let shape_err = || ForecastError::Invalid(format!("points must be {history} pairs [x, y] in input pixels"));
     let arr = v.as_array().ok_or_else(shape_err)?;
     if arr.len() != history {
-        return Err(ApiError::validation(format!(
+        return Err(ForecastError::Invalid(format!(
             "expected {history} points, got {}",
             arr.len()
         )));
@@ -282,7 +279,7 @@ fn parse_points(v: &serde_json::Value, history: usize) -> Result<Vec<[f64; 2]>, 
             let num = |j: usize| {
                 xy[j]
                     .as_f64()
-                    .ok_or_else(|| ApiError::validation(format!("points[{i}][{j}] is not a number: {}", xy[j])))
+                    .ok_or_else(|| ForecastError::Invalid(format!("points[{i}][{j}] is not a number: {}", xy[j])))
             };
             Ok([num(0)?, num(1)?])
         })
@@ -309,14 +306,14 @@ fn clipped(t: &str) -> String {
 }
 
 /// Decodes, checks and resizes the frames; checks and normalises the points.
-pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiError> {
+pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ForecastError> {
     let RawRequest {
         frames,
         points,
         options,
     } = raw;
     if frames.len() != spec.rollout.history {
-        return Err(ApiError::validation(format!(
+        return Err(ForecastError::Invalid(format!(
             "expected {} frames, got {}",
             spec.rollout.history,
             frames.len()
@@ -327,24 +324,24 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
     // from the header: nothing is decoded for a request that will be refused.
     for (i, bytes) in frames.iter().enumerate() {
         if bytes.is_empty() {
-            return Err(ApiError::validation(format!("frame {i} is empty")));
+            return Err(ForecastError::Invalid(format!("frame {i} is empty")));
         }
         let (w, h) = crate::data::frame_file::check_complete(bytes)
-            .map_err(|e| ApiError::validation(format!("frame {i}: {e}")))?;
+            .map_err(|e| ForecastError::Invalid(format!("frame {i}: {e}")))?;
         let pixels = w as u64 * h as u64;
         if pixels > spec.max_frame_pixels {
-            return Err(ApiError::frame_too_large(format!(
+            return Err(ForecastError::FrameTooLarge(format!(
                 "frame {i} is {w}x{h} = {pixels} pixels, over the limit of {} pixels (--max-frame-pixels)",
                 spec.max_frame_pixels
             )));
         }
         if w < MIN_FRAME_SIDE || h < MIN_FRAME_SIDE {
-            return Err(ApiError::validation(format!(
+            return Err(ForecastError::Invalid(format!(
                 "frame {i} is {w}x{h}; frames must be at least {MIN_FRAME_SIDE} pixels on each side"
             )));
         }
         if options.output_size == OutputSize::Input && pixels > spec.max_output_pixels {
-            return Err(ApiError::validation(format!(
+            return Err(ForecastError::Invalid(format!(
                 "output_size=input would return frames of {w}x{h} = {pixels} pixels, over the limit of {} \
                  (--max-output-pixels); ask for output_size=model",
                 spec.max_output_pixels
@@ -355,12 +352,12 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
     for (i, bytes) in frames.iter().enumerate() {
         // Checked whole above; only the decode is left.
         let img = image::load_from_memory(bytes)
-            .map_err(|e| ApiError::validation(format!("frame {i}: cannot be decoded: {e}")))?;
+            .map_err(|e| ForecastError::Invalid(format!("frame {i}: cannot be decoded: {e}")))?;
         images.push(img.to_rgb8());
     }
     let (w, h) = images[0].dimensions();
     if let Some((i, img)) = images.iter().enumerate().find(|(_, img)| img.dimensions() != (w, h)) {
-        return Err(ApiError::validation(format!(
+        return Err(ForecastError::Invalid(format!(
             "frames differ in size: frame 0 is {w}x{h}, frame {i} is {}x{}",
             img.width(),
             img.height()
@@ -369,10 +366,10 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, ApiErro
     let mut norm = Vec::with_capacity(points.len());
     for (i, [x, y]) in points.iter().copied().enumerate() {
         if !x.is_finite() || !y.is_finite() {
-            return Err(ApiError::validation(format!("points[{i}] is not finite")));
+            return Err(ForecastError::Invalid(format!("points[{i}] is not finite")));
         }
         if x < 0.0 || y < 0.0 || x > w as f64 || y > h as f64 {
-            return Err(ApiError::validation(format!(
+            return Err(ForecastError::Invalid(format!(
                 "points[{i}] = [{}, {}] lies outside the {w}x{h} frame",
                 shown(x),
                 shown(y)

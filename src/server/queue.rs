@@ -9,7 +9,7 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{mpsc, oneshot};
 
-use super::error::ApiError;
+use super::error::ForecastError;
 use super::input::ForecastInput;
 use super::worker::{Batch, ForecastOutput, Job};
 
@@ -35,7 +35,7 @@ impl Queue {
     pub(crate) fn submit(
         &self,
         input: ForecastInput,
-    ) -> Result<oneshot::Receiver<Result<ForecastOutput, ApiError>>, ApiError> {
+    ) -> Result<oneshot::Receiver<Result<ForecastOutput, ForecastError>>, ForecastError> {
         let (reply, rx) = oneshot::channel();
         match self.tx.try_send(Job {
             input,
@@ -46,8 +46,8 @@ impl Queue {
                 metrics::gauge!("surgwam_queue_depth").set(self.depth() as f64);
                 Ok(rx)
             }
-            Err(mpsc::error::TrySendError::Full(_)) => Err(ApiError::overloaded(1)),
-            Err(mpsc::error::TrySendError::Closed(_)) => Err(ApiError::unhealthy("the model worker has stopped")),
+            Err(mpsc::error::TrySendError::Full(_)) => Err(ForecastError::Overloaded),
+            Err(mpsc::error::TrySendError::Closed(_)) => Err(ForecastError::WorkerStopped),
         }
     }
 }

@@ -11,7 +11,7 @@ use std::time::Instant;
 use candle_core::Tensor;
 use tokio::sync::{mpsc, oneshot};
 
-use super::error::ApiError;
+use super::error::ForecastError;
 use super::input::ForecastInput;
 use crate::model::step_cache::{StepCache, StepCounts};
 use crate::model::weights::first_non_finite;
@@ -42,7 +42,7 @@ pub struct ForecastOutput {
 
 pub(crate) struct Job {
     pub(crate) input: ForecastInput,
-    pub(crate) reply: oneshot::Sender<Result<ForecastOutput, ApiError>>,
+    pub(crate) reply: oneshot::Sender<Result<ForecastOutput, ForecastError>>,
     pub(crate) enqueued: Instant,
 }
 
@@ -69,10 +69,10 @@ pub(crate) fn spawn(
             let result = match result {
                 Ok(Ok(outs)) => Ok(outs),
                 Ok(Err(e)) => Err(match e.downcast_ref::<NonFiniteOutput>() {
-                    Some(n) => ApiError::non_finite_output(n.to_string()),
-                    None => ApiError::backend(format!("model failed: {e:#}")),
+                    Some(n) => ForecastError::NonFinite(n.to_string()),
+                    None => ForecastError::Model(format!("model failed: {e:#}")),
                 }),
-                Err(_) => Err(ApiError::backend("model panicked on this batch")),
+                Err(_) => Err(ForecastError::Model("model panicked on this batch".into())),
             };
             let n = batch.len();
             match result {
@@ -84,7 +84,7 @@ pub(crate) fn spawn(
                     }
                 }
                 Err(e) => {
-                    tracing::error!(error = %e.message, batch = n, "batch failed");
+                    tracing::error!(error = %e, batch = n, "batch failed");
                     for job in batch {
                         let _ = job.reply.send(Err(e.clone()));
                     }

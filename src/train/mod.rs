@@ -9,6 +9,7 @@ pub mod interrupt;
 pub(crate) mod losses;
 pub(crate) mod objective;
 pub(crate) mod schedule;
+pub(crate) mod task;
 pub(crate) mod trainer;
 pub(crate) mod validate;
 

@@ -10,16 +10,15 @@ use candle_nn::VarMap;
 use serde::Serialize;
 
 use super::adamw::AdamW;
-use super::batch;
 use super::checkpoint::{self, TrainState};
 use super::config::{Stage, TrainConfig};
-use super::objective::{self, LossTerms, Truth};
+use super::objective::LossTerms;
 use super::schedule;
-use super::validate::{self, Validation};
-use crate::data::{Dataset, FrameCache, LatentCache, Split};
+use super::task::{PredictorTask, ReconstructionTask, StageTask};
+use super::validate::Validation;
+use crate::data::{Dataset, Split};
 use crate::files::write_atomic;
 use crate::model::init::seeded_var_builder;
-use crate::model::state::LatentState;
 use crate::model::weights::first_non_finite;
 use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
 use crate::rng::Rng;
@@ -317,9 +316,6 @@ fn limit(n: usize, max: usize) -> usize {
     }
 }
 
-/// Anchor steps reconstructed per clip in the autoencoder and decoder stages.
-const RECON_STEPS: usize = 4;
-
 /// Trains one stage: resumes or starts, runs the epochs, and writes the trained component to the bundle.
 pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     let device = args.device.clone();
@@ -334,7 +330,6 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     // Model and what this stage trains.
     let Setup { model, predictor, vars } = setup(cfg, args, &device)?;
     let mcfg = model.cfg.clone();
-    let history = mcfg.rollout.history;
     let mut opt = AdamW::new(&vars, cfg.optim.clone())?;
     let mut state = TrainState {
         epoch: 0,
@@ -422,28 +417,17 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         "the train and val splits of {} must hold clips",
         root.display()
     );
-    let image_losses =
-        cfg.stage != Stage::Predictor || cfg.loss.rgb != 0.0 || cfg.loss.sobel != 0.0 || cfg.loss.temporal_diff != 0.0;
-    // Frames stream from a file beside the latent cache, decoded once (bounded memory).
-    let train_frames = if image_losses {
-        Some(FrameCache::open_or_build(&cfg.data.cache, &train_ds, n_train)?)
-    } else {
-        None
-    };
-    let val_frames = FrameCache::open_or_build(&cfg.data.cache, &val_ds, n_val)?;
-    let caches = match cfg.stage {
+    // What the stage computes, over its data (caches opened or built here).
+    let task: Box<dyn StageTask + '_> = match cfg.stage {
         Stage::Predictor => {
-            let hash = model
-                .encoder_sha256()
-                .context("the encoder's weights hash is unknown")?
-                .to_string();
-            let cache_root = &cfg.data.cache;
-            Some((
-                LatentCache::open_or_build(cache_root, &train_ds, &model, &hash, &device)?,
-                LatentCache::open_or_build(cache_root, &val_ds, &model, &hash, &device)?,
-            ))
+            let predictor = predictor.context("the predictor stage builds a predictor")?;
+            Box::new(PredictorTask::open(
+                model, predictor, cfg, &train_ds, n_train, &val_ds, n_val, &device,
+            )?)
         }
-        _ => None,
+        Stage::Autoencoder | Stage::Decoder => Box::new(ReconstructionTask::open(
+            model, cfg, &train_ds, n_train, &val_ds, n_val, &device,
+        )?),
     };
 
     let steps_per_epoch = n_train.div_ceil(cfg.batch_size);
@@ -492,38 +476,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
                 break;
             }
             lr = schedule::learning_rate_at_step(cfg.optim.lr, epoch, step, steps_per_epoch, &cfg.schedule);
-            let (loss, terms) = match (&predictor, &caches) {
-                (Some(p), Some((train_cache, _))) => {
-                    let (mid, last) = batch::latents(train_cache, clips)?;
-                    let points = match &train_frames {
-                        Some(b) => b.points(clips, &device)?,
-                        None => Tensor::stack(
-                            &clips
-                                .iter()
-                                .map(|&c| train_cache.get(c).map(|x| x.points_norm))
-                                .collect::<anyhow::Result<Vec<_>>>()?,
-                            0,
-                        )?,
-                    };
-                    let truth = Truth {
-                        state: LatentState { mid, last, points },
-                        frames: train_frames.as_ref().map(|b| b.frames(clips, &device)).transpose()?,
-                    };
-                    let feed = objective::TrainFeedback::at(rho, &cfg.sampling);
-                    let pred = objective::training_rollout(p, history, &truth.state, &feed, &mut rng)?;
-                    let l = objective::predictor_loss(&model, &pred, &truth, history, &cfg.loss, &mut rng)?;
-                    (l.total, l.terms)
-                }
-                _ => {
-                    let frames = train_frames
-                        .as_ref()
-                        .context("frames are loaded for this stage")?
-                        .frames(clips, &device)?;
-                    let total = frames.dim(1)?;
-                    let steps: Vec<usize> = (0..RECON_STEPS).map(|_| rng.below(total)).collect();
-                    objective::reconstruction_loss(&model, &frames, &steps, cfg)?
-                }
-            };
+            let (loss, terms) = task.loss(clips, rho, &mut rng)?;
             if !terms.total.is_finite() {
                 bail!(
                     "the loss became {} at epoch {} step {}; stopping. The last good checkpoint is {}",
@@ -558,12 +511,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         state.rng_state = rng.state();
 
         let val_started = Instant::now();
-        let val = match (&predictor, &caches) {
-            (Some(p), Some((_, val_cache))) => {
-                validate::validate_predictor(&model, p, val_cache, &val_frames, n_val, cfg)?
-            }
-            _ => validate::validate_reconstruction(&model, &val_frames, cfg)?,
-        };
+        let val = task.validate()?;
         // Never save what diverged: a NaN score would be stored as "best" null, and NaN or huge
         // weights would be resumed from.
         if !val.score.is_finite() {

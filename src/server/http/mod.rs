@@ -15,13 +15,16 @@ use metrics_exporter_prometheus::PrometheusHandle;
 use serde::Serialize;
 use tower_http::catch_panic::CatchPanicLayer;
 
-use super::error::ApiError;
+mod error;
+pub(crate) use error::ApiError;
+
+use super::error::ForecastError;
 use super::input::{self, InputSpec};
 use super::output::{self, ModelIdentity};
 use super::queue::Queue;
 
 /// The OpenAPI document, the same file as openapi.yaml at the repository root.
-pub(crate) const OPENAPI_YAML: &str = include_str!("../../openapi.yaml");
+pub(crate) const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
 
 /// (method, path) of every route; tests hold openapi.yaml to this list.
 pub const ROUTES: [(&str, &str); 5] = [
@@ -183,13 +186,18 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<axum
         return Err(ApiError::payload_too_large(limit));
     }
     axum::body::to_bytes(body, limit).await.map_err(|e| {
-        let text = format!("{e:#}");
-        if text.contains("length limit") {
-            ApiError::payload_too_large(limit)
+        if is_length_limit(&e) {
+            ApiError::from(ForecastError::body_over(limit))
         } else {
-            ApiError::bad_request(format!("could not read the request body: {text}"))
+            ApiError::bad_request(format!("could not read the request body: {e:#}"))
         }
     })
+}
+
+/// Whether reading a body stopped at the byte limit: the limiter's own error type, anywhere in the
+/// chain, rather than the wording of its message.
+fn is_length_limit(e: &(dyn std::error::Error + 'static)) -> bool {
+    std::iter::successors(Some(e), |e| e.source()).any(|e| e.is::<http_body_util::LengthLimitError>())
 }
 
 async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
@@ -298,4 +306,33 @@ async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) ->
     }
     headers.insert("x-batch-size", HeaderValue::from(out.batch_size));
     Ok(res)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn a_body_over_the_limit_is_told_by_its_error_type() {
+        let over = axum::body::to_bytes(Body::from(vec![0u8; 10]), 5).await.unwrap_err();
+        assert!(is_length_limit(&over), "{over:#}");
+        let broken = Body::from_stream(futures_stream());
+        let other = axum::body::to_bytes(broken, 1 << 20).await.unwrap_err();
+        assert!(!is_length_limit(&other), "{other:#}");
+    }
+
+    /// A body stream that fails with an I/O error (not a limit).
+    fn futures_stream() -> impl futures_core::Stream<Item = Result<axum::body::Bytes, std::io::Error>> + Send {
+        struct Failing;
+        impl futures_core::Stream for Failing {
+            type Item = Result<axum::body::Bytes, std::io::Error>;
+            fn poll_next(
+                self: std::pin::Pin<&mut Self>,
+                _: &mut std::task::Context<'_>,
+            ) -> std::task::Poll<Option<Self::Item>> {
+                std::task::Poll::Ready(Some(Err(std::io::Error::other("connection reset"))))
+            }
+        }
+        Failing
+    }
 }

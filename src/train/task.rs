@@ -1,0 +1,181 @@
+//! What each stage computes: a type per objective with the loss of one optimiser step and a
+//! validation pass, so that the loop in `trainer` is the same for every stage.
+//!
+//! The predictor stage learns from cached latents (and frames, for its image losses); the
+//! autoencoder and decoder stages both reconstruct frames (which variables move is decided when the
+//! stage's model is built, not here).
+
+use anyhow::Context;
+use candle_core::{Device, Tensor};
+
+use super::batch;
+use super::config::TrainConfig;
+use super::objective::{self, LossTerms, Truth};
+use super::validate::{self, Validation};
+use crate::data::{Dataset, FrameCache, LatentCache};
+use crate::model::state::LatentState;
+use crate::model::{Predictor, WorldModel};
+use crate::rng::Rng;
+
+/// Anchor steps reconstructed per clip in the autoencoder and decoder stages.
+const RECON_STEPS: usize = 4;
+
+/// One stage's objective over its data.
+pub(crate) trait StageTask {
+    /// The loss of one optimiser step on train clips `clips`, at scheduled-sampling probability `rho`;
+    /// draws from `rng` (sampling, decoded steps), so a resumed run repeats them exactly.
+    fn loss(&self, clips: &[usize], rho: f64, rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)>;
+    /// The validation pass whose score picks the best epoch.
+    fn validate(&self) -> anyhow::Result<Validation>;
+}
+
+/// The frames of the first `n_train` train clips, when some loss reads them, and of the first `n_val`
+/// val clips (validation always decodes), streamed from files beside the latent cache.
+fn frame_caches(
+    cfg: &TrainConfig,
+    train: &Dataset,
+    n_train: usize,
+    val: &Dataset,
+    n_val: usize,
+    image_losses: bool,
+) -> anyhow::Result<(Option<FrameCache>, FrameCache)> {
+    let train_frames = if image_losses {
+        Some(FrameCache::open_or_build(&cfg.data.cache, train, n_train)?)
+    } else {
+        None
+    };
+    Ok((train_frames, FrameCache::open_or_build(&cfg.data.cache, val, n_val)?))
+}
+
+/// The predictor stage: the chunked or one-shot rollout against the true future, from cached latents.
+pub(crate) struct PredictorTask<'a> {
+    model: WorldModel,
+    predictor: Predictor,
+    train_cache: LatentCache,
+    val_cache: LatentCache,
+    /// Present when an image loss is on (`loss.rgb`, `sobel`, `temporal_diff`).
+    train_frames: Option<FrameCache>,
+    val_frames: FrameCache,
+    n_val: usize,
+    cfg: &'a TrainConfig,
+    device: Device,
+}
+
+impl<'a> PredictorTask<'a> {
+    /// Opens (or builds) the latent caches of both splits and the frame caches this stage reads.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn open(
+        model: WorldModel,
+        predictor: Predictor,
+        cfg: &'a TrainConfig,
+        train: &Dataset,
+        n_train: usize,
+        val: &Dataset,
+        n_val: usize,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let image_losses = cfg.loss.rgb != 0.0 || cfg.loss.sobel != 0.0 || cfg.loss.temporal_diff != 0.0;
+        let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, image_losses)?;
+        let hash = model
+            .encoder_sha256()
+            .context("the encoder's weights hash is unknown")?
+            .to_string();
+        let train_cache = LatentCache::open_or_build(&cfg.data.cache, train, &model, &hash, device)?;
+        let val_cache = LatentCache::open_or_build(&cfg.data.cache, val, &model, &hash, device)?;
+        Ok(Self {
+            model,
+            predictor,
+            train_cache,
+            val_cache,
+            train_frames,
+            val_frames,
+            n_val,
+            cfg,
+            device: device.clone(),
+        })
+    }
+}
+
+impl StageTask for PredictorTask<'_> {
+    fn loss(&self, clips: &[usize], rho: f64, rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
+        let (mid, last) = batch::latents(&self.train_cache, clips)?;
+        let points = match &self.train_frames {
+            Some(f) => f.points(clips, &self.device)?,
+            None => Tensor::stack(
+                &clips
+                    .iter()
+                    .map(|&c| self.train_cache.get(c).map(|x| x.points_norm))
+                    .collect::<anyhow::Result<Vec<_>>>()?,
+                0,
+            )?,
+        };
+        let truth = Truth {
+            state: LatentState { mid, last, points },
+            frames: self
+                .train_frames
+                .as_ref()
+                .map(|f| f.frames(clips, &self.device))
+                .transpose()?,
+        };
+        let history = self.model.cfg.rollout.history;
+        let feed = objective::TrainFeedback::at(rho, &self.cfg.sampling);
+        let pred = objective::training_rollout(&self.predictor, history, &truth.state, &feed, rng)?;
+        let l = objective::predictor_loss(&self.model, &pred, &truth, history, &self.cfg.loss, rng)?;
+        Ok((l.total, l.terms))
+    }
+
+    fn validate(&self) -> anyhow::Result<Validation> {
+        validate::validate_predictor(
+            &self.model,
+            &self.predictor,
+            &self.val_cache,
+            &self.val_frames,
+            self.n_val,
+            self.cfg,
+        )
+    }
+}
+
+/// The autoencoder and decoder stages: frames through the encoder and back through the decoder.
+pub(crate) struct ReconstructionTask<'a> {
+    model: WorldModel,
+    train_frames: FrameCache,
+    val_frames: FrameCache,
+    cfg: &'a TrainConfig,
+    device: Device,
+}
+
+impl<'a> ReconstructionTask<'a> {
+    /// Opens (or builds) the frame caches of both splits.
+    pub(crate) fn open(
+        model: WorldModel,
+        cfg: &'a TrainConfig,
+        train: &Dataset,
+        n_train: usize,
+        val: &Dataset,
+        n_val: usize,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, true)?;
+        Ok(Self {
+            model,
+            train_frames: train_frames.context("the reconstruction stages read frames")?,
+            val_frames,
+            cfg,
+            device: device.clone(),
+        })
+    }
+}
+
+impl StageTask for ReconstructionTask<'_> {
+    fn loss(&self, clips: &[usize], _rho: f64, rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
+        let frames = self.train_frames.frames(clips, &self.device)?;
+        let total = frames.dim(1)?;
+        let steps: Vec<usize> = (0..RECON_STEPS).map(|_| rng.below(total)).collect();
+        objective::reconstruction_loss(&self.model, &frames, &steps, self.cfg)
+    }
+
+    fn validate(&self) -> anyhow::Result<Validation> {
+        validate::validate_reconstruction(&self.model, &self.val_frames, self.cfg)
+    }
+}
