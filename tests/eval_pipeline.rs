@@ -6,16 +6,14 @@ mod common;
 use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 
-use clap::Parser;
 use serde_json::Value;
 use surgwam::data::layout::{HISTORY, TARGETS};
 use surgwam::data::synth::{self, SynthConfig};
 use surgwam::data::{Dataset, Split};
 use surgwam::eval::baselines::NeighbourBaseline;
-use surgwam::eval::cli::EvalArgs;
 use surgwam::eval::results::LPIPS_UNAVAILABLE;
-use surgwam::eval::run::{evaluate, fit_neighbours, load_original};
-use surgwam::eval::{outputs, table, ImageF32, SEGMENTS};
+use surgwam::eval::run::{fit_neighbours, load_original};
+use surgwam::eval::{outputs, ImageF32, SEGMENTS};
 use surgwam::model::{ModelConfig, RolloutMode, WorldModel};
 
 const LPIPS_FIXTURE: &str = "tests/fixtures/metrics/lpips_alex_random.safetensors";
@@ -109,11 +107,14 @@ fn eval_run_on(name: &str, data: &Path, bundle: &Path, extra: &[&str]) -> Run {
     argv.extend(["--weights".into(), bundle.display().to_string()]);
     argv.extend(["--out".into(), out.display().to_string()]);
     argv.extend(extra.iter().map(|s| s.to_string()));
-    let args = EvalArgs::try_parse_from(&argv).unwrap();
-    let eval = evaluate(&args.into(), &out, &candle_core::Device::Cpu).unwrap();
-    outputs::write_all(&eval, &out).unwrap();
-    let text = table::render_text(&eval);
-    println!("{text}\nwall time {:.2} s for {} clips", eval.wall_s, eval.clips.len());
+    let o = surgwam_cli(&argv);
+    assert!(
+        o.status.success(),
+        "surgwam {argv:?} failed:\n{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let text = String::from_utf8(o.stdout).unwrap();
+    println!("{text}\n{}", String::from_utf8_lossy(&o.stderr));
     let results = serde_json::from_str(&std::fs::read_to_string(out.join("results.json")).unwrap()).unwrap();
     Run { out, text, results }
 }
@@ -962,14 +963,9 @@ fn a_frame_cut_short_is_refused_by_data_check_and_eval() {
             "--out",
             out.to_str().unwrap(),
         ];
-        let err = evaluate(
-            &EvalArgs::try_parse_from(argv).unwrap().into(),
-            &out,
-            &candle_core::Device::Cpu,
-        )
-        .err()
-        .unwrap_or_else(|| panic!("{name}: eval ran on a cut frame"));
-        let msg = format!("{err:#}");
+        let o = surgwam_cli(&argv);
+        assert!(!o.status.success(), "{name}: eval ran on a cut frame");
+        let msg = String::from_utf8_lossy(&o.stderr);
         assert!(
             msg.contains(rel.to_str().unwrap()) && msg.contains("cut short"),
             "{name}: {msg}"
@@ -1068,7 +1064,8 @@ fn three_merged_shards_equal_a_single_run() {
 #[test]
 fn an_empty_shard_is_refused() {
     let f = fixture();
-    let args = EvalArgs::try_parse_from([
+    let out = f.root.join("shard-empty");
+    let o = surgwam_cli(&[
         "eval",
         "--data",
         f.data.to_str().unwrap(),
@@ -1081,15 +1078,22 @@ fn an_empty_shard_is_refused() {
         "--shard",
         "0/3",
         "--quiet",
-    ])
-    .unwrap();
-    let out = f.root.join("shard-empty");
-    let e = format!(
-        "{:#}",
-        evaluate(&args.into(), &out, &candle_core::Device::Cpu)
-            .err()
-            .expect("an empty shard must fail")
-    );
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success(), "an empty shard must fail");
+    let e = String::from_utf8_lossy(&o.stderr);
     assert!(e.contains("shard 0/3 of 2 clips is empty"), "{e}");
-    assert!(EvalArgs::try_parse_from(["eval", "--data", "x", "--shard", "3/3"]).is_err());
+    let o = surgwam_cli(&["eval", "--data", "x", "--shard", "3/3"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("--shard"), "{e}");
+}
+
+/// Runs the `surgwam` binary with `argv` (its first item the subcommand), as a user does.
+fn surgwam_cli<S: AsRef<std::ffi::OsStr>>(argv: &[S]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_surgwam"))
+        .args(argv)
+        .env_remove("SURGWAM_WEIGHTS")
+        .output()
+        .expect("the surgwam binary runs")
 }

@@ -58,7 +58,7 @@ impl NeighbourBaseline {
     /// (W_SHAPE, W_VELOCITY, W_POSITION) of the feature (see the type's docs).
     pub(crate) const WEIGHTS: (f64, f64, f64) = (1.0, 2.0, 0.5);
     /// Default k (`surgwam eval --neighbours`).
-    pub(crate) const DEFAULT_K: usize = 8;
+    pub const DEFAULT_K: usize = 8;
 
     /// Fits on `histories[i]` (n points each) and their `futures[i]` (the same number of points each).
     /// `k` is clamped to the number of training clips when it asks for more.

@@ -8,7 +8,7 @@
 //!   paper's segments / the benchmark's horizons ([`SEGMENTS`], [`trajectory_metrics::HORIZONS`]).
 //! - [`resize`]: the bicubic upsample used by `--score-at original`.
 //! - [`baselines`]: constant velocity, copy-last and the nearest-neighbour baseline, per segment.
-//! - [`cli`] / [`settings`] / [`run`] / [`results`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the
+//! - [`report`] / [`settings`] / [`run`] / [`results`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the
 //!   evaluation pipeline (docs/EVALUATION.md): `run` predicts and scores each row into `results`,
 //!   which `table`, `outputs` and `figures` read; rows, segments, horizons, difficulty breakdown, files and figures.
 //! - [`shard`]: `surgwam eval --shard I/N` and `surgwam eval merge`, one evaluation split across processes.
@@ -17,12 +17,12 @@
 //! `[3, H, W]` or `[N, 3, H, W]`. Metric arithmetic runs in `f64` except LPIPS (candle, `f32`).
 
 pub mod baselines;
-pub mod cli;
 pub(crate) mod figures;
 mod floats;
 pub mod image_metrics;
 pub mod lpips;
 pub mod outputs;
+pub mod report;
 pub mod resize;
 pub mod results;
 pub mod run;

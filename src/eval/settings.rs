@@ -26,7 +26,8 @@ impl ScoreAt {
     }
 }
 
-/// What `surgwam eval` evaluates and how: the plain settings its flags (`cli::EvalArgs`) turn into.
+/// What `surgwam eval` evaluates and how: the plain settings its flags turn into (the
+/// binary's `EvalArgs`).
 #[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct EvalSettings {
     /// Dataset root in the SurgWMBench layout (manifests/, clips/, ...).

@@ -2,6 +2,7 @@
 
 mod args;
 mod data;
+mod eval;
 
 use std::path::PathBuf;
 
@@ -76,17 +77,17 @@ impl EvalCommand {
     }
 
     fn run(self, device: &candle_core::Device) -> anyhow::Result<()> {
-        use surgwam::eval::cli::{EvalArgs, MergeArgs};
+        use eval::{EvalArgs, MergeArgs};
         let parse_error = |e: clap::Error| -> ! { e.exit() };
         if self.args.first().is_some_and(|a| a == "merge") {
             let argv = std::iter::once("surgwam eval merge".into()).chain(self.args.into_iter().skip(1));
-            surgwam::eval::cli::merge(MergeArgs::try_parse_from(argv).unwrap_or_else(|e| parse_error(e)))
+            let args = MergeArgs::try_parse_from(argv).unwrap_or_else(|e| parse_error(e));
+            surgwam::eval::report::merge(&args.shards, &args.out)
         } else {
             let argv = std::iter::once("surgwam eval".into()).chain(self.args);
-            surgwam::eval::cli::run(
-                EvalArgs::try_parse_from(argv).unwrap_or_else(|e| parse_error(e)),
-                device,
-            )
+            let args = EvalArgs::try_parse_from(argv).unwrap_or_else(|e| parse_error(e));
+            let out = args.out_dir();
+            surgwam::eval::report::run(&args.into(), &out, device)
         }
     }
 }
