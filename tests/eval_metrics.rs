@@ -488,3 +488,78 @@ fn lpips_user_weights_file_if_given() {
         assert_eq!(model.distance(&ta, &ta).unwrap()[0], 0.0);
     }
 }
+
+/// The lpips package's slices keep torchvision's layer index: slice1 = features[0:2], slice2 = [2:5],
+/// slice3 = [5:8], slice4 = [8:10], slice5 = [10:12].
+fn lpips_slice(layer: usize) -> usize {
+    match layer {
+        0..=1 => 1,
+        2..=4 => 2,
+        5..=7 => 3,
+        8..=9 => 4,
+        _ => 5,
+    }
+}
+
+#[test]
+fn lpips_weights_load_in_the_lpips_package_s_and_torchvision_s_own_key_layouts() {
+    let canonical = fixture("lpips_alex_random.safetensors");
+    let tensors = candle_core::safetensors::load(&canonical, &Device::Cpu).unwrap();
+    let reference = Lpips::load(&canonical, &Device::Cpu).unwrap();
+    let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join("lpips-layouts");
+    std::fs::create_dir_all(&dir).unwrap();
+    // LPIPS(net='alex').state_dict(), as the lpips package names it (its scaling buffers included).
+    let mut package: HashMap<String, Tensor> = HashMap::new();
+    for (k, t) in &tensors {
+        let key = match k.strip_prefix("features.") {
+            Some(rest) => {
+                let layer: usize = rest.split('.').next().unwrap().parse().unwrap();
+                format!("net.slice{}.{rest}", lpips_slice(layer))
+            }
+            None => k.clone(),
+        };
+        package.insert(key, t.clone());
+    }
+    package.insert(
+        "scaling_layer.shift".into(),
+        Tensor::zeros((1, 3, 1, 1), DType::F32, &Device::Cpu).unwrap(),
+    );
+    let package_file = dir.join("lpips_state_dict.safetensors");
+    candle_core::safetensors::save(&package, &package_file).unwrap();
+    // A torchvision trunk (under DataParallel's `module.` prefix, with a classifier) plus lpips' own
+    // alex.pth for the linear layers, a PyTorch pickle (tools/make_lpips_pth_fixture.py).
+    let mut trunk: HashMap<String, Tensor> = tensors
+        .iter()
+        .filter(|(k, _)| k.starts_with("features."))
+        .map(|(k, t)| (format!("module.{k}"), t.clone()))
+        .collect();
+    trunk.insert(
+        "module.classifier.1.weight".into(),
+        Tensor::zeros((4, 4), DType::F32, &Device::Cpu).unwrap(),
+    );
+    let trunk_file = dir.join("alexnet_trunk.safetensors");
+    candle_core::safetensors::save(&trunk, &trunk_file).unwrap();
+    let lin_pth = fixture("lpips_lin.pth");
+
+    let a = Tensor::rand(0f32, 1., (2, 3, 64, 64), &Device::Cpu).unwrap();
+    let b = Tensor::rand(0f32, 1., (2, 3, 64, 64), &Device::Cpu).unwrap();
+    let want = reference.distance(&a, &b).unwrap();
+    for (name, model) in [
+        ("lpips state dict", Lpips::load(&package_file, &Device::Cpu).unwrap()),
+        (
+            "torchvision trunk + alex.pth",
+            Lpips::load_files(&[trunk_file.as_path(), lin_pth.as_path()], &Device::Cpu).unwrap(),
+        ),
+    ] {
+        assert_eq!(model.distance(&a, &b).unwrap(), want, "{name}");
+    }
+    // Two files with the same key: refused, naming both.
+    let e = format!(
+        "{:#}",
+        Lpips::load_files(&[canonical.as_path(), package_file.as_path()], &Device::Cpu).unwrap_err()
+    );
+    assert!(e.contains("is in both"), "{e}");
+    // The trunk alone: the missing linear layers are named.
+    let e = format!("{:#}", Lpips::load(&trunk_file, &Device::Cpu).unwrap_err());
+    assert!(e.contains("lin0.model.1.weight"), "{e}");
+}

@@ -1097,3 +1097,121 @@ fn surgwam_cli<S: AsRef<std::ffi::OsStr>>(argv: &[S]) -> std::process::Output {
         .output()
         .expect("the surgwam binary runs")
 }
+
+#[test]
+fn score_gives_back_the_evaluation_s_own_image_scores_from_its_predictions_folder() {
+    let f = fixture();
+    let r = eval_run(
+        "score-at-original",
+        &f.full,
+        &[
+            "--score-at",
+            "original",
+            "--no-lpips",
+            "--max-clips",
+            "2",
+            "--modes",
+            "chunked",
+        ],
+    );
+    let json = r.out.join("score.json");
+    let o = surgwam_cli(&[
+        "score",
+        "--predictions",
+        r.out.to_str().unwrap(),
+        "--ssim",
+        "wang",
+        "--resize",
+        "--json",
+        json.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    assert_eq!(report["schema"], "surgwam-score/1");
+    assert_eq!(report["lpips"]["available"], false, "LPIPS must say unavailable, not 0");
+    let means = report["means"].as_array().unwrap();
+    // A curve's point k is the mean over steps 1..=k (a horizon), so its last point is over all 15.
+    let all_steps = |values: &serde_json::Value| values[14].as_f64().unwrap();
+    // The eval scores float frames; score reads the PNGs it wrote (8-bit), so the predicted rows agree
+    // to rounding, and the last-frame row (the dataset's own files) exactly.
+    for (row, tol_db, tol_ssim) in [
+        ("chunked", 0.05, 2e-3),
+        ("decoded_last_latent", 0.05, 2e-3),
+        ("last_frame", 1e-9, 1e-12),
+    ] {
+        let m = means
+            .iter()
+            .find(|m| m["group"] == row)
+            .unwrap_or_else(|| panic!("no {row} group in {means:?}"));
+        assert_eq!(m["pairs"], 2 * 15, "{row}");
+        let curve = &r.results["curves"][row];
+        let (psnr, ssim) = (all_steps(&curve["psnr"]), all_steps(&curve["ssim"]));
+        let (got_psnr, got_ssim) = (m["psnr"].as_f64().unwrap(), m["ssim"]["wang"].as_f64().unwrap());
+        assert!(
+            (got_psnr - psnr).abs() < tol_db,
+            "{row}: PSNR {got_psnr} against the eval's {psnr}"
+        );
+        assert!(
+            (got_ssim - ssim).abs() < tol_ssim,
+            "{row}: SSIM {got_ssim} against the eval's {ssim}"
+        );
+    }
+    // Without --resize the model-resolution PNGs do not match the original truth, and that is said.
+    let o = surgwam_cli(&["score", "--predictions", r.out.to_str().unwrap(), "--ssim", "wang"]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && e.contains("--resize") && e.contains("chunked_t+01.png"),
+        "{e}"
+    );
+}
+
+#[test]
+fn score_refuses_a_cut_image_and_a_prediction_without_a_truth_and_names_the_file() {
+    let f = fixture();
+    let dir = f.root.join("score-bad");
+    let (pred, truth) = (dir.join("pred"), dir.join("truth"));
+    std::fs::create_dir_all(&pred).unwrap();
+    std::fs::create_dir_all(&truth).unwrap();
+    let frame = std::fs::read_dir(f.data.join("clips"))
+        .unwrap()
+        .flat_map(|c| std::fs::read_dir(c.unwrap().path()).unwrap())
+        .map(|e| e.unwrap().path())
+        .find(|p| p.is_dir())
+        .and_then(|d| {
+            let mut pngs: Vec<_> = walk_pngs(&d);
+            pngs.sort();
+            pngs.into_iter().next()
+        })
+        .expect("a frame of the fixture");
+    let bytes = std::fs::read(&frame).unwrap();
+    std::fs::write(truth.join("a.png"), &bytes).unwrap();
+    std::fs::write(pred.join("a.png"), &bytes[..bytes.len() / 2]).unwrap();
+    let o = surgwam_cli(&["score", pred.to_str().unwrap(), truth.to_str().unwrap()]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("a.png"), "a cut PNG was scored: {e}");
+    std::fs::write(pred.join("a.png"), &bytes).unwrap();
+    std::fs::write(pred.join("b.png"), &bytes).unwrap();
+    let o = surgwam_cli(&["score", pred.to_str().unwrap(), truth.to_str().unwrap()]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains("b.png"), "{e}");
+    std::fs::remove_file(pred.join("b.png")).unwrap();
+    let o = surgwam_cli(&["score", pred.to_str().unwrap(), truth.to_str().unwrap()]);
+    let out = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        o.status.success() && out.contains("inf"),
+        "equal images: PSNR inf\n{out}"
+    );
+}
+
+fn walk_pngs(dir: &Path) -> Vec<PathBuf> {
+    let mut out = Vec::new();
+    for e in std::fs::read_dir(dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.is_dir() {
+            out.extend(walk_pngs(&p));
+        } else if p.extension().is_some_and(|x| x == "png") {
+            out.push(p);
+        }
+    }
+    out
+}

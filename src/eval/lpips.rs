@@ -48,6 +48,42 @@ pub fn required_keys() -> Vec<(String, Vec<usize>)> {
     keys
 }
 
+/// The key [`required_keys`] names for a key of the layouts that exist in the wild:
+/// - torchvision AlexNet (`features.N.*`, also `alexnet-owt-*.pth`; `classifier.*` is ignored);
+/// - the lpips package's own `LPIPS(net='alex').state_dict()`: `net.sliceK.N.*` for the trunk, whose
+///   slices keep torchvision's layer index N, and `linK.model.1.weight`;
+/// - any of these under a `module.` prefix (a model saved from `DataParallel`).
+pub fn canonical_key(key: &str) -> String {
+    let key = key.strip_prefix("module.").unwrap_or(key);
+    if let Some(rest) = key.strip_prefix("net.slice") {
+        // "3.7.weight" -> "features.7.weight"
+        if let Some((slice, layer)) = rest.split_once('.') {
+            if slice.chars().all(|c| c.is_ascii_digit()) && !slice.is_empty() {
+                return format!("features.{layer}");
+            }
+        }
+    }
+    key.to_string()
+}
+
+/// Every tensor of a safetensors or PyTorch pickle file, by its key in the file.
+fn read_weights(path: &Path) -> Result<Vec<(String, Tensor)>> {
+    ensure!(path.is_file(), "LPIPS weights file {} does not exist", path.display());
+    let pickled = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .is_some_and(|e| matches!(e.to_ascii_lowercase().as_str(), "pth" | "pt" | "bin"));
+    if pickled {
+        candle_core::pickle::read_all(path)
+            .with_context(|| format!("reading LPIPS weights {} (a PyTorch pickle)", path.display()))
+    } else {
+        Ok(candle_core::safetensors::load(path, &Device::Cpu)
+            .with_context(|| format!("reading LPIPS weights {}", path.display()))?
+            .into_iter()
+            .collect())
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Conv {
     weight: Tensor,
@@ -69,12 +105,36 @@ pub struct Lpips {
 
 impl Lpips {
     /// Loads a weights file (see [`required_keys`]); any float dtype, converted to f32. Errors name the
-    /// missing or misshapen keys.
+    /// missing or misshapen keys. Safetensors, or a PyTorch `.pth` / `.pt` file as `torch.save` writes it;
+    /// the key layouts of [`canonical_key`] load as they are.
     pub fn load(path: &Path, device: &Device) -> Result<Self> {
-        ensure!(path.is_file(), "LPIPS weights file {} does not exist", path.display());
-        let tensors = candle_core::safetensors::load(path, device)
-            .with_context(|| format!("reading LPIPS weights {}", path.display()))?;
-        Self::from_tensors(&tensors, device).with_context(|| format!("LPIPS weights {}", path.display()))
+        Self::load_files(&[path], device)
+    }
+
+    /// Loads the network from several files together, e.g. torchvision's `alexnet-owt-*.pth` for the
+    /// trunk and lpips' `alex.pth` for the linear layers. A key that two files both hold is an error.
+    pub fn load_files(paths: &[&Path], device: &Device) -> Result<Self> {
+        let mut tensors = HashMap::new();
+        let mut from: HashMap<String, &Path> = HashMap::new();
+        for &path in paths {
+            for (key, t) in read_weights(path)? {
+                let key = canonical_key(&key);
+                if let Some(first) = from.insert(key.clone(), path) {
+                    bail!(
+                        "LPIPS weights: {key} is in both {} and {}",
+                        first.display(),
+                        path.display()
+                    );
+                }
+                tensors.insert(key, t);
+            }
+        }
+        let shown = paths
+            .iter()
+            .map(|p| p.display().to_string())
+            .collect::<Vec<_>>()
+            .join(" + ");
+        Self::from_tensors(&tensors, device).with_context(|| format!("LPIPS weights {shown}"))
     }
 
     pub(crate) fn from_tensors(tensors: &HashMap<String, Tensor>, device: &Device) -> Result<Self> {

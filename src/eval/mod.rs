@@ -11,6 +11,7 @@
 //! - [`report`] / [`settings`] / [`run`] / [`results`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the
 //!   evaluation pipeline (docs/EVALUATION.md): `run` predicts and scores each row into `results`,
 //!   which `table`, `outputs` and `figures` read; rows, segments, horizons, difficulty breakdown, files and figures.
+//! - [`score`]: `surgwam score`, the same image metrics for any pair, folders or eval predictions.
 //! - [`shard`]: `surgwam eval --shard I/N` and `surgwam eval merge`, one evaluation split across processes.
 //!
 //! Images are planar RGB (CHW) `f32` in [0, 1], as [`ImageView`](image_metrics::ImageView) / [`ImageF32`] or candle tensors shaped
@@ -26,6 +27,7 @@ pub mod report;
 pub mod resize;
 pub mod results;
 pub mod run;
+pub mod score;
 pub mod settings;
 pub mod shard;
 pub mod table;

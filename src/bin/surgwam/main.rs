@@ -3,6 +3,7 @@
 mod args;
 mod data;
 mod eval;
+mod score;
 
 use std::path::PathBuf;
 
@@ -129,6 +130,9 @@ enum Command {
     /// Evaluate a model bundle on a split: the paper's Table 1 with baselines, files and figures
     /// (`eval --help`; `eval merge DIR...` combines the outputs of `eval --shard I/N`).
     Eval(EvalCommand),
+    /// Score predicted images against the truth (PSNR, SSIM variants, LPIPS): a pair, two folders, or
+    /// the predictions folder of `surgwam eval`.
+    Score(score::ScoreArgs),
     /// Dataset tools (check, ...).
     Data {
         #[command(subcommand)]
@@ -168,6 +172,15 @@ fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => surgwam::server::run(args.into(), &device),
         Command::Forecast(args) => surgwam::server::offline::run(args.into(), &device),
+        Command::Score(args) => {
+            let report = surgwam::eval::score::score(&args.settings()?, &device)?;
+            print!("{}", report.render_text());
+            if let Some(path) = &args.json {
+                report.write_json(path)?;
+                eprintln!("wrote {}", path.display());
+            }
+            Ok(())
+        }
         Command::Summary {
             preset,
             config,
