@@ -258,12 +258,24 @@ fn eval_pairs(dir: &Path) -> Result<Pairs> {
     Ok(pairs)
 }
 
-/// Per-group means: (group, pairs, PSNR, SSIM per variant, LPIPS).
-type GroupMean = (String, usize, f64, Vec<f64>, Option<f64>);
+/// The means over one group's pairs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GroupMean {
+    /// The group (eval row, or "all").
+    pub group: String,
+    /// Pairs in it.
+    pub pairs: usize,
+    /// Mean PSNR in dB (infinite if any pair is equal).
+    pub psnr: f64,
+    /// Mean SSIM per variant, in report order.
+    pub ssim: Vec<f64>,
+    /// Mean LPIPS, when available.
+    pub lpips: Option<f64>,
+}
 
 impl ScoreReport {
     /// Means over the pairs of each group, groups in name order.
-    pub fn means(&self) -> Vec<(String, usize, f64, Vec<f64>, Option<f64>)> {
+    pub fn means(&self) -> Vec<GroupMean> {
         let mut groups: BTreeMap<&str, Vec<&PairScore>> = BTreeMap::new();
         for p in &self.pairs {
             groups.entry(&p.group).or_default().push(p);
@@ -277,7 +289,13 @@ impl ScoreReport {
                     .map(|i| ps.iter().map(|p| p.ssim[i]).sum::<f64>() / n)
                     .collect();
                 let lpips = ps.iter().map(|p| p.lpips).sum::<Option<f64>>().map(|s| s / n);
-                (g.to_string(), ps.len(), psnr, ssim, lpips)
+                GroupMean {
+                    group: g.to_string(),
+                    pairs: ps.len(),
+                    psnr,
+                    ssim,
+                    lpips,
+                }
             })
             .collect()
     }
@@ -305,8 +323,8 @@ impl ScoreReport {
                 "ssim": ssim_obj(&p.ssim),
                 "lpips": p.lpips,
             })).collect::<Vec<_>>(),
-            "means": self.means().into_iter().map(|(g, n, psnr, ssim, lpips)| json!({
-                "group": g, "pairs": n, "psnr": num(psnr), "ssim": ssim_obj(&ssim), "lpips": lpips,
+            "means": self.means().into_iter().map(|m| json!({
+                "group": m.group, "pairs": m.pairs, "psnr": num(m.psnr), "ssim": ssim_obj(&m.ssim), "lpips": m.lpips,
             })).collect::<Vec<_>>(),
         })
     }
@@ -323,12 +341,12 @@ impl ScoreReport {
             s += &format!(" {:>16}", format!("SSIM {v}"));
         }
         s += &format!(" {:>8}\n", "LPIPS");
-        for (g, n, psnr, ssim, lpips) in self.means() {
-            s += &format!("{g:<28} {n:>6} {psnr:>9.3}");
-            for x in ssim {
+        for m in self.means() {
+            s += &format!("{:<28} {:>6} {:>9.3}", m.group, m.pairs, m.psnr);
+            for x in &m.ssim {
                 s += &format!(" {x:>16.4}");
             }
-            s += &match lpips {
+            s += &match m.lpips {
                 Some(l) => format!(" {l:>8.4}\n"),
                 None => format!(" {:>8}\n", "n/a"),
             };
