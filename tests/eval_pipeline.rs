@@ -1215,3 +1215,78 @@ fn walk_pngs(dir: &Path) -> Vec<PathBuf> {
     }
     out
 }
+
+#[test]
+fn skip_bad_clips_leaves_out_a_clip_without_annotation_and_one_with_a_cut_frame_and_lists_them() {
+    let f = fixture();
+    let clips = test_split().clips().to_vec();
+    assert!(
+        clips.len() >= 3,
+        "the fixture's test split needs 3 clips, has {}",
+        clips.len()
+    );
+    let root = f.root.join("data-bad-clips");
+    std::fs::remove_dir_all(&root).ok();
+    common::copy_dir(&f.data, &root);
+    let rel = |p: &Path| p.strip_prefix(&f.data).unwrap().to_path_buf();
+    // Clip 0 loses its annotation file; clip 1's first history frame is cut to half its bytes.
+    let annotation = clips[0].anchor_frames[0]
+        .ancestors()
+        .find(|d| d.join("annotation.json").is_file())
+        .map(|d| d.join("annotation.json"))
+        .expect("clip 0's annotation.json");
+    std::fs::remove_file(root.join(rel(&annotation))).unwrap();
+    let frame = root.join(rel(&clips[1].anchor_frames[0]));
+    let bytes = std::fs::read(&frame).unwrap();
+    std::fs::write(&frame, &bytes[..bytes.len() / 2]).unwrap();
+
+    let argv = ["--no-lpips", "--modes", "chunked"];
+    let mut with_flag = argv.to_vec();
+    with_flag.push("--skip-bad-clips");
+    let r = eval_run_on("bad-clips-skipped", &root, &f.full, &with_flag);
+    let skipped = r.results["skipped_clips"].as_array().unwrap();
+    let ids: Vec<&str> = skipped.iter().map(|s| s["clip_id"].as_str().unwrap()).collect();
+    assert_eq!(
+        ids,
+        [clips[0].clip_id.as_str(), clips[1].clip_id.as_str()],
+        "{skipped:?}"
+    );
+    assert!(skipped[0]["index"].is_null(), "left out when the split was opened");
+    // Left out while running, at its place in the split as opened (without clip 0).
+    assert_eq!(skipped[1]["index"], 0, "{skipped:?}");
+    assert!(
+        skipped[1]["problems"][0].as_str().unwrap().contains("cut short"),
+        "{skipped:?}"
+    );
+    assert_eq!(
+        r.results["segments"]["chunked"]["t+1:3"]["clips"],
+        clips.len() - 2,
+        "the other clips are evaluated"
+    );
+    assert!(r.text.contains("SKIPPED 2 bad clip(s)"), "{}", r.text);
+    // Two shards of the same run merge into the same list.
+    let dirs: Vec<PathBuf> = ["0/2", "1/2"]
+        .iter()
+        .map(|sh| {
+            let mut a = with_flag.clone();
+            a.extend(["--shard", sh]);
+            eval_run_on(&format!("bad-clips-shard-{}", &sh[..1]), &root, &f.full, &a).out
+        })
+        .collect();
+    let merged = surgwam::eval::shard::merge(&dirs).unwrap();
+    let merged_ids: Vec<&str> = merged.skipped.iter().map(|s| s.clip_id.as_str()).collect();
+    assert_eq!(merged_ids, ids);
+    assert_eq!(merged.clips.len(), clips.len() - 2);
+
+    // Without the flag the same data fails the run, naming the clip.
+    let mut argv_cli: Vec<String> = ["eval", "--data", root.to_str().unwrap(), "--split", "test", "--quiet"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    argv_cli.extend(["--weights".into(), f.full.display().to_string()]);
+    argv_cli.extend(["--out".into(), f.root.join("bad-clips-refused").display().to_string()]);
+    argv_cli.extend(argv.iter().map(|s| s.to_string()));
+    let o = surgwam_cli(&argv_cli);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && e.contains(&clips[0].clip_id), "{e}");
+}

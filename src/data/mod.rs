@@ -33,4 +33,4 @@ pub(crate) mod validate;
 pub use cache::LatentCache;
 pub(crate) use frame_cache::FrameCache;
 pub use layout::Split;
-pub use reader::{load_frames, ClipSample, Dataset};
+pub use reader::{load_frames, ClipSample, Dataset, SkippedClip};

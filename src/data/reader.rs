@@ -21,6 +21,18 @@ pub(crate) const RESIZE_FILTER: FilterType = FilterType::Triangle;
 /// Named in cache keys: change it when the resize rule changes, so old latents are not reused.
 pub(crate) const RESIZE_RULE: &str = "whole-frame-square-triangle-v1";
 
+/// A clip left out of a run, with why (`Dataset::open_skipping_bad`, `surgwam eval --skip-bad-clips`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct SkippedClip {
+    /// The clip's trajectory id (the manifest and line, when the row itself is unreadable).
+    pub clip_id: String,
+    /// The clip's position in the split as it was opened, when it was left out only while running (a
+    /// frame that does not decode); None when the manifest or annotation check left it out.
+    pub index: Option<usize>,
+    /// What is wrong, one problem per entry.
+    pub problems: Vec<String>,
+}
+
 /// One clip ready for the model.
 #[derive(Debug, Clone)]
 pub struct ClipSample {
@@ -61,13 +73,44 @@ pub struct Dataset {
 impl Dataset {
     /// Opens `root/manifests/<split>.jsonl` and checks every clip it lists.
     pub fn open(root: &Path, split: Split, image_size: usize) -> anyhow::Result<Self> {
+        Ok(Self::open_with(root, split, image_size, false)?.0)
+    }
+
+    /// As [`Dataset::open`], but a clip whose manifest row or annotations are unusable is left out
+    /// and reported instead of failing the split (`--skip-bad-clips`). A missing or unreadable manifest
+    /// is still an error.
+    pub fn open_skipping_bad(root: &Path, split: Split, image_size: usize) -> anyhow::Result<(Self, Vec<SkippedClip>)> {
+        Self::open_with(root, split, image_size, true)
+    }
+
+    fn open_with(root: &Path, split: Split, image_size: usize, skip: bool) -> anyhow::Result<(Self, Vec<SkippedClip>)> {
         anyhow::ensure!(image_size > 0, "image_size must be positive");
         let manifest = split.manifest_path(root);
         let mut clips = Vec::new();
+        let mut skipped = Vec::new();
         for (line, row) in layout::read_manifest(&manifest)? {
-            let row = row?;
+            let row = match row {
+                Ok(row) => row,
+                Err(e) if skip => {
+                    skipped.push(SkippedClip {
+                        clip_id: format!("{} line {line}", manifest.display()),
+                        index: None,
+                        problems: vec![format!("{e:#}")],
+                    });
+                    continue;
+                }
+                Err(e) => return Err(e),
+            };
             let (clip, problems) = validate::check_clip(root, &manifest, line, &row);
             if !problems.is_empty() {
+                if skip {
+                    skipped.push(SkippedClip {
+                        clip_id: row.trajectory_id.clone(),
+                        index: None,
+                        problems: problems.iter().map(|p| p.to_string()).collect(),
+                    });
+                    continue;
+                }
                 let shown: Vec<String> = problems.iter().take(8).map(|p| p.to_string()).collect();
                 let more = problems.len().saturating_sub(shown.len());
                 anyhow::bail!(
@@ -83,12 +126,13 @@ impl Dataset {
             }
             clips.extend(clip);
         }
-        Ok(Self {
+        let ds = Self {
             root: root.to_path_buf(),
             split,
             image_size,
             clips,
-        })
+        };
+        Ok((ds, skipped))
     }
 
     /// Number of clips in the split.

@@ -187,6 +187,11 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "decoder_ceiling": "decoder(encoder latents of the true frames of anchors 6-20): the upper bound of \
                                 the image metrics; no trajectory",
         },
+        "skipped_clips": eval.skipped.iter().map(|s| json!({
+            "clip_id": s.clip_id,
+            "index": s.index,
+            "problems": s.problems,
+        })).collect::<Vec<_>>(),
         "rows": eval.rows.iter().map(|r| json!({
             "key": r.kind.key(),
             "name": r.kind.name(),

@@ -165,6 +165,9 @@ pub struct Evaluation {
     pub(crate) neighbour_train_clips: Option<usize>,
     /// Evaluated clips that are also train clips: their own clip was left out of their neighbours.
     pub(crate) neighbour_left_out: usize,
+    /// Clips left out by `--skip-bad-clips`, with why.
+    #[serde(default)]
+    pub skipped: Vec<crate::data::SkippedClip>,
     /// Wall time of the evaluation in seconds.
     pub wall_s: f64,
 }

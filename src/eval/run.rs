@@ -32,7 +32,17 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
     let start = Instant::now();
     let model = load_for_eval(args, device)?;
     let cfg = &model.cfg;
-    let ds = Dataset::open(&args.data, args.split, cfg.encoder.image_size)?;
+    let (ds, mut skipped) = if args.skip_bad_clips {
+        Dataset::open_skipping_bad(&args.data, args.split, cfg.encoder.image_size)?
+    } else {
+        (
+            Dataset::open(&args.data, args.split, cfg.encoder.image_size)?,
+            Vec::new(),
+        )
+    };
+    for s in &skipped {
+        tracing::warn!(clip = %s.clip_id, problems = %s.problems.join("; "), "skipped a bad clip");
+    }
     let n = args.max_clips.map_or(ds.len(), |m| m.min(ds.len()));
     ensure!(
         n > 0,
@@ -67,7 +77,7 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
             ok => ok,
         }
     };
-    let neighbours = fit_neighbours(&args.data, args.neighbours, cfg.encoder.image_size);
+    let neighbours = fit_neighbours_with(&args.data, args.neighbours, cfg.encoder.image_size, args.skip_bad_clips);
     let rows = rows(&model, args, &neighbours);
     let diagnosis_rows = rows
         .iter()
@@ -80,7 +90,20 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
     let mut clips = Vec::with_capacity(range.len());
     let mut figures = Vec::new();
     for i in range {
-        let clip = ClipInputs::load(&model, &ds, cache.as_ref(), i, diagnosis_rows, args.score_at)?;
+        let clip = match ClipInputs::load(&model, &ds, cache.as_ref(), i, diagnosis_rows, args.score_at) {
+            Ok(clip) => clip,
+            Err(e) if args.skip_bad_clips => {
+                let clip_id = ds.clips()[i].clip_id.clone();
+                tracing::warn!(clip = %clip_id, error = %format!("{e:#}"), "skipped a bad clip");
+                skipped.push(crate::data::SkippedClip {
+                    clip_id,
+                    index: Some(i),
+                    problems: vec![format!("{e:#}")],
+                });
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
         let info = &clip.sample.info;
         let clip_dir = format!("frames/{}", safe_name(&info.clip_id));
         std::fs::create_dir_all(out_dir.join(&clip_dir))?;
@@ -172,6 +195,7 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
         cache_dir: cache.map(|c| c.dir().to_path_buf()),
         neighbour_train_clips: neighbours.as_ref().ok().map(|f| f.baseline.len()),
         neighbour_left_out,
+        skipped,
         wall_s: start.elapsed().as_secs_f64(),
     })
 }
@@ -398,9 +422,23 @@ pub struct NeighbourFit {
 /// Fits the nearest-neighbour baseline on the points of `root`'s train split (annotations only; no
 /// frame is decoded). Err is the reason the row is unavailable.
 pub fn fit_neighbours(root: &Path, k: usize, image_size: usize) -> std::result::Result<NeighbourFit, String> {
+    fit_neighbours_with(root, k, image_size, false)
+}
+
+/// [`fit_neighbours`], leaving unusable train clips out when `skip_bad` (`--skip-bad-clips`).
+fn fit_neighbours_with(
+    root: &Path,
+    k: usize,
+    image_size: usize,
+    skip_bad: bool,
+) -> std::result::Result<NeighbourFit, String> {
     let one_line = |e: anyhow::Error| format!("{e:#}").replace('\n', "; ");
-    let ds = Dataset::open(root, Split::Train, image_size)
-        .map_err(|e| format!("cannot read the train split of {}: {}", root.display(), one_line(e)))?;
+    let opened = if skip_bad {
+        Dataset::open_skipping_bad(root, Split::Train, image_size).map(|(ds, _)| ds)
+    } else {
+        Dataset::open(root, Split::Train, image_size)
+    };
+    let ds = opened.map_err(|e| format!("cannot read the train split of {}: {}", root.display(), one_line(e)))?;
     if ds.is_empty() {
         return Err(format!("the train split of {} has no clips", root.display()));
     }

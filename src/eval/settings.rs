@@ -64,6 +64,9 @@ pub struct EvalSettings {
     pub composition_deadband: Option<f32>,
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     pub figure_clips: usize,
+    /// Leave out clips whose annotations or frames are unusable, and report them, instead of failing.
+    #[serde(default)]
+    pub skip_bad_clips: bool,
     /// No progress bar.
     pub quiet: bool,
 }

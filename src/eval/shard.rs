@@ -125,7 +125,15 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
         if e.rows != f.rows || e.lpips != f.lpips || e.composition != f.composition {
             differs("rows, LPIPS status or frame composition")?;
         }
-        if e.dataset_clips != f.dataset_clips || e.image_size != f.image_size {
+        let opened_without = |e: &Evaluation| {
+            e.skipped
+                .iter()
+                .filter(|s| s.index.is_none())
+                .cloned()
+                .collect::<Vec<_>>()
+        };
+        if e.dataset_clips != f.dataset_clips || e.image_size != f.image_size || opened_without(e) != opened_without(f)
+        {
             differs("datasets")?;
         }
     }
@@ -139,7 +147,9 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
                 dir.display()
             );
         }
-        let want: Vec<usize> = shard.range(total).collect();
+        // A clip skipped while running (`--skip-bad-clips`) is accounted for by its record.
+        let skipped: Vec<usize> = r.evaluation.skipped.iter().filter_map(|s| s.index).collect();
+        let want: Vec<usize> = shard.range(total).filter(|i| !skipped.contains(i)).collect();
         let got: Vec<usize> = r.evaluation.clips.iter().map(|c| c.index).collect();
         ensure!(
             got == want,
@@ -164,8 +174,18 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
     let mut evaluations: Vec<(PathBuf, Evaluation)> = records.into_iter().map(|(d, r)| (d, r.evaluation)).collect();
     let mut clips = Vec::with_capacity(total);
     let (mut wall_s, mut neighbour_left_out) = (0.0, 0);
+    // Clips left out when the split was opened are the same in every shard; those left out while
+    // running belong to the shard that met them.
+    let mut skipped: Vec<crate::data::SkippedClip> = evaluations[0]
+        .1
+        .skipped
+        .iter()
+        .filter(|s| s.index.is_none())
+        .cloned()
+        .collect();
     for (dir, e) in &mut evaluations {
         wall_s += e.wall_s;
+        skipped.extend(e.skipped.iter().filter(|s| s.index.is_some()).cloned());
         neighbour_left_out += e.neighbour_left_out;
         for mut c in std::mem::take(&mut e.clips) {
             for row in c.rows.iter_mut().flatten() {
@@ -183,6 +203,7 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
     merged.clips = clips;
     merged.wall_s = wall_s;
     merged.neighbour_left_out = neighbour_left_out;
+    merged.skipped = skipped;
     Ok(merged)
 }
 

@@ -356,6 +356,20 @@ pub(crate) fn notes(eval: &Evaluation) -> Result<Vec<String>> {
             n.push(s);
         }
     }
+    if !eval.skipped.is_empty() {
+        let shown: Vec<String> = eval
+            .skipped
+            .iter()
+            .take(5)
+            .map(|s| format!("{} ({})", s.clip_id, s.problems.first().map_or("", |p| p.as_str())))
+            .collect();
+        n.push(format!(
+            "SKIPPED {} bad clip(s) (--skip-bad-clips; every one in results.json): {}{}",
+            eval.skipped.len(),
+            shown.join("; "),
+            if eval.skipped.len() > 5 { "; ..." } else { "" }
+        ));
+    }
     if eval.rows.iter().any(|r| matches!(r.kind, RowKind::Feedback(_))) {
         n.push(
             "Diagnosis rows (--diagnose): after each chunk the chunked window slides with the true latents and/or \

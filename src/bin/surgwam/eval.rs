@@ -66,6 +66,10 @@ pub(crate) struct EvalArgs {
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     #[arg(long, default_value_t = 1)]
     figure_clips: usize,
+    /// Leave out clips whose manifest row, annotations or frames are unusable, and list them (in the
+    /// table's notes and results.json) instead of failing the run.
+    #[arg(long)]
+    skip_bad_clips: bool,
     /// No progress bar.
     #[arg(long)]
     quiet: bool,
@@ -91,6 +95,7 @@ impl From<EvalArgs> for EvalSettings {
             composition_deadband: a.composition_deadband,
             figure_clips: a.figure_clips,
             quiet: a.quiet,
+            skip_bad_clips: a.skip_bad_clips,
         }
     }
 }
