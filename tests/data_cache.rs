@@ -117,3 +117,47 @@ fn cache_matches_direct_encoding_and_is_never_stale() {
     let _ = std::fs::remove_dir_all(&root);
     let _ = std::fs::remove_dir_all(&data);
 }
+
+#[test]
+fn a_flipped_bit_in_cached_latents_is_refused_with_the_file_named() {
+    let data = temp_dir("cache-crc-data");
+    let cfg = SynthConfig {
+        clips: 3,
+        seed: 5,
+        width: 64,
+        height: 36,
+        frame_steps: vec![1],
+        threads: 1,
+    };
+    synth::generate(&cfg, &data).unwrap();
+    let dev = Device::Cpu;
+    let mcfg = ModelConfig::tiny();
+    let (model, _vars) = WorldModel::random(&mcfg, &dev).unwrap();
+    let ds = Dataset::open(&data, Split::All, mcfg.encoder.image_size).unwrap();
+    let root = temp_dir("cache-crc-root");
+    let cache = LatentCache::open_or_build(&root, &ds, &model, "hash-crc", &dev).unwrap();
+    let good = cache.get(1).unwrap();
+    // One bit inside the tensor data (past the header) of clip 1.
+    let file = cache.dir().join("clip_000001.safetensors");
+    let mut bytes = std::fs::read(&file).unwrap();
+    let at = bytes.len() - 1000;
+    bytes[at] ^= 0x10;
+    std::fs::write(&file, &bytes).unwrap();
+    let reopened = LatentCache::open(&root, &ds, &model, "hash-crc", &dev).unwrap();
+    let err = format!("{:#}", reopened.get(1).err().expect("damaged latents were read"));
+    assert!(
+        err.contains("clip_000001.safetensors") && err.contains("damaged"),
+        "{err}"
+    );
+    assert!(reopened.get(0).is_ok(), "the other clips stay readable");
+    // Repaired, it reads as before.
+    bytes[at] ^= 0x10;
+    std::fs::write(&file, &bytes).unwrap();
+    assert_eq!(max_abs_diff(&reopened.get(1).unwrap().mid, &good.mid), 0.0);
+    // An entry without checksums (built by an older version) still opens, unverified.
+    std::fs::remove_file(cache.dir().join("crc32.json")).unwrap();
+    let old = LatentCache::open(&root, &ds, &model, "hash-crc", &dev).unwrap();
+    assert!(old.get(1).is_ok());
+    std::fs::remove_dir_all(&data).ok();
+    std::fs::remove_dir_all(&root).ok();
+}

@@ -11,6 +11,11 @@
 //! completion mark and compared field by field on every open. New weights, a new config or an edited
 //! annotation therefore never meet old latents. Frame pixels edited in place without touching any
 //! annotation are not detected (hashing every frame would cost as much as encoding).
+//!
+//! Damage: `crc32.json` holds each clip file's CRC-32, written at build before key.json, and `get`
+//! checks it on every read (about a millisecond per clip), so a flipped bit in cached latents stops the
+//! run with the file named instead of training or scoring on it. An entry built before checksums
+//! existed still opens, with a warning that it is not verified.
 
 use std::path::{Path, PathBuf};
 
@@ -27,6 +32,13 @@ use crate::model::{sha256_file, WorldModel};
 /// Bump when the files of an entry change meaning.
 const FORMAT: u32 = 1;
 const KEY_FILE: &str = "key.json";
+const CHECKSUM_FILE: &str = "crc32.json";
+
+/// Each clip file's CRC-32, in clip order.
+#[derive(Serialize, Deserialize)]
+struct Checksums {
+    clips: Vec<u32>,
+}
 /// Clips encoded per forward pass.
 const BATCH: usize = 4;
 
@@ -99,6 +111,8 @@ pub struct LatentCache {
     dir: PathBuf,
     key: CacheKey,
     device: Device,
+    /// Per-clip CRC-32 (None for an entry written before checksums existed).
+    crc32: Option<Vec<u32>>,
 }
 
 impl LatentCache {
@@ -156,10 +170,34 @@ impl LatentCache {
             let len = std::fs::metadata(&path).map(|m| m.len()).unwrap_or(0);
             anyhow::ensure!(len > 0, "{}: latent cache file missing or empty", path.display());
         }
+        let sums_path = dir.join(CHECKSUM_FILE);
+        let crc32 = match std::fs::read_to_string(&sums_path) {
+            Ok(text) => {
+                let sums: Checksums = serde_json::from_str(&text)
+                    .with_context(|| format!("{}: unreadable checksums", sums_path.display()))?;
+                anyhow::ensure!(
+                    sums.clips.len() == key.num_clips,
+                    "{}: {} checksums for {} clips",
+                    sums_path.display(),
+                    sums.clips.len(),
+                    key.num_clips
+                );
+                Some(sums.clips)
+            }
+            Err(_) => {
+                tracing::warn!(
+                    dir = %dir.display(),
+                    "this latent cache has no checksums (built by an older surgwam): its files are not \
+                     verified against damage; delete the directory to rebuild it"
+                );
+                None
+            }
+        };
         Ok(Self {
             dir,
             key,
             device: device.clone(),
+            crc32,
         })
     }
 
@@ -180,6 +218,7 @@ impl LatentCache {
         let start = std::time::Instant::now();
         let every = (n / 20).max(1);
         let mut done = 0;
+        let mut crc32 = Vec::with_capacity(n);
         for first in (0..n).step_by(BATCH) {
             let idx: Vec<usize> = (first..(first + BATCH).min(n)).collect();
             let samples = idx
@@ -203,8 +242,9 @@ impl LatentCache {
                     ("original_size", Tensor::new(&[w, h], &Device::Cpu)?),
                 ];
                 let path = dir.join(clip_file(i));
-                candle_core::safetensors::save(&tensors.into_iter().map(|(k, v)| (k.to_string(), v)).collect(), &path)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
+                let bytes = safetensors::serialize(tensors.iter().map(|(k, v)| (*k, v)), None)?;
+                std::fs::write(&path, &bytes).with_context(|| format!("cannot write {}", path.display()))?;
+                crc32.push(crc32fast::hash(&bytes));
             }
             done += idx.len();
             if done % every < idx.len() || done == n {
@@ -216,6 +256,9 @@ impl LatentCache {
                 );
             }
         }
+        let sums_path = dir.join(CHECKSUM_FILE);
+        std::fs::write(&sums_path, serde_json::to_string(&Checksums { clips: crc32.clone() })?)
+            .with_context(|| format!("cannot write {}", sums_path.display()))?;
         let key_path = dir.join(KEY_FILE);
         std::fs::write(&key_path, serde_json::to_string_pretty(&key)?)
             .with_context(|| format!("cannot write {}", key_path.display()))?;
@@ -223,6 +266,7 @@ impl LatentCache {
             dir,
             key,
             device: device.clone(),
+            crc32: Some(crc32),
         })
     }
 
@@ -250,7 +294,19 @@ impl LatentCache {
     pub fn get(&self, i: usize) -> anyhow::Result<CachedClip> {
         anyhow::ensure!(i < self.len(), "clip {i} is out of range: the cache has {}", self.len());
         let path = self.dir.join(clip_file(i));
-        let mut t = candle_core::safetensors::load(&path, &self.device)
+        let bytes = std::fs::read(&path).with_context(|| format!("{}: cannot read cached latents", path.display()))?;
+        if let Some(sums) = &self.crc32 {
+            let got = crc32fast::hash(&bytes);
+            anyhow::ensure!(
+                got == sums[i],
+                "{}: the cached latents are damaged (CRC-32 {got:08x}, written as {:08x}); delete {} to rebuild \
+                 the cache",
+                path.display(),
+                sums[i],
+                self.dir.display()
+            );
+        }
+        let mut t = candle_core::safetensors::load_buffer(&bytes, &self.device)
             .with_context(|| format!("{}: cannot read cached latents", path.display()))?;
         let mut take = |name: &str| {
             t.remove(name)
