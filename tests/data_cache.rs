@@ -144,7 +144,10 @@ fn a_flipped_bit_in_cached_latents_is_refused_with_the_file_named() {
     bytes[at] ^= 0x10;
     std::fs::write(&file, &bytes).unwrap();
     let reopened = LatentCache::open(&root, &ds, &model, "hash-crc", &dev).unwrap();
-    let err = format!("{:#}", reopened.get(1).err().expect("damaged latents were read"));
+    let Err(err) = reopened.get(1) else {
+        panic!("damaged latents were read")
+    };
+    let err = format!("{err:#}");
     assert!(
         err.contains("clip_000001.safetensors") && err.contains("damaged"),
         "{err}"
