@@ -211,3 +211,35 @@ fn an_empty_or_whitespace_only_manifest_is_a_warning() {
     );
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn a_missing_or_broken_interpolation_file_is_a_problem() {
+    let root = fixture_copy("check-interp");
+    let interp_b = root.join("interpolations/video_02/traj_02*a.linear.json");
+    edit_json(&interp_b, |v| v["num_frames"] = 38.into());
+    std::fs::remove_dir_all(root.join("interpolations/video_01")).unwrap();
+    let report = check_dataset(&root, FrameCheck::Header);
+    let text: Vec<String> = report.problems.iter().map(|p| p.to_string()).collect();
+    let text = text.join("\n");
+    assert!(
+        text.contains("interpolation_files.linear: interpolations/video_01/traj_01.linear.json does not exist"),
+        "{text}"
+    );
+    assert!(
+        text.contains("num_frames: is 38 but the manifest row says 39"),
+        "{text}"
+    );
+    // train and all list clip A, test and all clip B: every row is flagged.
+    assert_eq!(report.good_rows, 0, "{text}");
+    std::fs::write(&interp_b, "{").unwrap();
+    let report = check_dataset(&root, FrameCheck::Header);
+    assert!(
+        report
+            .problems
+            .iter()
+            .any(|p| p.message.contains("not an interpolation file")),
+        "{:?}",
+        report.problems
+    );
+    std::fs::remove_dir_all(&root).ok();
+}

@@ -1,7 +1,7 @@
 //! `surgwam data check`: walks a dataset and reports every problem with its file and field.
 
 use std::collections::{BTreeMap, BTreeSet, HashSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use super::layout::{self, Split};
 use super::validate::{self, Problem};
@@ -122,6 +122,10 @@ pub fn check_dataset(root: &Path, frames: FrameCheck) -> Report {
                     }
                 }
             }
+            for p in check_interpolations(root, &manifest, line, &row) {
+                ok = false;
+                report.push(&mut seen, p);
+            }
             report.good_rows += ok as usize;
         }
     }
@@ -140,4 +144,63 @@ pub fn check_dataset(root: &Path, frames: FrameCheck) -> Report {
         }
     }
     report
+}
+
+/// Every interpolation file a manifest row lists must exist and read as one: the benchmark's loader
+/// opens them for dense-frame training, and its validator requires them. (The evaluation itself reads
+/// only the anchors, so it runs without them.)
+fn check_interpolations(root: &Path, manifest: &Path, line: usize, row: &layout::ManifestRow) -> Vec<Problem> {
+    let mut out = Vec::new();
+    let at = PathBuf::from(format!("{} line {line}", manifest.display()));
+    if let Some(default) = &row.default_interpolation_method {
+        if !row.interpolation_files.contains_key(default) {
+            out.push(Problem::new(
+                &at,
+                "default_interpolation_method",
+                format!("'{default}' is not among interpolation_files"),
+            ));
+        }
+    }
+    for (method, rel) in &row.interpolation_files {
+        let field = format!("interpolation_files.{method}");
+        let Some(path) = layout::resolve(root, rel) else {
+            out.push(Problem::new(
+                &at,
+                field,
+                format!(
+                    "{rel} does not exist (the benchmark's loader and validator open every listed interpolation file)"
+                ),
+            ));
+            continue;
+        };
+        let parsed = std::fs::read_to_string(&path)
+            .map_err(|e| format!("unreadable: {e}"))
+            .and_then(|t| {
+                serde_json::from_str::<layout::InterpolationFile>(&t)
+                    .map_err(|e| format!("not an interpolation file: {e}"))
+            });
+        match parsed {
+            Err(e) => out.push(Problem::new(&path, "", e)),
+            Ok(f) => {
+                if f.interpolation_method != *method {
+                    out.push(Problem::new(
+                        &path,
+                        "interpolation_method",
+                        format!(
+                            "is '{}' but the manifest lists the file as '{method}'",
+                            f.interpolation_method
+                        ),
+                    ));
+                }
+                if f.num_frames != row.num_frames {
+                    out.push(Problem::new(
+                        &path,
+                        "num_frames",
+                        format!("is {} but the manifest row says {}", f.num_frames, row.num_frames),
+                    ));
+                }
+            }
+        }
+    }
+    out
 }
