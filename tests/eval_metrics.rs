@@ -563,3 +563,48 @@ fn lpips_weights_load_in_the_lpips_package_s_and_torchvision_s_own_key_layouts()
     let e = format!("{:#}", Lpips::load(&trunk_file, &Device::Cpu).unwrap_err());
     assert!(e.contains("lin0.model.1.weight"), "{e}");
 }
+
+#[test]
+fn score_reproduces_scikit_image_and_lpips_on_photographs() {
+    // tests/fixtures/score (tools/make_score_fixture.py): scikit-image's photographs against JPEG and
+    // blurred-shifted versions, as PNG; references from scikit-image and the lpips package.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/score");
+    let refs: Value = serde_json::from_str(&std::fs::read_to_string(dir.join("references.json")).unwrap()).unwrap();
+    let json = Path::new(env!("CARGO_TARGET_TMPDIR")).join("score-photographs.json");
+    let o = std::process::Command::new(env!("CARGO_BIN_EXE_surgwam"))
+        .arg("score")
+        .arg(dir.join("pred"))
+        .arg(dir.join("truth"))
+        .arg("--lpips")
+        .arg(fixture("lpips_alex_random.safetensors"))
+        .arg("--json")
+        .arg(&json)
+        .output()
+        .unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let got: Value = serde_json::from_str(&std::fs::read_to_string(&json).unwrap()).unwrap();
+    let pairs = got["pairs"].as_array().unwrap();
+    let want = refs["pairs"].as_array().unwrap();
+    assert_eq!(pairs.len(), want.len());
+    let mut worst = 0f64;
+    for r in want {
+        let name = r["name"].as_str().unwrap();
+        let p = pairs
+            .iter()
+            .find(|p| p["prediction"].as_str().unwrap().ends_with(name))
+            .unwrap_or_else(|| panic!("{name} not scored"));
+        for (ours, theirs) in [
+            (&p["psnr"], &r["psnr"]),
+            (&p["ssim"]["wang"], &r["ssim_wang"]),
+            (&p["ssim"]["skimage-default"], &r["ssim_skimage_default"]),
+            (&p["ssim"]["global"], &r["ssim_global"]),
+            (&p["ssim"]["global-pooled"], &r["ssim_global_pooled"]),
+            (&p["lpips"], &r["lpips"]),
+        ] {
+            let (a, b) = (ours.as_f64().unwrap(), theirs.as_f64().unwrap());
+            worst = worst.max((a - b).abs());
+            assert!((a - b).abs() <= 1e-5, "{name}: {a} against the reference {b}");
+        }
+    }
+    println!("worst difference to scikit-image / lpips: {worst:.2e}");
+}
