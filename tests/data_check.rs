@@ -243,3 +243,28 @@ fn a_missing_or_broken_interpolation_file_is_a_problem() {
     );
     std::fs::remove_dir_all(&root).ok();
 }
+
+#[test]
+fn a_missing_split_is_a_warning_and_fields_nothing_reads_may_be_absent() {
+    // As the reference code's own test datasets are written: a train manifest only, and annotations
+    // without source_video_path or the coordinate convention fields.
+    let root = fixture_copy("check-optional");
+    for m in ["val", "test", "all"] {
+        std::fs::remove_file(root.join(format!("manifests/{m}.jsonl"))).unwrap();
+    }
+    edit_json(&root.join(ANN_A), |v| {
+        let o = v.as_object_mut().unwrap();
+        for k in ["source_video_path", "coordinate_format", "coordinate_origin"] {
+            o.remove(k).unwrap();
+        }
+    });
+    let report = check_dataset(&root, FrameCheck::Header);
+    assert!(report.problems.is_empty(), "{:?}", report.problems);
+    assert_eq!(report.warnings.len(), 3, "{:?}", report.warnings);
+    assert!(report
+        .warnings
+        .iter()
+        .all(|w| w.message.contains("manifest is missing")));
+    assert_eq!((report.rows, report.good_rows), (1, 1));
+    std::fs::remove_dir_all(&root).ok();
+}

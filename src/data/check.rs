@@ -48,7 +48,13 @@ pub fn check_dataset(root: &Path, frames: FrameCheck) -> Report {
     for split in [Split::Train, Split::Val, Split::Test, Split::All] {
         let manifest = split.manifest_path(root);
         if !manifest.exists() {
-            report.push(&mut seen, Problem::new(&manifest, "", "manifest is missing"));
+            // A dataset may ship only some splits (the reference code's test datasets have train only);
+            // eval and training refuse a missing split when asked for it, by name.
+            report.warnings.push(Problem::new(
+                &manifest,
+                "",
+                "the manifest is missing: nothing can run on this split",
+            ));
             continue;
         }
         let rows = match layout::read_manifest(&manifest) {
@@ -153,7 +159,8 @@ fn check_interpolations(root: &Path, manifest: &Path, line: usize, row: &layout:
     let mut out = Vec::new();
     let at = PathBuf::from(format!("{} line {line}", manifest.display()));
     if let Some(default) = &row.default_interpolation_method {
-        if !row.interpolation_files.contains_key(default) {
+        // With no interpolation files listed there is nothing to be the default of.
+        if !row.interpolation_files.is_empty() && !row.interpolation_files.contains_key(default) {
             out.push(Problem::new(
                 &at,
                 "default_interpolation_method",

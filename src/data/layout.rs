@@ -133,11 +133,21 @@ pub(crate) struct HumanAnchor {
 }
 
 /// `clips/<patient>/<trajectory>/annotation.json`: the manifest fields plus the labels.
+fn pixel_xy() -> String {
+    "pixel_xy".into()
+}
+
+fn top_left() -> String {
+    "top_left".into()
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub(crate) struct Annotation {
     pub(crate) dataset_version: String,
     pub(crate) patient_id: String,
     pub(crate) source_video_id: String,
+    /// Nothing reads it; some files (the reference code's test datasets) leave it out.
+    #[serde(default)]
     pub(crate) source_video_path: String,
     pub(crate) trajectory_id: String,
     pub(crate) difficulty: Option<String>,
@@ -147,7 +157,11 @@ pub(crate) struct Annotation {
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub(crate) frames_dir: Option<String>,
     pub(crate) image_size: ImageSize,
+    /// The benchmark's convention when absent (files written by the reference code's tests omit it).
+    #[serde(default = "pixel_xy")]
     pub(crate) coordinate_format: String,
+    /// The benchmark's convention when absent.
+    #[serde(default = "top_left")]
     pub(crate) coordinate_origin: String,
     pub(crate) num_human_anchors: usize,
     pub(crate) sampled_indices: Vec<i64>,

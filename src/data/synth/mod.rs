@@ -18,8 +18,9 @@
 //! Patients (scene families) stand for source videos: each has its own tissue, incision and
 //! instrument port, and all its clips are throws along its incision. Splits are made over patients
 //! (about 70 / 15 / 15 %, at least one patient each), so a source video is never in two splits.
-//! About one trajectory id in twenty carries a `*`, spelt U+F021 in the files as in the real data,
-//! so every tool meets that quirk.
+//! About one trajectory id in twenty carries a `*`, spelt U+F021 in the ids (manifest and annotation
+//! `trajectory_id`) as in the real data, so every tool meets that quirk; the paths in the files are
+//! spelt as on disk, with the `*`, which is what the benchmark's reference validator requires.
 //!
 //! Determinism: every random choice comes from `Rng::derive(seed, [stream, index])`, so a clip does
 //! not depend on the thread that made it or on the clips before it; JSON is written from structs

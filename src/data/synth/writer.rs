@@ -55,9 +55,11 @@ pub(crate) fn write_clip(
     let step = plan.frame_step;
     let num_frames = (NUM_ANCHORS - 1) * step + 1;
     let sampled: Vec<i64> = (0..NUM_ANCHORS).map(|k| (k * step) as i64).collect();
-    // Manifest and annotation spell the id with U+F021; the directory on disk has the '*'.
-    let listed = format!("clips/{}/{}", spec.patient_id, spec.trajectory_id);
-    let on_disk = out.join(listed.replace(STAR_ALIAS, "*"));
+    // The ids keep U+F021, as the real data spells them, but every path is written as it is on disk
+    // (with the '*'): the benchmark's reference validator opens `frame_path` exactly as written, and
+    // a loader without the fallback then finds the files too.
+    let listed = format!("clips/{}/{}", spec.patient_id, spec.trajectory_id).replace(STAR_ALIAS, "*");
+    let on_disk = out.join(&listed);
     let frames_dir = on_disk.join("frames");
     std::fs::create_dir_all(&frames_dir).with_context(|| format!("cannot create {}", frames_dir.display()))?;
 
@@ -103,7 +105,8 @@ pub(crate) fn write_clip(
         })
         .collect();
 
-    let interp_rel = format!("interpolations/{}/{}.linear.json", spec.patient_id, spec.trajectory_id);
+    let interp_rel =
+        format!("interpolations/{}/{}.linear.json", spec.patient_id, spec.trajectory_id).replace(STAR_ALIAS, "*");
     let coordinates = (0..num_frames)
         .map(|j| {
             let (k, r) = (j / step, (j % step) as f64 / step as f64);
@@ -123,7 +126,7 @@ pub(crate) fn write_clip(
         })
         .collect();
     write_json(
-        &out.join(interp_rel.replace(STAR_ALIAS, "*")),
+        &out.join(&interp_rel),
         &InterpolationFile {
             dataset_version: DATASET_VERSION.into(),
             patient_id: spec.patient_id.clone(),
