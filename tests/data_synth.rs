@@ -235,3 +235,42 @@ fn interpolation_files_use_the_benchmarks_field_names() {
     assert_eq!(old.interpolation_method, "linear");
     let _ = std::fs::remove_dir_all(&root);
 }
+
+#[test]
+fn every_path_in_the_files_exists_as_written_even_for_the_u_f021_clips() {
+    // The benchmark's reference validator opens frame_path exactly as written (no U+F021 / '*'
+    // fallback); the ids keep the quirk.
+    let out = temp_dir("synth-paths");
+    synth::generate(&small(24, 3), &out).unwrap();
+    let mut quirk = 0;
+    for line in std::fs::read_to_string(out.join("manifests/all.jsonl"))
+        .unwrap()
+        .lines()
+    {
+        let row: serde_json::Value = serde_json::from_str(line).unwrap();
+        quirk += usize::from(row["trajectory_id"].as_str().unwrap().contains('\u{f021}'));
+        let mut paths = vec![row["annotation_path"].as_str().unwrap().to_string()];
+        paths.push(row["frames_dir"].as_str().unwrap().to_string());
+        paths.extend(
+            row["interpolation_files"]
+                .as_object()
+                .unwrap()
+                .values()
+                .map(|v| v.as_str().unwrap().to_string()),
+        );
+        let ann: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join(&paths[0])).unwrap()).unwrap();
+        paths.extend(
+            ann["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|f| f["frame_path"].as_str().unwrap().to_string()),
+        );
+        for p in paths {
+            assert!(out.join(&p).exists(), "{p} does not exist as written");
+        }
+    }
+    assert!(quirk > 0, "no clip with the U+F021 quirk among 24");
+    std::fs::remove_dir_all(&out).ok();
+}
