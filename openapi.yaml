@@ -104,10 +104,10 @@ paths:
       operationId: openapi
       responses:
         '200':
-          description: The OpenAPI document.
+          description: The OpenAPI document (YAML; a parser reads it as an object).
           content:
             application/yaml:
-              schema: {type: string}
+              schema: {type: object}
         '401': {$ref: '#/components/responses/Error'}
 components:
   securitySchemes:
@@ -140,17 +140,17 @@ components:
           minItems: 5
           maxItems: 5
           description: Five PNG or JPEG frames, base64 (a data URL prefix is accepted), oldest first, all of one size.
-          items: {type: string, format: byte}
+          items: {type: string, format: byte, minLength: 1}
         points:
           type: array
           minItems: 5
           maxItems: 5
-          description: The instrument point [x, y] of each frame, in that frame's pixels, origin top-left.
+          description: The instrument point [x, y] of each frame, in that frame's pixels, origin top-left; inside the frame.
           items:
             type: array
             minItems: 2
             maxItems: 2
-            items: {type: number}
+            items: {type: number, minimum: 0}
         mode: {type: string, enum: [chunked, oneshot], default: chunked}
         horizon: {type: integer, minimum: 3, maximum: 15, multipleOf: 3, default: 15}
         return_frames: {type: boolean, default: true}
@@ -161,6 +161,7 @@ components:
           description: Frames at the model's resolution, or resized (bicubic) to the input frames' size.
     ForecastMultipart:
       type: object
+      additionalProperties: false
       required: [frame, points]
       properties:
         frame:
@@ -169,9 +170,12 @@ components:
           maxItems: 5
           description: Five `frame` file parts, oldest first.
           items: {type: string, format: binary}
-        points: {type: string, description: 'JSON text, e.g. [[x,y],[x,y],[x,y],[x,y],[x,y]]'}
+        points:
+          type: string
+          description: 'JSON text of five [x, y] pairs in pixels, e.g. [[x,y],[x,y],[x,y],[x,y],[x,y]]'
+          pattern: '^\s*\[\s*(\[\s*[0-9]+(\.[0-9]+)?\s*,\s*[0-9]+(\.[0-9]+)?\s*\]\s*,\s*){4}\[\s*[0-9]+(\.[0-9]+)?\s*,\s*[0-9]+(\.[0-9]+)?\s*\]\s*\]\s*$'
         mode: {type: string, enum: [chunked, oneshot]}
-        horizon: {type: integer}
+        horizon: {type: integer, minimum: 3, maximum: 15, multipleOf: 3}
         return_frames: {type: string, enum: ['true', 'false']}
         output_size: {type: string, enum: [model, input]}
     ModelIdentity:
