@@ -1172,17 +1172,7 @@ fn score_refuses_a_cut_image_and_a_prediction_without_a_truth_and_names_the_file
     let (pred, truth) = (dir.join("pred"), dir.join("truth"));
     std::fs::create_dir_all(&pred).unwrap();
     std::fs::create_dir_all(&truth).unwrap();
-    let frame = std::fs::read_dir(f.data.join("clips"))
-        .unwrap()
-        .flat_map(|c| std::fs::read_dir(c.unwrap().path()).unwrap())
-        .map(|e| e.unwrap().path())
-        .find(|p| p.is_dir())
-        .and_then(|d| {
-            let mut pngs: Vec<_> = walk_pngs(&d);
-            pngs.sort();
-            pngs.into_iter().next()
-        })
-        .expect("a frame of the fixture");
+    let frame = test_split().clips()[0].anchor_frames[0].clone();
     let bytes = std::fs::read(&frame).unwrap();
     std::fs::write(truth.join("a.png"), &bytes).unwrap();
     std::fs::write(pred.join("a.png"), &bytes[..bytes.len() / 2]).unwrap();
@@ -1201,19 +1191,6 @@ fn score_refuses_a_cut_image_and_a_prediction_without_a_truth_and_names_the_file
         o.status.success() && out.contains("inf"),
         "equal images: PSNR inf\n{out}"
     );
-}
-
-fn walk_pngs(dir: &Path) -> Vec<PathBuf> {
-    let mut out = Vec::new();
-    for e in std::fs::read_dir(dir).unwrap() {
-        let p = e.unwrap().path();
-        if p.is_dir() {
-            out.extend(walk_pngs(&p));
-        } else if p.extension().is_some_and(|x| x == "png") {
-            out.push(p);
-        }
-    }
-    out
 }
 
 #[test]

@@ -251,6 +251,9 @@ impl Lpips {
     }
 }
 
+/// Why LPIPS is unavailable when no weights file was given.
+pub(crate) const NO_WEIGHTS_GIVEN: &str = "no LPIPS weights file given (docs/METRICS.md says how to make one)";
+
 /// Whether LPIPS can be computed, and why not.
 #[derive(Debug, Clone)]
 pub enum LpipsStatus {
@@ -278,9 +281,7 @@ impl LpipsStatus {
                 model: Box::new(Lpips::load(p, device)?),
                 path: p.to_path_buf(),
             }),
-            None => Ok(Self::unavailable(
-                "no LPIPS weights file given (docs/METRICS.md says how to make one)",
-            )),
+            None => Ok(Self::unavailable(NO_WEIGHTS_GIVEN)),
         }
     }
 

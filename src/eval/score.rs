@@ -5,14 +5,15 @@
 //! PSNR (data range 1), SSIM in every variant asked for, LPIPS when weights are given (never shown
 //! as 0 when they are not). Definitions: docs/METRICS.md.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::path::{Path, PathBuf};
+use std::rc::Rc;
 
 use anyhow::{bail, ensure, Context, Result};
 use serde_json::{json, Value};
 
 use super::image_metrics::{psnr, ssim, ImageF32, SsimVariant};
-use super::lpips::{Lpips, LpipsStatus};
+use super::lpips::{Lpips, NO_WEIGHTS_GIVEN};
 use super::resize::resize_bicubic;
 use super::run::load_original;
 
@@ -100,11 +101,18 @@ pub fn score(settings: &ScoreSettings, device: &candle_core::Device) -> Result<S
         let files: Vec<&Path> = settings.lpips.iter().map(PathBuf::as_path).collect();
         Some(Lpips::load_files(&files, device)?)
     };
+    let mut images = Images::default();
     let mut out = Vec::with_capacity(pairs.len());
     for (prediction, truth, group) in pairs {
-        let (p, t) = (load_original(&prediction)?, load_original(&truth)?);
-        let p = same_size(p, &t, settings.resize)
-            .with_context(|| format!("{} against {}", prediction.display(), truth.display()))?;
+        let (p, t) = (images.get(&prediction)?, images.get(&truth)?);
+        let resized;
+        let p = if (p.height, p.width) == (t.height, t.width) {
+            &*p
+        } else {
+            resized = resize_to_truth(&p, &t, settings.resize)
+                .with_context(|| format!("{} against {}", prediction.display(), truth.display()))?;
+            &resized
+        };
         let ssims = settings
             .ssim
             .iter()
@@ -126,23 +134,41 @@ pub fn score(settings: &ScoreSettings, device: &candle_core::Device) -> Result<S
     Ok(ScoreReport {
         ssim_variants: settings.ssim.clone(),
         pairs: out,
-        lpips: if settings.lpips.is_empty() {
-            Err(LpipsStatus::resolve(None, device)?
-                .unavailable_reason()
-                .unwrap_or("no LPIPS weights")
-                .to_string())
-        } else {
-            Ok(settings.lpips.clone())
+        lpips: match lpips {
+            Some(_) => Ok(settings.lpips.clone()),
+            None => Err(NO_WEIGHTS_GIVEN.to_string()),
         },
         unmatched_truth,
     })
 }
 
-fn same_size(p: ImageF32, t: &ImageF32, resize: bool) -> Result<ImageF32> {
-    let (ps, ts) = ((p.height, p.width), (t.height, t.width));
-    if ps == ts {
-        return Ok(p);
+/// Decoded images by path. An eval folder pairs every row's frames with the same truth frames, and
+/// its last-frame row names one file for all 15 steps, so each file is decoded once. Pairs come clip
+/// by clip, so holding the last few dozen files is enough.
+#[derive(Default)]
+struct Images {
+    decoded: HashMap<PathBuf, Rc<ImageF32>>,
+}
+
+impl Images {
+    const KEEP: usize = 64;
+
+    fn get(&mut self, path: &Path) -> Result<Rc<ImageF32>> {
+        if let Some(img) = self.decoded.get(path) {
+            return Ok(img.clone());
+        }
+        if self.decoded.len() >= Self::KEEP {
+            self.decoded.clear();
+        }
+        let img = Rc::new(load_original(path)?);
+        self.decoded.insert(path.to_path_buf(), img.clone());
+        Ok(img)
     }
+}
+
+/// The prediction `p` at the truth's size when `resize`, else the error that names both sizes.
+fn resize_to_truth(p: &ImageF32, t: &ImageF32, resize: bool) -> Result<ImageF32> {
+    let (ps, ts) = ((p.height, p.width), (t.height, t.width));
     ensure!(
         resize,
         "the prediction is {}x{} but the truth is {}x{} (width x height); pass --resize to resize predictions \
@@ -185,7 +211,9 @@ fn images_in(dir: &Path) -> Result<Vec<String>> {
 fn folder_pairs(pred_dir: &Path, truth_dir: &Path) -> Result<(Pairs, usize)> {
     let preds = images_in(pred_dir)?;
     let truths = images_in(truth_dir)?;
-    let missing: Vec<&String> = preds.iter().filter(|n| !truths.contains(n)).collect();
+    let truth_names: HashSet<&String> = truths.iter().collect();
+    let pred_names: HashSet<&String> = preds.iter().collect();
+    let missing: Vec<&String> = preds.iter().filter(|n| !truth_names.contains(n)).collect();
     if !missing.is_empty() {
         let shown: Vec<&str> = missing.iter().take(5).map(|s| s.as_str()).collect();
         bail!(
@@ -197,7 +225,7 @@ fn folder_pairs(pred_dir: &Path, truth_dir: &Path) -> Result<(Pairs, usize)> {
             if missing.len() > 5 { ", ..." } else { "" }
         );
     }
-    let unmatched = truths.iter().filter(|n| !preds.contains(n)).count();
+    let unmatched = truths.iter().filter(|n| !pred_names.contains(n)).count();
     let pairs = preds
         .into_iter()
         .map(|n| (pred_dir.join(&n), truth_dir.join(&n), "all".to_string()))

@@ -68,9 +68,9 @@ pub(crate) fn spawn(
             }
             let result = match result {
                 Ok(Ok(outs)) => Ok(outs),
-                Ok(Err(e)) => Err(match e.downcast_ref::<NonFiniteOutput>() {
-                    Some(n) => ForecastError::NonFinite(n.to_string()),
-                    None => ForecastError::Model(format!("model failed: {e:#}")),
+                Ok(Err(e)) => Err(match e.downcast::<ForecastError>() {
+                    Ok(known) => known,
+                    Err(e) => ForecastError::Model(format!("model failed: {e:#}")),
                 }),
                 Err(_) => Err(ForecastError::Model("model panicked on this batch".into())),
             };
@@ -95,22 +95,13 @@ pub(crate) fn spawn(
     })
 }
 
-/// The model computed NaN or infinity: the weights are damaged or diverged.
-#[derive(Debug)]
-pub(crate) struct NonFiniteOutput(&'static str);
-
-impl std::fmt::Display for NonFiniteOutput {
-    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "the model produced non-finite values in its {}: its weights are damaged or diverged; \
-             nothing is returned rather than a wrong forecast",
-            self.0
-        )
-    }
+/// The error for NaN or infinity in the model's `what`: the weights are damaged or diverged.
+fn non_finite(what: &str) -> ForecastError {
+    ForecastError::NonFinite(format!(
+        "the model produced non-finite values in its {what}: its weights are damaged or diverged; \
+         nothing is returned rather than a wrong forecast"
+    ))
 }
-
-impl std::error::Error for NonFiniteOutput {}
 
 /// Runs requests of one mode as one batch: the longest horizon asked for, each request then keeping
 /// its own prefix (a chunked rollout's first steps do not depend on how far it goes on). With a
@@ -156,11 +147,11 @@ pub fn run_batch(
     let t1 = Instant::now();
     let future = model.rollout(&history, mode, horizon)?;
     if first_non_finite(&future.points)?.is_some() {
-        return Err(NonFiniteOutput("predicted trajectory").into());
+        return Err(non_finite("predicted trajectory").into());
     }
     // The frames are clamped to [0, 1] after decoding, which would hide a NaN: check the latents.
     if first_non_finite(&future.grids()?)?.is_some() {
-        return Err(NonFiniteOutput("predicted latents").into());
+        return Err(non_finite("predicted latents").into());
     }
     let pred_points = future.points.to_vec3::<f32>()?;
     let t2 = Instant::now();

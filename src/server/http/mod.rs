@@ -18,7 +18,6 @@ use tower_http::catch_panic::CatchPanicLayer;
 mod error;
 pub(crate) use error::ApiError;
 
-use super::error::ForecastError;
 use super::input::{self, InputSpec};
 use super::output::{self, ModelIdentity};
 use super::queue::Queue;
@@ -187,7 +186,7 @@ async fn read_body(body: Body, headers: &HeaderMap, limit: usize) -> Result<axum
     }
     axum::body::to_bytes(body, limit).await.map_err(|e| {
         if is_length_limit(&e) {
-            ApiError::from(ForecastError::body_over(limit))
+            ApiError::payload_too_large(limit)
         } else {
             ApiError::bad_request(format!("could not read the request body: {e:#}"))
         }
