@@ -4,7 +4,8 @@
 //! with fresh mmaps and trims freed memory back to the OS, so every large tensor of every layer pays
 //! its page faults again. Keeping freed memory for reuse cut one ViT-L encoder block (5 steps) from
 //! 235 to 192 ms on the reference machine (docs/PERFORMANCE.md). Peak RSS is unchanged; RSS simply
-//! stays near the peak between requests.
+//! stays near the peak while requests keep coming. The service gives the kept memory back once it
+//! has been idle for a second (`release_free_memory`), so a burst's peak does not stay resident.
 
 /// Blocks up to this size come from the heap and are reused; larger ones still use mmap.
 pub(crate) const MMAP_THRESHOLD: usize = 32 << 20;
@@ -27,5 +28,20 @@ pub fn tune_for_tensors() {
                 libc::mallopt(libc::M_TRIM_THRESHOLD, libc::c_int::MAX);
             }
         }
+    }
+}
+
+/// Returns the heap's free memory to the OS (glibc's `malloc_trim`, over every arena); whether
+/// anything was released. A no-op off glibc. It costs a few milliseconds, and the next large
+/// allocations their page faults again, so the service calls it only when idle.
+pub(crate) fn release_free_memory() -> bool {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    {
+        // SAFETY: malloc_trim only returns free pages; it is thread-safe.
+        unsafe { libc::malloc_trim(0) == 1 }
+    }
+    #[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+    {
+        false
     }
 }

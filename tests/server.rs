@@ -26,6 +26,7 @@ fn args() -> ServeSettings {
         max_output_pixels: surgwam::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
         shutdown_timeout_s: 30.0,
         max_connections: 1024,
+        header_read_timeout_s: 10.0,
     }
 }
 
@@ -1122,5 +1123,71 @@ async fn connections_beyond_the_limit_wait_for_a_free_slot() {
         "the second connection did not wait: {waited:?}"
     );
     drop(stuck);
+    s.stop().await.unwrap();
+}
+
+/// Opens a connection that sends the start of a request's headers and never finishes them
+/// (slowloris).
+fn unfinished_headers(addr: std::net::SocketAddr) -> std::net::TcpStream {
+    use std::io::Write;
+    let mut conn = std::net::TcpStream::connect(addr).unwrap();
+    conn.write_all(b"GET /health HTTP/1.1\r\nHost: x\r\nX-Slow: ").unwrap();
+    conn
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn slow_clients_neither_lock_out_a_fast_one_nor_outstay_the_header_deadline() {
+    use std::io::Read;
+    let (s, url) = start(ServeSettings {
+        max_connections: 8,
+        header_read_timeout_s: 4.0,
+        ..args()
+    })
+    .await;
+    // Five times as many slow clients as there are connections: the older ones are closed to make room.
+    let slow: Vec<_> = (0..40).map(|_| unfinished_headers(s.addr)).collect();
+    let connected = std::time::Instant::now();
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    let client = reqwest::Client::new();
+    for _ in 0..3 {
+        let r = client
+            .get(format!("{url}/health"))
+            .timeout(Duration::from_secs(5))
+            .send()
+            .await
+            .expect("slow clients kept a fast one out");
+        assert_eq!(r.status(), 200);
+    }
+    // Served by making room, not by waiting for the slow clients' deadline to free connections.
+    assert!(
+        connected.elapsed() < Duration::from_secs(4),
+        "the fast client waited for the header deadline: {:?}",
+        connected.elapsed()
+    );
+    // A slow client still open when its header deadline passes is closed by the server.
+    let mut last = unfinished_headers(s.addr);
+    last.set_read_timeout(Some(Duration::from_secs(10))).unwrap();
+    let started = std::time::Instant::now();
+    let mut buf = [0u8; 512];
+    let read = tokio::task::spawn_blocking(move || last.read(&mut buf).map(|n| (n, buf)))
+        .await
+        .unwrap();
+    let waited = started.elapsed();
+    match read {
+        Ok((n, buf)) => assert!(
+            n == 0 || String::from_utf8_lossy(&buf[..n]).starts_with("HTTP/1.1 408"),
+            "{}",
+            String::from_utf8_lossy(&buf[..n])
+        ),
+        Err(e) => assert!(
+            !matches!(e.kind(), std::io::ErrorKind::WouldBlock | std::io::ErrorKind::TimedOut),
+            "the server kept a connection with unfinished headers open for {waited:?}"
+        ),
+    }
+    assert!(
+        waited >= Duration::from_millis(3500),
+        "closed before its deadline: {waited:?}"
+    );
+    drop(slow);
     s.stop().await.unwrap();
 }

@@ -4,7 +4,7 @@
 pub(crate) mod error;
 pub mod http;
 pub mod input;
-mod limit;
+mod listen;
 pub mod offline;
 pub(crate) mod output;
 pub(crate) mod queue;
@@ -148,6 +148,7 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
     );
     let worker_alive = Arc::new(AtomicBool::new(true));
     worker::spawn(model, batches, worker_alive.clone(), args.step_cache)?;
+    let admission_capacity = args.queue_capacity.max(1) + args.max_batch_size.max(1);
     let state = Arc::new(http::AppState {
         queue,
         spec,
@@ -157,24 +158,30 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         max_body_bytes: args.max_body_bytes,
         worker_alive,
         metrics: metrics_handle(),
-        admission: Arc::new(tokio::sync::Semaphore::new(
-            args.queue_capacity.max(1) + args.max_batch_size.max(1),
-        )),
+        admission: Arc::new(tokio::sync::Semaphore::new(admission_capacity)),
         decode_slots: Arc::new(tokio::sync::Semaphore::new(
             std::thread::available_parallelism().map_or(2, |n| n.get()),
         )),
+        admitted: Default::default(),
     });
+    tokio::spawn(http::release_memory_when_idle(
+        Arc::downgrade(&state),
+        admission_capacity,
+    ));
     let app = http::router(state);
     let listener = tokio::net::TcpListener::bind((args.host.as_str(), args.port))
         .await
         .with_context(|| format!("cannot listen on {}:{}", args.host, args.port))?;
     let addr = listener.local_addr()?;
-    let listener = limit::LimitedListener::new(listener, args.max_connections);
+    let limits = listen::ConnectionLimits {
+        max_connections: connection_bound(args.max_connections),
+        header_read_timeout: Duration::from_secs_f64(args.header_read_timeout_s.max(0.001)),
+    };
     let (shutdown, stop) = tokio::sync::oneshot::channel::<()>();
     let deadline = Duration::from_secs_f64(args.shutdown_timeout_s.max(0.0));
     let task = tokio::spawn(async move {
         let (stopping, stopped) = tokio::sync::oneshot::channel::<()>();
-        let serve = axum::serve(listener, app).with_graceful_shutdown(async move {
+        let serve = listen::serve(listener, app, limits, async move {
             tokio::select! {
                 _ = stop => {},
                 signal = crate::signals::termination() => tracing::info!(signal, "termination signal"),
@@ -185,7 +192,6 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
             );
             let _ = stopping.send(());
         });
-        let serve = std::future::IntoFuture::into_future(serve);
         // A client that never finishes its request must not keep the process alive.
         tokio::select! {
             done = serve => done,
@@ -202,6 +208,26 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         }
     });
     Ok(RunningServer { addr, shutdown, task })
+}
+
+/// `max_connections`, lowered where the process's file-descriptor limit (raised to its hard limit
+/// first) could not hold that many sockets beside the model's own files; said in the log.
+fn connection_bound(max_connections: usize) -> usize {
+    const RESERVED_FDS: u64 = 64;
+    let Some(fds) = listen::raise_fd_limit() else {
+        return max_connections;
+    };
+    let room = fds.saturating_sub(RESERVED_FDS).max(1);
+    if max_connections as u64 > room {
+        tracing::warn!(
+            max_connections,
+            fd_limit = fds,
+            using = room,
+            "--max-connections is above what the file-descriptor limit allows: lowered"
+        );
+        return room as usize;
+    }
+    max_connections
 }
 
 /// `surgwam serve`: load onto `device`, start, and run until SIGTERM or ctrl-c.

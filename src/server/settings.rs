@@ -33,8 +33,11 @@ pub struct ServeSettings {
     /// Largest frame returned with `output_size=input`, in pixels; larger inputs get 422 for it
     /// (`output_size=model` always works).
     pub max_output_pixels: u64,
-    /// Open connections at most; further ones wait in the kernel's backlog until one closes.
+    /// Open connections at most. At the bound the oldest connection running no request is closed to
+    /// make room; only when all are running one do new connections wait in the kernel's backlog.
     pub max_connections: usize,
+    /// A client must send a request's headers within this many seconds, or its connection closes.
+    pub header_read_timeout_s: f64,
     /// After SIGTERM / ctrl-c, how long in-flight requests may take to finish before open connections
     /// are dropped and the process exits.
     pub shutdown_timeout_s: f64,
@@ -58,6 +61,7 @@ impl Default for ServeSettings {
             max_frame_pixels: crate::server::input::DEFAULT_MAX_FRAME_PIXELS,
             max_output_pixels: crate::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
             max_connections: 1024,
+            header_read_timeout_s: 10.0,
             shutdown_timeout_s: 30.0,
             api_key: None,
         }

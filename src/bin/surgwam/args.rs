@@ -62,9 +62,13 @@ pub struct ServeArgs {
     /// (`output_size=model` always works).
     #[arg(long, env = "SURGWAM_MAX_OUTPUT_PIXELS", default_value_t = ServeSettings::default().max_output_pixels)]
     max_output_pixels: u64,
-    /// Open connections at most; further ones wait in the kernel's backlog until one closes.
+    /// Open connections at most. At the bound the oldest connection running no request is closed to
+    /// make room; only when all are running one do new connections wait in the kernel's backlog.
     #[arg(long, env = "SURGWAM_MAX_CONNECTIONS", default_value_t = ServeSettings::default().max_connections)]
     max_connections: usize,
+    /// A client must send a request's headers within this many seconds, or its connection closes.
+    #[arg(long, env = "SURGWAM_HEADER_READ_TIMEOUT_S", default_value_t = ServeSettings::default().header_read_timeout_s)]
+    header_read_timeout_s: f64,
     /// After SIGTERM / ctrl-c, how long in-flight requests may take to finish before open connections
     /// are dropped and the process exits.
     #[arg(long, env = "SURGWAM_SHUTDOWN_TIMEOUT_S", default_value_t = ServeSettings::default().shutdown_timeout_s)]
@@ -90,6 +94,7 @@ impl From<ServeArgs> for ServeSettings {
             max_frame_pixels: a.max_frame_pixels,
             max_output_pixels: a.max_output_pixels,
             max_connections: a.max_connections,
+            header_read_timeout_s: a.header_read_timeout_s,
             shutdown_timeout_s: a.shutdown_timeout_s,
             api_key: a.api_key,
         }

@@ -1,6 +1,6 @@
 //! Routes, handlers and middleware.
 
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
@@ -60,6 +60,9 @@ pub(crate) struct AppState {
     pub(crate) admission: Arc<tokio::sync::Semaphore>,
     /// Requests decoding their frames at once (CPU and memory for decoded frames are bounded).
     pub(crate) decode_slots: Arc<tokio::sync::Semaphore>,
+    /// Forecast requests admitted so far: the idle memory release (`release_memory_when_idle`)
+    /// runs once after each burst.
+    pub(crate) admitted: AtomicU64,
 }
 
 pub(crate) fn router(state: Arc<AppState>) -> Router {
@@ -205,6 +208,7 @@ async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Respo
     let Ok(_admitted) = st.admission.clone().try_acquire_owned() else {
         return Err(ApiError::overloaded(1));
     };
+    st.admitted.fetch_add(1, Ordering::Relaxed);
     // The timeout covers everything: reading the body, decoding, the queue, the model, encoding.
     match tokio::time::timeout(st.request_timeout, forecast_admitted(st.clone(), req, arrived)).await {
         Ok(result) => result,
@@ -305,6 +309,30 @@ async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) ->
     }
     headers.insert("x-batch-size", HeaderValue::from(out.batch_size));
     Ok(res)
+}
+
+/// Once no forecast has been in flight for a whole tick (a second), hands the memory the burst
+/// before freed back to the OS, once per burst: the allocator keeps freed tensors for reuse
+/// (`crate::alloc`), which would otherwise hold resident memory at the highest concurrency seen.
+/// It ends with the server (it holds the state weakly, so as not to keep the model alive).
+pub(crate) async fn release_memory_when_idle(st: std::sync::Weak<AppState>, admission_capacity: usize) {
+    let mut released_after = 0;
+    let mut idle_ticks = 0;
+    let mut tick = tokio::time::interval(Duration::from_secs(1));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tick.tick().await;
+        let Some(st) = st.upgrade() else { return };
+        let admitted = st.admitted.load(Ordering::Relaxed);
+        let idle = st.admission.available_permits() == admission_capacity;
+        drop(st);
+        idle_ticks = if idle { idle_ticks + 1 } else { 0 };
+        if idle_ticks >= 2 && admitted != released_after {
+            released_after = admitted;
+            let released = tokio::task::spawn_blocking(crate::alloc::release_free_memory).await;
+            tracing::debug!(?released, admitted, "idle: returned free memory to the OS");
+        }
+    }
 }
 
 #[cfg(test)]
