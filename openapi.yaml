@@ -19,6 +19,12 @@ paths:
     post:
       summary: Forecast future frames and instrument points from five history frames and points.
       operationId: forecast
+      description: >-
+        With `Accept: application/x-ndjson` the forecast is streamed: one JSON line (StreamLine) per
+        chunk of three steps, each sent as soon as it is predicted and decoded, then a `done` line with
+        the model identity and the totals. The chunks' trajectories and frames, concatenated, are the
+        unstreamed response's. An error before the first line keeps its status and Error shape; one
+        after it is the last line, of type `error`. The x-*-time-ms headers are absent from a stream.
       requestBody:
         required: true
         content:
@@ -33,7 +39,7 @@ paths:
                 contentType: image/png, image/jpeg
       responses:
         '200':
-          description: The forecast.
+          description: The forecast (or, with Accept application/x-ndjson, its stream of lines).
           headers:
             x-queue-time-ms: {schema: {type: number}, description: Time waiting for the model.}
             x-encode-time-ms: {schema: {type: number}, description: Encoder time of the batch.}
@@ -45,6 +51,9 @@ paths:
             application/json:
               schema:
                 $ref: '#/components/schemas/ForecastResponse'
+            application/x-ndjson:
+              schema:
+                $ref: '#/components/schemas/StreamLine'
         '400': {$ref: '#/components/responses/Error'}
         '401': {$ref: '#/components/responses/Error'}
         '413': {$ref: '#/components/responses/Error'}
@@ -251,6 +260,58 @@ components:
             encoded: {type: integer}
             reused: {type: integer}
         timings_ms: {$ref: '#/components/schemas/TimingsMs'}
+    StreamLine:
+      description: One line of a streamed forecast; `type` says which.
+      oneOf:
+        - {$ref: '#/components/schemas/StreamChunk'}
+        - {$ref: '#/components/schemas/StreamDone'}
+        - {$ref: '#/components/schemas/StreamError'}
+      discriminator:
+        propertyName: type
+        mapping:
+          chunk: '#/components/schemas/StreamChunk'
+          done: '#/components/schemas/StreamDone'
+          error: '#/components/schemas/StreamError'
+    StreamChunk:
+      type: object
+      required: [type, chunk, trajectory, timings_ms]
+      properties:
+        type: {type: string, enum: [chunk]}
+        chunk: {type: integer, minimum: 1, description: 1-based chunk number; chunk c holds steps 3c-2 to 3c.}
+        trajectory:
+          type: array
+          items: {$ref: '#/components/schemas/TrajectoryPoint'}
+        frames:
+          type: array
+          description: Absent when return_frames is false.
+          items: {$ref: '#/components/schemas/FrameOut'}
+        timings_ms:
+          allOf: [{$ref: '#/components/schemas/TimingsMs'}]
+          description: The batch's stages so far; total is the time from arrival to this line.
+    StreamDone:
+      type: object
+      required: [type, model, mode, horizon, input_size, batch_size, history_steps, timings_ms]
+      properties:
+        type: {type: string, enum: [done]}
+        model: {$ref: '#/components/schemas/ModelIdentity'}
+        mode: {type: string, enum: [chunked, oneshot]}
+        horizon: {type: integer}
+        input_size: {$ref: '#/components/schemas/Size'}
+        batch_size: {type: integer}
+        history_steps:
+          type: object
+          required: [encoded, reused]
+          properties:
+            encoded: {type: integer}
+            reused: {type: integer}
+        timings_ms: {$ref: '#/components/schemas/TimingsMs'}
+    StreamError:
+      type: object
+      required: [type, error, error_type]
+      properties:
+        type: {type: string, enum: [error]}
+        error: {type: string}
+        error_type: {type: string}
     ModelInfo:
       type: object
       required: [model, input_size, history, chunk, horizon, modes, max_batch_size]

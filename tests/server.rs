@@ -1191,3 +1191,105 @@ async fn slow_clients_neither_lock_out_a_fast_one_nor_outstay_the_header_deadlin
     drop(slow);
     s.stop().await.unwrap();
 }
+
+/// Reads a streamed forecast line by line: each line with the time it arrived since `sent`.
+async fn ndjson_lines(mut r: reqwest::Response, sent: std::time::Instant) -> Vec<(Value, Duration)> {
+    let (mut lines, mut pending) = (Vec::new(), Vec::<u8>::new());
+    while let Some(bytes) = r.chunk().await.unwrap() {
+        pending.extend_from_slice(&bytes);
+        while let Some(end) = pending.iter().position(|&b| b == b'\n') {
+            let line: Vec<u8> = pending.drain(..=end).collect();
+            lines.push((serde_json::from_slice(&line).unwrap(), sent.elapsed()));
+        }
+    }
+    assert!(pending.is_empty(), "the stream ended inside a line");
+    lines
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_streamed_forecast_sends_each_chunk_as_it_is_ready_and_equals_the_whole_one() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    for mode in ["chunked", "oneshot"] {
+        let mut req = body();
+        req["mode"] = json!(mode);
+        let (status, whole) = post_json(&client, &url, &req).await;
+        assert_eq!(status, 200, "{whole}");
+        let sent = std::time::Instant::now();
+        let r = client
+            .post(format!("{url}/forecast"))
+            .header("accept", "application/x-ndjson")
+            .json(&req)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), 200);
+        assert_eq!(r.headers()["content-type"], "application/x-ndjson");
+        let lines = ndjson_lines(r, sent).await;
+        assert_eq!(lines.len(), 6, "five chunks and the done line");
+        let (mut trajectory, mut frames) = (Vec::new(), Vec::new());
+        for (i, (line, _)) in lines[..5].iter().enumerate() {
+            assert_eq!(line["type"], "chunk", "{line}");
+            assert_eq!(line["chunk"], i + 1, "in order");
+            trajectory.extend(line["trajectory"].as_array().unwrap().iter().cloned());
+            frames.extend(line["frames"].as_array().unwrap().iter().cloned());
+        }
+        assert_eq!(Value::Array(trajectory), whole["trajectory"], "{mode}");
+        assert_eq!(Value::Array(frames), whole["frames"], "{mode}");
+        let (done, _) = &lines[5];
+        assert_eq!(done["type"], "done");
+        assert_eq!(done["model"], whole["model"]);
+        assert_eq!((&done["mode"], &done["horizon"]), (&whole["mode"], &whole["horizon"]));
+        assert!(done.get("trajectory").is_none());
+        // Sent as it was ready: the first line reached the client before the server had finished.
+        let first_arrived_ms = lines[0].1.as_secs_f64() * 1e3;
+        let finished_ms = done["timings_ms"]["total"].as_f64().unwrap();
+        assert!(
+            first_arrived_ms < finished_ms,
+            "{mode}: the first line arrived after {first_arrived_ms:.1} ms, the forecast finished after {finished_ms:.1} ms"
+        );
+    }
+    // An error before the first line keeps its status and shape.
+    let mut bad = body();
+    bad["points"] = json!([[0.5, 0.5]]);
+    let r = client
+        .post(format!("{url}/forecast"))
+        .header("accept", "application/x-ndjson")
+        .json(&bad)
+        .send()
+        .await
+        .unwrap();
+    expect_error(r, 422, "validation", "streamed, one point").await;
+    s.stop().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_stream_that_fails_after_its_first_line_ends_with_an_error_line() {
+    let (model, vars) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
+    // Finite weights whose first chunk is finite and huge, so that the second overflows.
+    for (name, var) in vars.chunked.data().lock().unwrap().iter() {
+        if name.starts_with("traj_head.mlp") && name.ends_with("weight") {
+            var.set(&var.as_tensor().affine(0.0, 1e15).unwrap()).unwrap();
+        }
+    }
+    let (s, url) = start_model(args(), model).await;
+    let r = reqwest::Client::new()
+        .post(format!("{url}/forecast"))
+        .header("accept", "application/x-ndjson")
+        .json(&body())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 200);
+    let lines = ndjson_lines(r, std::time::Instant::now()).await;
+    assert!(lines.len() >= 2, "{lines:?}");
+    assert_eq!(lines[0].0["type"], "chunk");
+    let (last, _) = lines.last().unwrap();
+    assert_eq!(
+        (last["type"].as_str(), last["error_type"].as_str()),
+        (Some("error"), Some("non_finite_output")),
+        "{last}"
+    );
+    assert!(lines[..lines.len() - 1].iter().all(|(l, _)| l["type"] == "chunk"));
+    s.stop().await.unwrap();
+}

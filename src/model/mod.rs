@@ -390,6 +390,24 @@ impl WorldModel {
         )?)
     }
 
+    /// `rollout`, handing each forward's prediction to `on_predicted` as it is made
+    /// (`rollout::rollout_each`).
+    pub fn rollout_each(
+        &self,
+        history: &LatentState,
+        mode: RolloutMode,
+        horizon: usize,
+        on_predicted: &mut dyn FnMut(&LatentState) -> candle_core::Result<()>,
+    ) -> anyhow::Result<LatentState> {
+        Ok(rollout::rollout_each(
+            self.predictor(mode)?,
+            &self.cfg.rollout,
+            history,
+            horizon,
+            on_predicted,
+        )?)
+    }
+
     /// `forecast` from an already encoded history (e.g. `encode_history_cached`). Frames are decoded
     /// when `last_frame`, the history's latest frame [batch, 3, size, size], is given.
     pub(crate) fn forecast_from(

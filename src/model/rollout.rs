@@ -19,15 +19,33 @@ pub fn rollout(
     history: &LatentState,
     horizon: usize,
 ) -> Result<LatentState> {
+    rollout_each(predictor, rollout, history, horizon, &mut |_| Ok(()))
+}
+
+/// `rollout`, handing each forward's prediction to `on_predicted` as soon as it exists: every chunk
+/// of a chunked rollout in turn (before the next is predicted), the whole horizon of a one-shot
+/// prediction at once. The service streams a forecast chunk by chunk from here.
+pub fn rollout_each(
+    predictor: &Predictor,
+    rollout: &RolloutConfig,
+    history: &LatentState,
+    horizon: usize,
+    on_predicted: &mut dyn FnMut(&LatentState) -> Result<()>,
+) -> Result<LatentState> {
     rollout.check_horizon(horizon).map_err(candle_core::Error::msg)?;
     match predictor.mode() {
-        RolloutMode::Oneshot => predictor.forward(history)?.narrow_steps(0, horizon),
+        RolloutMode::Oneshot => {
+            let pred = predictor.forward(history)?.narrow_steps(0, horizon)?;
+            on_predicted(&pred)?;
+            Ok(pred)
+        }
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
             let mut window = history.clone();
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for _ in 0..horizon / chunk {
                 let pred = predictor.forward(&window)?;
+                on_predicted(&pred)?;
                 window = slide_window(&window, &pred)?;
                 chunks.push(pred);
             }

@@ -11,7 +11,7 @@ use tokio::sync::{mpsc, oneshot};
 
 use super::error::ForecastError;
 use super::input::ForecastInput;
-use super::worker::{Batch, ForecastOutput, Job};
+use super::worker::{Batch, ChunkOutput, ForecastOutput, Job};
 
 #[derive(Clone)]
 pub(crate) struct Queue {
@@ -32,14 +32,17 @@ impl Queue {
         self.tx.max_capacity() - self.tx.capacity()
     }
 
+    /// Queues a request; `progress`, for a streaming request, receives its chunks as they are ready.
     pub(crate) fn submit(
         &self,
         input: ForecastInput,
+        progress: Option<mpsc::UnboundedSender<ChunkOutput>>,
     ) -> Result<oneshot::Receiver<Result<ForecastOutput, ForecastError>>, ForecastError> {
         let (reply, rx) = oneshot::channel();
         match self.tx.try_send(Job {
             input,
             reply,
+            progress,
             enqueued: Instant::now(),
         }) {
             Ok(()) => {

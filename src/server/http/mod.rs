@@ -13,6 +13,7 @@ use axum::routing::{get, post};
 use axum::{Json, Router};
 use metrics_exporter_prometheus::PrometheusHandle;
 use serde::Serialize;
+use tokio::sync::OwnedSemaphorePermit;
 use tower_http::catch_panic::CatchPanicLayer;
 
 mod error;
@@ -205,18 +206,42 @@ fn is_length_limit(e: &(dyn std::error::Error + 'static)) -> bool {
 async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
     let arrived = Instant::now();
     // Admission first: an overloaded server answers 429 before reading or decoding anything.
-    let Ok(_admitted) = st.admission.clone().try_acquire_owned() else {
+    let Ok(admitted) = st.admission.clone().try_acquire_owned() else {
         return Err(ApiError::overloaded(1));
     };
     st.admitted.fetch_add(1, Ordering::Relaxed);
-    // The timeout covers everything: reading the body, decoding, the queue, the model, encoding.
-    match tokio::time::timeout(st.request_timeout, forecast_admitted(st.clone(), req, arrived)).await {
+    // The timeout covers everything: reading the body, decoding, the queue, the model, encoding
+    // (a streamed forecast's lines after the first keep to the same deadline).
+    match tokio::time::timeout(
+        st.request_timeout,
+        forecast_admitted(st.clone(), req, arrived, admitted),
+    )
+    .await
+    {
         Ok(result) => result,
         Err(_) => Err(ApiError::timeout(st.request_timeout.as_secs_f64())),
     }
 }
 
-async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) -> Result<Response, ApiError> {
+/// Whether the client asked for the forecast as a stream of JSON lines.
+fn accepts_ndjson(headers: &HeaderMap) -> bool {
+    headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .any(|m| m.split(';').next().unwrap_or("").trim().eq_ignore_ascii_case(NDJSON))
+}
+
+const NDJSON: &str = "application/x-ndjson";
+
+async fn forecast_admitted(
+    st: Arc<AppState>,
+    req: Request,
+    arrived: Instant,
+    admitted: OwnedSemaphorePermit,
+) -> Result<Response, ApiError> {
+    let stream = accepts_ndjson(req.headers());
     let content_type = req
         .headers()
         .get(header::CONTENT_TYPE)
@@ -268,7 +293,10 @@ async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) ->
     .await
     .map_err(|_| ApiError::backend("input decoding task failed"))??;
     let (input_size, options) = (input.input_size, input.options.clone());
-    let rx = st.queue.submit(input)?;
+    if stream {
+        return stream_forecast(st, input, arrived, admitted).await;
+    }
+    let rx = st.queue.submit(input, None)?;
     // The request timeout around this whole function bounds the wait.
     let out = rx
         .await
@@ -309,6 +337,109 @@ async fn forecast_admitted(st: Arc<AppState>, req: Request, arrived: Instant) ->
     }
     headers.insert("x-batch-size", HeaderValue::from(out.batch_size));
     Ok(res)
+}
+
+/// `POST /forecast` with `Accept: application/x-ndjson`: one JSON line per chunk as soon as it is
+/// predicted and decoded, then a `done` line with the model identity and the totals. An error before
+/// the first line keeps its status and shape; one after it is the last line, `{"type": "error", ...}`.
+async fn stream_forecast(
+    st: Arc<AppState>,
+    input: input::ForecastInput,
+    arrived: Instant,
+    admitted: OwnedSemaphorePermit,
+) -> Result<Response, ApiError> {
+    let (input_size, options) = (input.input_size, input.options.clone());
+    let (progress_tx, mut progress) = tokio::sync::mpsc::unbounded_channel();
+    let mut done = st.queue.submit(input, Some(progress_tx))?;
+    // The first event decides the status: a chunk starts the stream, an error is answered as usual.
+    let first = tokio::select! {
+        biased;
+        chunk = progress.recv() => chunk,
+        result = &mut done => match result {
+            Ok(Err(e)) => return Err(e.into()),
+            Err(_) => return Err(ApiError::backend("the model worker dropped the request")),
+            // Chunks are sent before the result, so one is waiting if there was any.
+            Ok(Ok(_)) => progress.try_recv().ok(),
+        },
+    };
+    let Some(first) = first else {
+        return Err(ApiError::backend("the forecast ended without a chunk"));
+    };
+    let chunk_len = first.points.len();
+    let deadline = tokio::time::Instant::from_std(arrived + st.request_timeout);
+    let timeout_s = st.request_timeout.as_secs_f64();
+    let identity = st.info.model.clone();
+    let (lines, body) = tokio::sync::mpsc::channel::<axum::body::Bytes>(2);
+    tokio::spawn(async move {
+        let _admitted = admitted;
+        let to_bytes = |line: &output::StreamLine| {
+            let mut bytes = serde_json::to_vec(line).unwrap_or_default();
+            bytes.push(b'\n');
+            axum::body::Bytes::from(bytes)
+        };
+        let error_line = |e: ApiError| output::StreamLine::Error {
+            error: e.message,
+            error_type: e.error_type.to_string(),
+        };
+        let mut next = Some(first);
+        loop {
+            let chunk = match next.take() {
+                Some(chunk) => chunk,
+                None => match tokio::time::timeout_at(deadline, progress.recv()).await {
+                    Ok(Some(chunk)) => chunk,
+                    Ok(None) => break, // the worker is done with this request
+                    Err(_) => {
+                        let _ = lines.send(to_bytes(&error_line(ApiError::timeout(timeout_s)))).await;
+                        return;
+                    }
+                },
+            };
+            let options = options.clone();
+            let since_arrival = arrived.elapsed().as_secs_f64() * 1e3;
+            let line = tokio::task::spawn_blocking(move || {
+                output::chunk_line(&chunk, chunk_len, &options, input_size, since_arrival)
+            })
+            .await;
+            let line = match line {
+                Ok(Ok(line)) => line,
+                Ok(Err(e)) => error_line(ApiError::backend(format!("could not encode the chunk: {e:#}"))),
+                Err(_) => error_line(ApiError::backend("chunk encoding task failed")),
+            };
+            let failed = matches!(line, output::StreamLine::Error { .. });
+            if lines.send(to_bytes(&line)).await.is_err() || failed {
+                return; // the client has gone, or the error line was the last
+            }
+        }
+        let last = match tokio::time::timeout_at(deadline, done).await {
+            Ok(Ok(Ok(out))) => {
+                let total_ms = arrived.elapsed().as_secs_f64() * 1e3;
+                metrics::histogram!("surgwam_stage_seconds", "stage" => "total").record(total_ms / 1e3);
+                output::done_line(&identity, input_size, &options, &out, total_ms)
+            }
+            Ok(Ok(Err(e))) => error_line(e.into()),
+            Ok(Err(_)) => error_line(ApiError::backend("the model worker dropped the request")),
+            Err(_) => error_line(ApiError::timeout(timeout_s)),
+        };
+        let _ = lines.send(to_bytes(&last)).await;
+    });
+    let mut res = Response::new(Body::from_stream(Lines(body)));
+    res.headers_mut()
+        .insert(header::CONTENT_TYPE, HeaderValue::from_static(NDJSON));
+    Ok(res)
+}
+
+/// A receiver of lines as a response body stream.
+struct Lines(tokio::sync::mpsc::Receiver<axum::body::Bytes>);
+
+impl futures_core::Stream for Lines {
+    type Item = Result<axum::body::Bytes, std::convert::Infallible>;
+
+    fn poll_next(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Self::Item>> {
+        self.0.poll_recv(cx).map(|line| line.map(Ok))
+    }
 }
 
 /// Once no forecast has been in flight for a whole tick (a second), hands the memory the burst
