@@ -68,6 +68,42 @@ paths:
               schema: {$ref: '#/components/schemas/Error'}
         '500': {$ref: '#/components/responses/Error'}
         '504': {$ref: '#/components/responses/Error'}
+  /live:
+    get:
+      summary: A live-video session over WebSocket; a forecast for every frame from the fifth on.
+      operationId: live
+      description: >-
+        Upgrades to a WebSocket. The client sends one text message per frame,
+        {"frame": "<base64 PNG or JPEG>", "point": [x, y]} (pixels of that frame; every frame of a
+        session has one size). The server answers each with one text message: {"type": "buffering",
+        "frame": n, "needed": 5} until five frames are in, then {"type": "forecast", "frame": n, ...}
+        with the fields of ForecastResponse, from the latest five frames. A refused frame gets
+        {"type": "error", "frame": n, "error": ..., "error_type": ...} and is dropped; the session goes
+        on. Options are given once, in the query. Each frame is decoded once and each history step
+        encoded once (step cache). At most --max-live-sessions sessions are open (429 beyond); a session
+        silent for --live-idle-timeout-s is closed with code 1001, reason "idle".
+      parameters:
+        - {name: mode, in: query, required: false, schema: {type: string, enum: [chunked, oneshot]}}
+        - {name: horizon, in: query, required: false, schema: {type: integer, minimum: 3, maximum: 15, multipleOf: 3}}
+        - {name: return_frames, in: query, required: false, schema: {type: string, enum: ['true', 'false']}}
+        - {name: output_size, in: query, required: false, schema: {type: string, enum: [model, input]}}
+      responses:
+        '101':
+          description: Switched to the WebSocket protocol.
+        '401': {$ref: '#/components/responses/Error'}
+        '422': {$ref: '#/components/responses/Error'}
+        '426':
+          description: Not a WebSocket upgrade request (error_type upgrade_required).
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
+        '429':
+          description: Every live session is taken; retry later.
+          headers:
+            Retry-After: {schema: {type: integer}}
+          content:
+            application/json:
+              schema: {$ref: '#/components/schemas/Error'}
   /health:
     get:
       summary: Liveness of the service and its model worker (never needs a token).
@@ -138,7 +174,7 @@ components:
         error: {type: string, description: What went wrong, for a person.}
         error_type:
           type: string
-          enum: [validation, empty, bad_request, unsupported_media_type, payload_too_large, overloaded, timeout, unauthorized, not_found, method_not_allowed, unhealthy, backend, frame_too_large, non_finite_output]
+          enum: [validation, empty, bad_request, unsupported_media_type, payload_too_large, overloaded, timeout, unauthorized, not_found, method_not_allowed, unhealthy, backend, frame_too_large, non_finite_output, upgrade_required]
     ForecastRequest:
       type: object
       additionalProperties: false

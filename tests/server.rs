@@ -25,6 +25,8 @@ fn args() -> ServeSettings {
         max_frame_pixels: surgwam::server::input::DEFAULT_MAX_FRAME_PIXELS,
         max_output_pixels: surgwam::server::input::DEFAULT_MAX_OUTPUT_PIXELS,
         shutdown_timeout_s: 30.0,
+        max_live_sessions: 8,
+        live_idle_timeout_s: 30.0,
         max_connections: 1024,
         header_read_timeout_s: 10.0,
     }
@@ -1291,5 +1293,146 @@ async fn a_stream_that_fails_after_its_first_line_ends_with_an_error_line() {
         "{last}"
     );
     assert!(lines[..lines.len() - 1].iter().all(|(l, _)| l["type"] == "chunk"));
+    s.stop().await.unwrap();
+}
+
+mod live {
+    use super::*;
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+
+    type Socket = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>;
+
+    async fn connect(url: &str, query: &str) -> Socket {
+        let ws = url.replace("http://", "ws://");
+        tokio_tungstenite::connect_async(format!("{ws}/live{query}"))
+            .await
+            .unwrap()
+            .0
+    }
+
+    fn frame_message(i: usize) -> Message {
+        let p = [40.0 + 6.0 * i as f32, 30.0 + 3.0 * i as f32];
+        let png = base64::engine::general_purpose::STANDARD.encode(frame(p[0], p[1], false, 160, 90));
+        Message::text(json!({"frame": png, "point": p}).to_string())
+    }
+
+    async fn reply(socket: &mut Socket) -> Value {
+        loop {
+            match tokio::time::timeout(Duration::from_secs(60), socket.next())
+                .await
+                .unwrap()
+            {
+                Some(Ok(Message::Text(t))) => return serde_json::from_str(t.as_str()).unwrap(),
+                Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
+                other => panic!("expected a text message, got {other:?}"),
+            }
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_live_session_answers_every_frame_from_the_fifth_with_a_forecast() {
+        let (s, url) = start(args()).await;
+        let (status, whole) = post_json(&reqwest::Client::new(), &url, &body()).await;
+        assert_eq!(status, 200, "{whole}");
+        let mut socket = connect(&url, "?return_frames=true").await;
+        for i in 0..8 {
+            socket.send(frame_message(i)).await.unwrap();
+            let r = reply(&mut socket).await;
+            assert_eq!(r["frame"], i + 1, "{r}");
+            if i < 4 {
+                assert_eq!(
+                    (r["type"].as_str(), r["needed"].as_u64()),
+                    (Some("buffering"), Some(5)),
+                    "{r}"
+                );
+                continue;
+            }
+            assert_eq!(r["type"], "forecast", "{r}");
+            assert_eq!(r["trajectory"].as_array().unwrap().len(), 15);
+            assert_eq!(r["frames"].as_array().unwrap().len(), 15);
+            if i == 4 {
+                // The same five frames and points as the /forecast request: the same forecast.
+                assert_eq!(r["trajectory"], whole["trajectory"]);
+                assert_eq!(r["frames"], whole["frames"]);
+            } else {
+                // Each history step is encoded once: only the newest clip is new.
+                assert!(r["history_steps"]["reused"].as_u64().unwrap() >= 3, "{r}");
+            }
+        }
+        // A refused frame is answered with the error shape and dropped; the session goes on.
+        socket
+            .send(Message::text(r#"{"frame": "not base64!", "point": [1, 1]}"#))
+            .await
+            .unwrap();
+        let r = reply(&mut socket).await;
+        assert_eq!(
+            (r["type"].as_str(), r["error_type"].as_str()),
+            (Some("error"), Some("validation")),
+            "{r}"
+        );
+        let off_frame = json!({"frame": frames_b64()[0], "point": [500.0, 1.0]}).to_string();
+        socket.send(Message::text(off_frame)).await.unwrap();
+        let r = reply(&mut socket).await;
+        assert_eq!(r["error_type"], "validation", "{r}");
+        socket.send(frame_message(8)).await.unwrap();
+        let r = reply(&mut socket).await;
+        assert_eq!(
+            (r["type"].as_str(), r["frame"].as_u64()),
+            (Some("forecast"), Some(11)),
+            "{r}"
+        );
+        socket.close(None).await.unwrap();
+        s.stop().await.unwrap();
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn live_sessions_are_limited_checked_and_closed_when_idle() {
+        let (s, url) = start(ServeSettings {
+            max_live_sessions: 1,
+            live_idle_timeout_s: 1.0,
+            ..args()
+        })
+        .await;
+        let ws = url.replace("http://", "ws://");
+        // Bad options are refused before the upgrade, in the error shape.
+        match tokio_tungstenite::connect_async(format!("{ws}/live?horizon=4")).await {
+            Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status(), 422),
+            other => panic!("expected 422, got {other:?}"),
+        }
+        let mut first = connect(&url, "").await;
+        match tokio_tungstenite::connect_async(format!("{ws}/live")).await {
+            Err(tokio_tungstenite::tungstenite::Error::Http(r)) => assert_eq!(r.status(), 429),
+            other => panic!("a second session beyond the limit of one: expected 429, got {other:?}"),
+        }
+        // Silent for longer than the idle timeout: closed with 1001.
+        match tokio::time::timeout(Duration::from_secs(20), first.next())
+            .await
+            .unwrap()
+        {
+            Some(Ok(Message::Close(Some(frame)))) => {
+                assert_eq!(u16::from(frame.code), 1001);
+                assert_eq!(frame.reason.as_str(), "idle");
+            }
+            other => panic!("expected a close frame, got {other:?}"),
+        }
+        drop(first);
+        // Its slot is free again.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let mut again = connect(&url, "").await;
+        again.send(frame_message(0)).await.unwrap();
+        assert_eq!(reply(&mut again).await["type"], "buffering");
+        s.stop().await.unwrap();
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn live_without_an_upgrade_or_with_a_bad_query_gets_the_error_shape() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    let r = client.get(format!("{url}/live")).send().await.unwrap();
+    expect_error(r, 426, "upgrade_required", "plain GET /live").await;
+    let r = client.get(format!("{url}/live?mode=sideways")).send().await.unwrap();
+    expect_error(r, 422, "validation", "GET /live with a bad mode").await;
     s.stop().await.unwrap();
 }

@@ -174,38 +174,9 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
             "frame" | "frames" => frames.push(data.to_vec()),
             "points" => points = Some(text()?),
             "mode" => mode = Some(text()?),
-            "horizon" => {
-                let t = text()?;
-                horizon = Some(t.trim().parse::<usize>().map_err(|_| {
-                    ForecastError::Invalid(format!("horizon must be a whole number, got '{}'", clipped(&t)))
-                })?);
-            }
-            "return_frames" => {
-                let t = text()?;
-                return_frames = Some(match t.trim() {
-                    "true" | "1" => true,
-                    "false" | "0" => false,
-                    _ => {
-                        return Err(ForecastError::Invalid(format!(
-                            "return_frames must be true or false, got '{}'",
-                            clipped(&t)
-                        )))
-                    }
-                });
-            }
-            "output_size" => {
-                let t = text()?;
-                output_size = Some(match t.trim() {
-                    "model" => OutputSize::Model,
-                    "input" => OutputSize::Input,
-                    _ => {
-                        return Err(ForecastError::Invalid(format!(
-                            "output_size must be 'model' or 'input', got '{}'",
-                            clipped(&t)
-                        )))
-                    }
-                });
-            }
+            "horizon" => horizon = Some(parse_horizon_text(&text()?)?),
+            "return_frames" => return_frames = Some(parse_bool_text("return_frames", &text()?)?),
+            "output_size" => output_size = Some(parse_output_size_text(&text()?)?),
             other => return Err(ForecastError::Invalid(format!("unknown multipart field '{other}'"))),
         }
     }
@@ -227,6 +198,64 @@ pub(crate) async fn parse_multipart(mut mp: Multipart, spec: &InputSpec) -> Resu
         points,
         options,
     })
+}
+
+fn parse_horizon_text(t: &str) -> Result<usize, ForecastError> {
+    t.trim()
+        .parse::<usize>()
+        .map_err(|_| ForecastError::Invalid(format!("horizon must be a whole number, got '{}'", clipped(t))))
+}
+
+fn parse_bool_text(name: &str, t: &str) -> Result<bool, ForecastError> {
+    match t.trim() {
+        "true" | "1" => Ok(true),
+        "false" | "0" => Ok(false),
+        _ => Err(ForecastError::Invalid(format!(
+            "{name} must be true or false, got '{}'",
+            clipped(t)
+        ))),
+    }
+}
+
+fn parse_output_size_text(t: &str) -> Result<OutputSize, ForecastError> {
+    match t.trim() {
+        "model" => Ok(OutputSize::Model),
+        "input" => Ok(OutputSize::Input),
+        _ => Err(ForecastError::Invalid(format!(
+            "output_size must be 'model' or 'input', got '{}'",
+            clipped(t)
+        ))),
+    }
+}
+
+/// The options of a live session, from its URL's query (`mode`, `horizon`, `return_frames`,
+/// `output_size`, as text, like multipart fields); an unknown or repeated one is refused.
+pub(crate) fn options_from_query(
+    spec: &InputSpec,
+    query: &[(String, String)],
+) -> Result<ForecastOptions, ForecastError> {
+    let (mut mode, mut horizon, mut return_frames, mut output_size) = (None, None, None, None);
+    let mut seen = std::collections::HashSet::new();
+    for (name, value) in query {
+        if !seen.insert(name.as_str()) {
+            return Err(ForecastError::Invalid(format!(
+                "query parameter '{name}' is given more than once"
+            )));
+        }
+        match name.as_str() {
+            "mode" => mode = Some(value.clone()),
+            "horizon" => horizon = Some(parse_horizon_text(value)?),
+            "return_frames" => return_frames = Some(parse_bool_text("return_frames", value)?),
+            "output_size" => output_size = Some(parse_output_size_text(value)?),
+            other => {
+                return Err(ForecastError::Invalid(format!(
+                    "unknown query parameter '{}'",
+                    clipped(other)
+                )))
+            }
+        }
+    }
+    options(spec, mode.as_deref(), horizon, return_frames, output_size)
 }
 
 fn options(
@@ -323,37 +352,11 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, Forecas
     // Every frame's container walked whole first (a cut-short file refused) and its size taken
     // from the header: nothing is decoded for a request that will be refused.
     for (i, bytes) in frames.iter().enumerate() {
-        if bytes.is_empty() {
-            return Err(ForecastError::Invalid(format!("frame {i} is empty")));
-        }
-        let (w, h) = crate::data::frame_file::check_complete(bytes)
-            .map_err(|e| ForecastError::Invalid(format!("frame {i}: {e}")))?;
-        let pixels = w as u64 * h as u64;
-        if pixels > spec.max_frame_pixels {
-            return Err(ForecastError::FrameTooLarge(format!(
-                "frame {i} is {w}x{h} = {pixels} pixels, over the limit of {} pixels (--max-frame-pixels)",
-                spec.max_frame_pixels
-            )));
-        }
-        if w < MIN_FRAME_SIDE || h < MIN_FRAME_SIDE {
-            return Err(ForecastError::Invalid(format!(
-                "frame {i} is {w}x{h}; frames must be at least {MIN_FRAME_SIDE} pixels on each side"
-            )));
-        }
-        if options.output_size == OutputSize::Input && pixels > spec.max_output_pixels {
-            return Err(ForecastError::Invalid(format!(
-                "output_size=input would return frames of {w}x{h} = {pixels} pixels, over the limit of {} \
-                 (--max-output-pixels); ask for output_size=model",
-                spec.max_output_pixels
-            )));
-        }
+        check_frame(spec, i, bytes, options.output_size)?;
     }
     let mut images = Vec::with_capacity(frames.len());
     for (i, bytes) in frames.iter().enumerate() {
-        // Checked whole above; only the decode is left.
-        let img = image::load_from_memory(bytes)
-            .map_err(|e| ForecastError::Invalid(format!("frame {i}: cannot be decoded: {e}")))?;
-        images.push(img.to_rgb8());
+        images.push(decode_checked(i, bytes)?);
     }
     let (w, h) = images[0].dimensions();
     if let Some((i, img)) = images.iter().enumerate().find(|(_, img)| img.dimensions() != (w, h)) {
@@ -363,25 +366,15 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, Forecas
             img.height()
         )));
     }
-    let mut norm = Vec::with_capacity(points.len());
-    for (i, [x, y]) in points.iter().copied().enumerate() {
-        if !x.is_finite() || !y.is_finite() {
-            return Err(ForecastError::Invalid(format!("points[{i}] is not finite")));
-        }
-        if x < 0.0 || y < 0.0 || x > w as f64 || y > h as f64 {
-            return Err(ForecastError::Invalid(format!(
-                "points[{i}] = [{}, {}] lies outside the {w}x{h} frame",
-                shown(x),
-                shown(y)
-            )));
-        }
-        norm.push([(x / w as f64) as f32, (y / h as f64) as f32]);
-    }
+    let norm = points
+        .iter()
+        .enumerate()
+        .map(|(i, &p)| normalise_point(i, p, (w, h)))
+        .collect::<Result<Vec<_>, _>>()?;
     let plane = 3 * spec.side * spec.side;
     let mut data = vec![0f32; spec.rollout.history * plane];
     for (i, img) in images.into_iter().enumerate() {
-        let rgb = crate::data::reader::resize_to_model(img, spec.side);
-        crate::data::reader::hwc_to_chw(rgb.as_raw(), &mut data[i * plane..(i + 1) * plane]);
+        data[i * plane..(i + 1) * plane].copy_from_slice(&model_plane(spec, img));
     }
     Ok(ForecastInput {
         frames: data,
@@ -389,4 +382,69 @@ pub fn build(spec: &InputSpec, raw: RawRequest) -> Result<ForecastInput, Forecas
         input_size: (w, h),
         options,
     })
+}
+
+/// Frame `i` checked from its container alone (complete, within the pixel limits, not too small),
+/// before anything is decoded; its (width, height).
+pub(crate) fn check_frame(
+    spec: &InputSpec,
+    i: usize,
+    bytes: &[u8],
+    output_size: OutputSize,
+) -> Result<(u32, u32), ForecastError> {
+    if bytes.is_empty() {
+        return Err(ForecastError::Invalid(format!("frame {i} is empty")));
+    }
+    let (w, h) = crate::data::frame_file::check_complete(bytes)
+        .map_err(|e| ForecastError::Invalid(format!("frame {i}: {e}")))?;
+    let pixels = w as u64 * h as u64;
+    if pixels > spec.max_frame_pixels {
+        return Err(ForecastError::FrameTooLarge(format!(
+            "frame {i} is {w}x{h} = {pixels} pixels, over the limit of {} pixels (--max-frame-pixels)",
+            spec.max_frame_pixels
+        )));
+    }
+    if w < MIN_FRAME_SIDE || h < MIN_FRAME_SIDE {
+        return Err(ForecastError::Invalid(format!(
+            "frame {i} is {w}x{h}; frames must be at least {MIN_FRAME_SIDE} pixels on each side"
+        )));
+    }
+    if output_size == OutputSize::Input && pixels > spec.max_output_pixels {
+        return Err(ForecastError::Invalid(format!(
+            "output_size=input would return frames of {w}x{h} = {pixels} pixels, over the limit of {} \
+             (--max-output-pixels); ask for output_size=model",
+            spec.max_output_pixels
+        )));
+    }
+    Ok((w, h))
+}
+
+/// Decodes frame `i`, already passed by `check_frame`.
+pub(crate) fn decode_checked(i: usize, bytes: &[u8]) -> Result<image::RgbImage, ForecastError> {
+    image::load_from_memory(bytes)
+        .map(|img| img.to_rgb8())
+        .map_err(|e| ForecastError::Invalid(format!("frame {i}: cannot be decoded: {e}")))
+}
+
+/// Point `i` in pixels of a `size` frame, checked (finite, inside) and normalised.
+pub(crate) fn normalise_point(i: usize, [x, y]: [f64; 2], (w, h): (u32, u32)) -> Result<[f32; 2], ForecastError> {
+    if !x.is_finite() || !y.is_finite() {
+        return Err(ForecastError::Invalid(format!("points[{i}] is not finite")));
+    }
+    if x < 0.0 || y < 0.0 || x > w as f64 || y > h as f64 {
+        return Err(ForecastError::Invalid(format!(
+            "points[{i}] = [{}, {}] lies outside the {w}x{h} frame",
+            shown(x),
+            shown(y)
+        )));
+    }
+    Ok([(x / w as f64) as f32, (y / h as f64) as f32])
+}
+
+/// A decoded frame as the model's input: resized to the model side, [3, side, side] in [0, 1].
+pub(crate) fn model_plane(spec: &InputSpec, img: image::RgbImage) -> Vec<f32> {
+    let mut plane = vec![0f32; 3 * spec.side * spec.side];
+    let rgb = crate::data::reader::resize_to_model(img, spec.side);
+    crate::data::reader::hwc_to_chw(rgb.as_raw(), &mut plane);
+    plane
 }

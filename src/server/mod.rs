@@ -163,6 +163,8 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
             std::thread::available_parallelism().map_or(2, |n| n.get()),
         )),
         admitted: Default::default(),
+        live_sessions: Arc::new(tokio::sync::Semaphore::new(args.max_live_sessions)),
+        live_idle_timeout: http::live_idle_timeout(args.live_idle_timeout_s),
     });
     tokio::spawn(http::release_memory_when_idle(
         Arc::downgrade(&state),

@@ -41,6 +41,10 @@ pub struct ServeSettings {
     /// After SIGTERM / ctrl-c, how long in-flight requests may take to finish before open connections
     /// are dropped and the process exits.
     pub shutdown_timeout_s: f64,
+    /// Live sessions (`GET /live`, WebSocket) open at once; beyond it the upgrade gets 429.
+    pub max_live_sessions: usize,
+    /// A live session with no message for this many seconds is closed (code 1001).
+    pub live_idle_timeout_s: f64,
     /// Require `Authorization: Bearer <key>` on every route but /health.
     pub api_key: Option<String>,
 }
@@ -63,6 +67,8 @@ impl Default for ServeSettings {
             max_connections: 1024,
             header_read_timeout_s: 10.0,
             shutdown_timeout_s: 30.0,
+            max_live_sessions: 8,
+            live_idle_timeout_s: 30.0,
             api_key: None,
         }
     }

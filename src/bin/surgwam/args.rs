@@ -73,6 +73,12 @@ pub struct ServeArgs {
     /// are dropped and the process exits.
     #[arg(long, env = "SURGWAM_SHUTDOWN_TIMEOUT_S", default_value_t = ServeSettings::default().shutdown_timeout_s)]
     shutdown_timeout_s: f64,
+    /// Live sessions (`GET /live`, WebSocket) open at once; beyond it the upgrade gets 429.
+    #[arg(long, env = "SURGWAM_MAX_LIVE_SESSIONS", default_value_t = ServeSettings::default().max_live_sessions)]
+    max_live_sessions: usize,
+    /// A live session with no message for this many seconds is closed (code 1001).
+    #[arg(long, env = "SURGWAM_LIVE_IDLE_TIMEOUT_S", default_value_t = ServeSettings::default().live_idle_timeout_s)]
+    live_idle_timeout_s: f64,
     /// Require `Authorization: Bearer <key>` on every route but /health.
     #[arg(long, env = "SURGWAM_API_KEY", hide_env_values = true)]
     api_key: Option<String>,
@@ -96,6 +102,8 @@ impl From<ServeArgs> for ServeSettings {
             max_connections: a.max_connections,
             header_read_timeout_s: a.header_read_timeout_s,
             shutdown_timeout_s: a.shutdown_timeout_s,
+            max_live_sessions: a.max_live_sessions,
+            live_idle_timeout_s: a.live_idle_timeout_s,
             api_key: a.api_key,
         }
     }

@@ -88,6 +88,10 @@ impl ApiError {
             "method not allowed on this route",
         )
     }
+    /// `GET /live` without a WebSocket upgrade.
+    pub(crate) fn upgrade_required(message: impl Into<String>) -> Self {
+        Self::new(StatusCode::UPGRADE_REQUIRED, "upgrade_required", message)
+    }
     pub(crate) fn unhealthy(message: impl Into<String>) -> Self {
         Self::new(StatusCode::SERVICE_UNAVAILABLE, "unhealthy", message)
     }

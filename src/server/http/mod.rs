@@ -17,7 +17,9 @@ use tokio::sync::OwnedSemaphorePermit;
 use tower_http::catch_panic::CatchPanicLayer;
 
 mod error;
+mod live;
 pub(crate) use error::ApiError;
+pub(crate) use live::idle_timeout as live_idle_timeout;
 
 use super::input::{self, InputSpec};
 use super::output::{self, ModelIdentity};
@@ -27,8 +29,9 @@ use super::queue::Queue;
 pub(crate) const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
 
 /// (method, path) of every route; tests hold openapi.yaml to this list.
-pub const ROUTES: [(&str, &str); 5] = [
+pub const ROUTES: [(&str, &str); 6] = [
     ("post", "/forecast"),
+    ("get", "/live"),
     ("get", "/health"),
     ("get", "/info"),
     ("get", "/metrics"),
@@ -64,12 +67,17 @@ pub(crate) struct AppState {
     /// Forecast requests admitted so far: the idle memory release (`release_memory_when_idle`)
     /// runs once after each burst.
     pub(crate) admitted: AtomicU64,
+    /// Live sessions (`GET /live`) open at once.
+    pub(crate) live_sessions: Arc<tokio::sync::Semaphore>,
+    /// A live session silent this long is closed.
+    pub(crate) live_idle_timeout: Duration,
 }
 
 pub(crate) fn router(state: Arc<AppState>) -> Router {
     let max_body = state.max_body_bytes;
     Router::new()
         .route("/forecast", post(forecast))
+        .route("/live", get(live::upgrade))
         .route("/health", get(health))
         .route("/info", get(info))
         .route("/metrics", get(metrics_text))
