@@ -15,6 +15,39 @@ security:
   - {}
   - bearerAuth: []
 paths:
+  /:
+    get:
+      summary: The demo page (HTML, served from the binary; no authentication).
+      operationId: demo
+      security: []
+      responses:
+        '200':
+          description: The page.
+          content:
+            text/html:
+              schema: {type: string}
+  /demo/example.json:
+    get:
+      summary: The bundled example request (five frames and points) the demo page loads.
+      operationId: demoExample
+      security: []
+      responses:
+        '200':
+          description: The example.
+          content:
+            application/json:
+              schema:
+                type: object
+                required: [frames, points]
+                properties:
+                  frames:
+                    type: array
+                    items: {type: string, format: byte}
+                  points:
+                    type: array
+                    items:
+                      type: array
+                      items: {type: number}
   /forecast:
     post:
       summary: Forecast future frames and instrument points from five history frames and points.

@@ -1436,3 +1436,30 @@ async fn live_without_an_upgrade_or_with_a_bad_query_gets_the_error_shape() {
     expect_error(r, 422, "validation", "GET /live with a bad mode").await;
     s.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn the_demo_page_and_its_example_are_served_from_the_binary() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    let r = client.get(format!("{url}/")).send().await.unwrap();
+    assert_eq!(r.status(), 200);
+    assert!(r.headers()["content-type"].to_str().unwrap().starts_with("text/html"));
+    let page = r.text().await.unwrap();
+    assert!(page.contains("surgwam forecast demo") && page.contains("fetch(\"forecast\""));
+    assert!(
+        !page.contains("http://") && !page.contains("https://"),
+        "the page fetches nothing from elsewhere"
+    );
+    let ex: Value = client
+        .get(format!("{url}/demo/example.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    let (status, v) = post_json(&client, &url, &ex).await;
+    assert_eq!(status, 200, "the bundled example is a valid request: {v}");
+    assert_eq!(v["input_size"], json!({"width": 480, "height": 270}));
+    s.stop().await.unwrap();
+}

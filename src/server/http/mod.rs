@@ -11,6 +11,7 @@ use axum::middleware::{self, Next};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
+use base64::Engine;
 use metrics_exporter_prometheus::PrometheusHandle;
 use serde::Serialize;
 use tokio::sync::OwnedSemaphorePermit;
@@ -29,7 +30,9 @@ use super::queue::Queue;
 pub(crate) const OPENAPI_YAML: &str = include_str!("../../../openapi.yaml");
 
 /// (method, path) of every route; tests hold openapi.yaml to this list.
-pub const ROUTES: [(&str, &str); 6] = [
+pub const ROUTES: [(&str, &str); 8] = [
+    ("get", "/"),
+    ("get", "/demo/example.json"),
     ("post", "/forecast"),
     ("get", "/live"),
     ("get", "/health"),
@@ -77,6 +80,8 @@ pub(crate) fn router(state: Arc<AppState>) -> Router {
     let max_body = state.max_body_bytes;
     Router::new()
         .route("/forecast", post(forecast))
+        .route("/", get(demo_page))
+        .route("/demo/example.json", get(demo_example))
         .route("/live", get(live::upgrade))
         .route("/health", get(health))
         .route("/info", get(info))
@@ -141,7 +146,9 @@ async fn track(req: Request, next: Next) -> Response {
 
 async fn auth(State(st): State<Arc<AppState>>, req: Request, next: Next) -> Response {
     if let Some(key) = &st.api_key {
-        let public = req.uri().path() == "/health";
+        // The health probe, and the demo page with its example: static, no model work (the page asks
+        // for the key and sends it with its forecast).
+        let public = matches!(req.uri().path(), "/health" | "/" | "/demo/example.json");
         let ok = req
             .headers()
             .get(header::AUTHORIZATION)
@@ -182,6 +189,34 @@ async fn metrics_text(State(st): State<Arc<AppState>>) -> Response {
         st.metrics.render(),
     )
         .into_response()
+}
+
+/// The demo page, served from the binary (no network needed).
+async fn demo_page() -> Response {
+    (
+        [(header::CONTENT_TYPE, "text/html; charset=utf-8")],
+        include_str!("demo.html"),
+    )
+        .into_response()
+}
+
+/// The bundled example (`examples/`, built into the binary) as the demo page loads it.
+async fn demo_example() -> Response {
+    let b64 = |bytes: &[u8]| base64::engine::general_purpose::STANDARD.encode(bytes);
+    let frames = [
+        include_bytes!("../../../examples/frame_1.png").as_slice(),
+        include_bytes!("../../../examples/frame_2.png"),
+        include_bytes!("../../../examples/frame_3.png"),
+        include_bytes!("../../../examples/frame_4.png"),
+        include_bytes!("../../../examples/frame_5.png"),
+    ];
+    let points: serde_json::Value =
+        serde_json::from_str(include_str!("../../../examples/points.json")).unwrap_or_default();
+    Json(serde_json::json!({
+        "frames": frames.iter().map(|f| b64(f)).collect::<Vec<_>>(),
+        "points": points,
+    }))
+    .into_response()
 }
 
 async fn openapi() -> Response {
