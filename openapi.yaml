@@ -118,7 +118,7 @@ paths:
       parameters:
         - {name: mode, in: query, required: false, schema: {type: string, enum: [chunked, oneshot]}}
         - {name: horizon, in: query, required: false, schema: {type: integer, minimum: 3, maximum: 15, multipleOf: 3}}
-        - {name: return_frames, in: query, required: false, schema: {type: string, enum: ['true', 'false']}}
+        - {name: return_frames, in: query, required: false, schema: {type: string, enum: ['true', 'false', '1', '0']}}
         - {name: output_size, in: query, required: false, schema: {type: string, enum: [model, input]}}
       responses:
         '101':
@@ -254,7 +254,7 @@ components:
           pattern: '^\s*\[\s*(\[\s*[0-9]+(\.[0-9]+)?\s*,\s*[0-9]+(\.[0-9]+)?\s*\]\s*,\s*){4}\[\s*[0-9]+(\.[0-9]+)?\s*,\s*[0-9]+(\.[0-9]+)?\s*\]\s*\]\s*$'
         mode: {type: string, enum: [chunked, oneshot]}
         horizon: {type: integer, minimum: 3, maximum: 15, multipleOf: 3}
-        return_frames: {type: string, enum: ['true', 'false']}
+        return_frames: {type: string, enum: ['true', 'false', '1', '0']}
         output_size: {type: string, enum: [model, input]}
     ModelIdentity:
       type: object
