@@ -1463,3 +1463,33 @@ async fn the_demo_page_and_its_example_are_served_from_the_binary() {
     assert_eq!(v["input_size"], json!({"width": 480, "height": 270}));
     s.stop().await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn memory_kept_for_a_burst_is_handed_back_once_the_server_is_idle() {
+    let (s, url) = start(args()).await;
+    let client = reqwest::Client::new();
+    let releases = |text: &str| {
+        text.lines()
+            .find_map(|l| l.strip_prefix("surgwam_idle_memory_releases_total "))
+            .map_or(0.0, |v| v.trim().parse::<f64>().unwrap())
+    };
+    let metrics_url = format!("{url}/metrics");
+    let metrics = || async {
+        let r = client.get(&metrics_url).send().await.unwrap();
+        r.text().await.unwrap()
+    };
+    let before = releases(&metrics().await);
+    let request = body();
+    let burst: Vec<_> = (0..4).map(|_| post_json(&client, &url, &request)).collect();
+    for (status, v) in futures_util::future::join_all(burst).await {
+        assert_eq!(status, 200, "{v}");
+    }
+    // Idle for two ticks of a second: the release runs once.
+    tokio::time::sleep(Duration::from_millis(3500)).await;
+    let after = releases(&metrics().await);
+    assert!(
+        after > before,
+        "no idle memory release after a burst ({before} -> {after})"
+    );
+    s.stop().await.unwrap();
+}

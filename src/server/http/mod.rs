@@ -504,6 +504,7 @@ pub(crate) async fn release_memory_when_idle(st: std::sync::Weak<AppState>, admi
         if idle_ticks >= 2 && admitted != released_after {
             released_after = admitted;
             let released = tokio::task::spawn_blocking(crate::alloc::release_free_memory).await;
+            metrics::counter!("surgwam_idle_memory_releases_total").increment(1);
             tracing::debug!(?released, admitted, "idle: returned free memory to the OS");
         }
     }
