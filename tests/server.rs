@@ -906,15 +906,22 @@ async fn a_cut_frame_an_empty_key_and_a_missing_mode_get_clear_errors() {
     s.stop().await.unwrap();
 }
 
-#[tokio::test]
-async fn a_model_that_computes_infinity_answers_500_not_null_points() {
+/// A random tiny model whose chunked trajectory head has every weight set to `value`: finite weights
+/// whose forecast grows without bound.
+fn model_with_trajectory_weights(value: f64) -> WorldModel {
     let (model, vars) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
-    // Finite weights whose forecast overflows: the trajectory head's last layer scaled to 1e38.
     for (name, var) in vars.chunked.data().lock().unwrap().iter() {
         if name.starts_with("traj_head.mlp") && name.ends_with("weight") {
-            var.set(&var.as_tensor().affine(0.0, 1e38).unwrap()).unwrap();
+            var.set(&var.as_tensor().affine(0.0, value).unwrap()).unwrap();
         }
     }
+    model
+}
+
+#[tokio::test]
+async fn a_model_that_computes_infinity_answers_500_not_null_points() {
+    // Finite weights whose forecast overflows.
+    let model = model_with_trajectory_weights(1e38);
     let (s, url) = start_model(args(), model).await;
     let (status, v) = post_json(&reqwest::Client::new(), &url, &body()).await;
     assert_eq!(
@@ -1267,13 +1274,8 @@ async fn a_streamed_forecast_sends_each_chunk_as_it_is_ready_and_equals_the_whol
 
 #[tokio::test]
 async fn a_stream_that_fails_after_its_first_line_ends_with_an_error_line() {
-    let (model, vars) = WorldModel::random(&ModelConfig::tiny(), &Device::Cpu).unwrap();
     // Finite weights whose first chunk is finite and huge, so that the second overflows.
-    for (name, var) in vars.chunked.data().lock().unwrap().iter() {
-        if name.starts_with("traj_head.mlp") && name.ends_with("weight") {
-            var.set(&var.as_tensor().affine(0.0, 1e15).unwrap()).unwrap();
-        }
-    }
+    let model = model_with_trajectory_weights(1e15);
     let (s, url) = start_model(args(), model).await;
     let r = reqwest::Client::new()
         .post(format!("{url}/forecast"))
