@@ -120,12 +120,7 @@ pub(crate) fn parse_json(body: &[u8], spec: &InputSpec) -> Result<RawRequest, Fo
         .frames
         .iter()
         .enumerate()
-        .map(|(i, s)| {
-            let s = s.split_once("base64,").map(|(_, b)| b).unwrap_or(s);
-            base64::engine::general_purpose::STANDARD
-                .decode(s.trim())
-                .map_err(|e| ForecastError::Invalid(format!("frames[{i}] is not valid base64: {e}")))
-        })
+        .map(|(i, s)| frame_from_base64(&format!("frames[{i}]"), s))
         .collect::<Result<Vec<_>, _>>()?;
     let horizon = match req.horizon {
         None => None,
@@ -326,6 +321,14 @@ fn shown(x: f64) -> String {
 }
 
 /// A client's text for an error message, cut to 40 characters.
+/// A frame sent as base64 text (a data URL prefix is accepted); `what` names it in the error.
+pub(crate) fn frame_from_base64(what: &str, text: &str) -> Result<Vec<u8>, ForecastError> {
+    let text = text.split_once("base64,").map(|(_, b)| b).unwrap_or(text);
+    base64::engine::general_purpose::STANDARD
+        .decode(text.trim())
+        .map_err(|e| ForecastError::Invalid(format!("{what} is not valid base64: {e}")))
+}
+
 fn clipped(t: &str) -> String {
     let t = t.trim();
     match t.char_indices().nth(40) {

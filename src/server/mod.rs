@@ -164,7 +164,7 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         )),
         admitted: Default::default(),
         live_sessions: Arc::new(tokio::sync::Semaphore::new(args.max_live_sessions)),
-        live_idle_timeout: http::live_idle_timeout(args.live_idle_timeout_s),
+        live_idle_timeout: Duration::from_secs_f64(args.live_idle_timeout_s.max(0.001)),
     });
     tokio::spawn(http::release_memory_when_idle(
         Arc::downgrade(&state),

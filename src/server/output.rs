@@ -245,20 +245,19 @@ pub(crate) fn chunk_line(
 /// The last stream line of a finished forecast.
 pub(crate) fn done_line(
     model: &ModelIdentity,
-    input_size: (u32, u32),
+    (width, height): (u32, u32),
     options: &ForecastOptions,
     out: &ForecastOutput,
-    total_ms: f64,
+    timings_ms: TimingsMs,
 ) -> StreamLine {
-    let r = response_without_frames(model, input_size, options, out);
     StreamLine::Done {
-        model: r.model,
-        mode: r.mode,
-        horizon: r.horizon,
-        input_size: r.input_size,
-        batch_size: r.batch_size,
-        history_steps: r.history_steps,
-        timings_ms: timings_ms(&out.timings, total_ms),
+        model: model.clone(),
+        mode: options.mode.as_str().to_string(),
+        horizon: options.horizon,
+        input_size: Size { width, height },
+        batch_size: out.batch_size,
+        history_steps: out.steps,
+        timings_ms,
     }
 }
 

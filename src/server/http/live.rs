@@ -17,14 +17,13 @@
 
 use std::collections::VecDeque;
 use std::sync::Arc;
-use std::time::{Duration, Instant};
+use std::time::Instant;
 
 use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::{Query, State};
 use axum::http::Uri;
 use axum::response::{IntoResponse, Response};
-use base64::Engine;
 use serde::{Deserialize, Serialize};
 use tokio::sync::OwnedSemaphorePermit;
 
@@ -179,23 +178,14 @@ async fn step(
             "each message is {{\"frame\": \"<base64 PNG or JPEG>\", \"point\": [x, y]}}: {e}"
         )))
     })?;
-    let bytes = decode_base64(&message.frame)?;
+    let bytes = input::frame_from_base64("frame", &message.frame)?;
     let (spec, output_size) = (st.spec.clone(), options.output_size);
-    let slot = st
-        .decode_slots
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(|_| ApiError::backend("the decode pool is closed"))?;
-    let decoded = tokio::task::spawn_blocking(move || {
-        let _slot = slot;
+    let (size, plane) = super::decode_in_slot(st, move || {
         let size = input::check_frame(&spec, 0, &bytes, output_size)?;
         let img = input::decode_checked(0, &bytes)?;
-        Ok::<_, ForecastError>((size, input::model_plane(&spec, img)))
+        Ok((size, input::model_plane(&spec, img)))
     })
-    .await
-    .map_err(|_| ApiError::backend("frame decoding task failed"))??;
-    let (size, plane) = decoded;
+    .await?;
     if let Some(first) = window.input_size.filter(|&s| s != size) {
         return Err(ForecastError::Invalid(format!(
             "this session's frames are {}x{}; this one is {}x{}",
@@ -218,47 +208,10 @@ async fn step(
         input_size: size,
         options: options.clone(),
     };
-    let Ok(_admitted) = st.admission.clone().try_acquire_owned() else {
-        return Err(ApiError::overloaded(1));
-    };
-    st.admitted.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let _admitted = super::admit(st)?;
     let deadline = st.request_timeout;
-    let answer = async {
-        let rx = st.queue.submit(forecast, None)?;
-        let out = rx
-            .await
-            .map_err(|_| ApiError::backend("the model worker dropped the request"))??;
-        let (identity, options) = (st.info.model.clone(), options.clone());
-        let mut response = tokio::task::spawn_blocking(move || {
-            output::build_response(&identity, size, &options, &out).map(|mut r| {
-                r.timings_ms = output::timings_ms(&out.timings, 0.0);
-                r
-            })
-        })
-        .await
-        .map_err(|_| ApiError::backend("response encoding task failed"))?
-        .map_err(|e| ApiError::backend(format!("could not encode the response: {e:#}")))?;
-        response.timings_ms.total = arrived.elapsed().as_secs_f64() * 1e3;
-        Ok::<_, ApiError>(response)
-    };
-    match tokio::time::timeout(deadline, answer).await {
+    match tokio::time::timeout(deadline, super::whole_forecast(st, forecast, arrived)).await {
         Ok(result) => result.map(Some),
         Err(_) => Err(ApiError::timeout(deadline.as_secs_f64())),
     }
-}
-
-fn decode_base64(text: &str) -> Result<Vec<u8>, ApiError> {
-    // A data URL prefix is accepted, as in JSON /forecast requests.
-    let payload = match text.find(";base64,") {
-        Some(i) if text.starts_with("data:") => &text[i + ";base64,".len()..],
-        _ => text,
-    };
-    base64::engine::general_purpose::STANDARD
-        .decode(payload.trim())
-        .map_err(|e| ForecastError::Invalid(format!("frame is not valid base64: {e}")).into())
-}
-
-/// How long a live session may stay silent before it is closed.
-pub(crate) fn idle_timeout(seconds: f64) -> Duration {
-    Duration::from_secs_f64(seconds.max(0.001))
 }

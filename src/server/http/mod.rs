@@ -20,10 +20,10 @@ use tower_http::catch_panic::CatchPanicLayer;
 mod error;
 mod live;
 pub(crate) use error::ApiError;
-pub(crate) use live::idle_timeout as live_idle_timeout;
 
+use super::error::ForecastError;
 use super::input::{self, InputSpec};
-use super::output::{self, ModelIdentity};
+use super::output::{self, ForecastResponse, ModelIdentity};
 use super::queue::Queue;
 
 /// The OpenAPI document, the same file as openapi.yaml at the repository root.
@@ -246,13 +246,79 @@ fn is_length_limit(e: &(dyn std::error::Error + 'static)) -> bool {
     std::iter::successors(Some(e), |e| e.source()).any(|e| e.is::<http_body_util::LengthLimitError>())
 }
 
+/// Takes an admission slot for one forecast, or answers 429 at once (before anything is read).
+fn admit(st: &AppState) -> Result<OwnedSemaphorePermit, ApiError> {
+    let permit = st
+        .admission
+        .clone()
+        .try_acquire_owned()
+        .map_err(|_| ApiError::overloaded(1))?;
+    st.admitted.fetch_add(1, Ordering::Relaxed);
+    Ok(permit)
+}
+
+/// Runs CPU-bound input decoding on the blocking pool, in one of the decode slots. The slot moves
+/// into the task: a request that times out still holds it until its decode ends.
+async fn decode_in_slot<T: Send + 'static>(
+    st: &AppState,
+    work: impl FnOnce() -> Result<T, ForecastError> + Send + 'static,
+) -> Result<T, ApiError> {
+    let slot = st
+        .decode_slots
+        .clone()
+        .acquire_owned()
+        .await
+        .map_err(|_| ApiError::backend("the decode pool is closed"))?;
+    tokio::task::spawn_blocking(move || {
+        let _slot = slot;
+        work()
+    })
+    .await
+    .map_err(|_| ApiError::backend("input decoding task failed"))?
+    .map_err(ApiError::from)
+}
+
+/// Queues a decoded request and answers it whole: the response with its frames encoded (off the
+/// runtime) and its timings, `total` since `arrived`; the stage histograms are recorded. The caller's
+/// timeout bounds the wait.
+async fn whole_forecast(
+    st: &AppState,
+    input: input::ForecastInput,
+    arrived: Instant,
+) -> Result<ForecastResponse, ApiError> {
+    let (input_size, options) = (input.input_size, input.options.clone());
+    let rx = st.queue.submit(input, None)?;
+    let out = rx
+        .await
+        .map_err(|_| ApiError::backend("the model worker dropped the request"))??;
+    let identity = st.info.model.clone();
+    let mut response =
+        tokio::task::spawn_blocking(move || output::build_response(&identity, input_size, &options, &out))
+            .await
+            .map_err(|_| ApiError::backend("response encoding task failed"))?
+            .map_err(|e| ApiError::backend(format!("could not encode the response: {e:#}")))?;
+    response.timings_ms.total = arrived.elapsed().as_secs_f64() * 1e3;
+    record_stage_seconds(&response.timings_ms);
+    Ok(response)
+}
+
+/// The stage histograms of one answered forecast (streamed or whole).
+fn record_stage_seconds(t: &output::TimingsMs) {
+    for (stage, ms) in [
+        ("queue", t.queue),
+        ("encode", t.encode),
+        ("rollout", t.rollout),
+        ("decode", t.decode),
+        ("total", t.total),
+    ] {
+        metrics::histogram!("surgwam_stage_seconds", "stage" => stage).record(ms / 1e3);
+    }
+}
+
 async fn forecast(State(st): State<Arc<AppState>>, req: Request) -> Result<Response, ApiError> {
     let arrived = Instant::now();
     // Admission first: an overloaded server answers 429 before reading or decoding anything.
-    let Ok(admitted) = st.admission.clone().try_acquire_owned() else {
-        return Err(ApiError::overloaded(1));
-    };
-    st.admitted.fetch_add(1, Ordering::Relaxed);
+    let admitted = admit(&st)?;
     // The timeout covers everything: reading the body, decoding, the queue, the model, encoding
     // (a streamed forecast's lines after the first keep to the same deadline).
     match tokio::time::timeout(
@@ -322,63 +388,27 @@ async fn forecast_admitted(
     };
 
     let spec = st.spec.clone();
-    let slot = st
-        .decode_slots
-        .clone()
-        .acquire_owned()
-        .await
-        .map_err(|_| ApiError::backend("the decode pool is closed"))?;
-    // The slot moves into the task: a request that times out still holds it until its decode ends.
-    let input = tokio::task::spawn_blocking(move || {
-        let _slot = slot;
-        input::build(&spec, raw)
-    })
-    .await
-    .map_err(|_| ApiError::backend("input decoding task failed"))??;
-    let (input_size, options) = (input.input_size, input.options.clone());
+    let input = decode_in_slot(&st, move || input::build(&spec, raw)).await?;
     if stream {
         return stream_forecast(st, input, arrived, admitted).await;
     }
-    let rx = st.queue.submit(input, None)?;
     // The request timeout around this whole function bounds the wait.
-    let out = rx
-        .await
-        .map_err(|_| ApiError::backend("the model worker dropped the request"))??;
-    let identity = st.info.model.clone();
-    let (out, mut response) = tokio::task::spawn_blocking(move || {
-        let r = output::build_response(&identity, input_size, &options, &out);
-        (out, r)
-    })
-    .await
-    .map_err(|_| ApiError::backend("response encoding task failed"))?;
-    let response = response
-        .as_mut()
-        .map_err(|e| ApiError::backend(format!("could not encode the response: {e:#}")))?;
-    let total_ms = arrived.elapsed().as_secs_f64() * 1e3;
-    response.timings_ms = output::timings_ms(&out.timings, total_ms);
-    for (stage, ms) in [
-        ("queue", out.timings.queue_ms),
-        ("encode", out.timings.encode_ms),
-        ("rollout", out.timings.rollout_ms),
-        ("decode", out.timings.decode_ms),
-        ("total", total_ms),
-    ] {
-        metrics::histogram!("surgwam_stage_seconds", "stage" => stage).record(ms / 1e3);
-    }
-    let mut res = (StatusCode::OK, Json(&*response)).into_response();
+    let response = whole_forecast(&st, input, arrived).await?;
+    let t = &response.timings_ms;
+    let mut res = (StatusCode::OK, Json(&response)).into_response();
     let headers = res.headers_mut();
     for (name, ms) in [
-        ("x-queue-time-ms", out.timings.queue_ms),
-        ("x-encode-time-ms", out.timings.encode_ms),
-        ("x-rollout-time-ms", out.timings.rollout_ms),
-        ("x-decode-time-ms", out.timings.decode_ms),
-        ("x-total-time-ms", total_ms),
+        ("x-queue-time-ms", t.queue),
+        ("x-encode-time-ms", t.encode),
+        ("x-rollout-time-ms", t.rollout),
+        ("x-decode-time-ms", t.decode),
+        ("x-total-time-ms", t.total),
     ] {
         if let Ok(v) = HeaderValue::from_str(&format!("{ms:.2}")) {
             headers.insert(name, v);
         }
     }
-    headers.insert("x-batch-size", HeaderValue::from(out.batch_size));
+    headers.insert("x-batch-size", HeaderValue::from(response.batch_size));
     Ok(res)
 }
 
@@ -455,9 +485,9 @@ async fn stream_forecast(
         }
         let last = match tokio::time::timeout_at(deadline, done).await {
             Ok(Ok(Ok(out))) => {
-                let total_ms = arrived.elapsed().as_secs_f64() * 1e3;
-                metrics::histogram!("surgwam_stage_seconds", "stage" => "total").record(total_ms / 1e3);
-                output::done_line(&identity, input_size, &options, &out, total_ms)
+                let timings = output::timings_ms(&out.timings, arrived.elapsed().as_secs_f64() * 1e3);
+                record_stage_seconds(&timings);
+                output::done_line(&identity, input_size, &options, &out, timings)
             }
             Ok(Ok(Err(e))) => error_line(e.into()),
             Ok(Err(_)) => error_line(ApiError::backend("the model worker dropped the request")),
