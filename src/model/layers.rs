@@ -17,6 +17,11 @@ fn tracked(ts: &[&Tensor]) -> bool {
     ts.iter().any(|t| t.track_op())
 }
 
+/// Whether tracked tensors take the differentiable kernels (`kernels::autograd`).
+fn autograd_kernels(ts: &[&Tensor]) -> bool {
+    kernels::enabled(kernels::Kernel::Backward) && ts.iter().all(|t| kernels::autograd::applies(t))
+}
+
 pub(crate) fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if tracked(&[x]) {
         candle_nn::ops::softmax(x, D::Minus1)
@@ -42,7 +47,10 @@ impl LayerNorm {
 
 impl Module for LayerNorm {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if tracked(&[x, &self.weight, &self.bias]) {
+        let args = [x, &self.weight, &self.bias];
+        if tracked(&args) && autograd_kernels(&args) {
+            kernels::autograd::layer_norm(x, &self.weight, &self.bias, self.eps as f32)
+        } else if tracked(&args) {
             candle_nn::ops::layer_norm_slow(x, &self.weight, &self.bias, self.eps as f32)
         } else if kernels::enabled(kernels::Kernel::LayerNorm)
             && kernels::applies(x)
@@ -107,6 +115,20 @@ impl Linear {
     }
 
     fn forward_with(&self, x: &Tensor, gelu: bool, residual: Option<&Tensor>) -> Result<Tensor> {
+        let mut args = vec![x, &self.weight];
+        args.extend(self.bias.as_ref());
+        args.extend(residual);
+        if tracked(&args) && autograd_kernels(&args) {
+            // Training: the differentiable kernels take x as it is shaped, so no reshape nodes.
+            let mut out = kernels::autograd::linear(x, &self.weight, self.bias.as_ref())?;
+            if gelu {
+                out = kernels::autograd::gelu(&out)?;
+            }
+            return match residual {
+                Some(r) => out.add(r),
+                None => Ok(out),
+            };
+        }
         // Flatten leading dims so the product is one large GEMM rather than a batched one.
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
@@ -242,6 +264,12 @@ impl Attention {
         {
             let tables = rope.map(|r| (&r.cos, &r.sin));
             kernels::attention(&qkv, self.num_heads, self.scale as f32, tables)?
+        } else if tracked(&[&qkv])
+            && autograd_kernels(&[&qkv])
+            && rope.is_none_or(|r| autograd_kernels(&[&r.cos, &r.sin]))
+        {
+            let tables = rope.map(|r| (&r.cos, &r.sin));
+            kernels::autograd::attention(&qkv, self.num_heads, self.scale as f32, tables)?
         } else {
             attention_composed(&qkv, self.num_heads, self.scale, rope)?
         };

@@ -46,7 +46,14 @@ pub(crate) fn rgb_mse(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> 
 /// Horizontal and vertical Sobel responses of the grey image: [batch, steps, 2, H-2, W-2].
 pub(crate) fn sobel(frames: &Tensor) -> Result<Tensor> {
     let (b, s, _, h, wd) = frames.dims5()?;
-    let grey = frames.mean_keepdim(2)?.reshape((b * s, 1, h, wd))?;
+    let grey = frames.mean_keepdim(2)?;
+    if crate::model::kernels::autograd::applies(&grey)
+        && crate::model::kernels::enabled(crate::model::kernels::Kernel::Backward)
+    {
+        let g = crate::model::kernels::autograd::sobel(&grey.reshape((b * s, h, wd))?)?;
+        return g.reshape((b, s, 2, h - 2, wd - 2));
+    }
+    let grey = grey.reshape((b * s, 1, h, wd))?;
     let k = Tensor::new(&[[-1f32, 0., 1.], [-2., 0., 2.], [-1., 0., 1.]], frames.device())?;
     let kernels = Tensor::stack(&[&k, &k.t()?], 0)?
         .unsqueeze(1)?

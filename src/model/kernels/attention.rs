@@ -11,18 +11,32 @@ use super::{contiguous_f32, for_each_range, gemm_f32, simd, GemmOutput, MatRef, 
 /// heads x head_dim). rope: optional [tokens, head_dim] cos and sin tables, applied to q and k as
 /// `layers::RopeTables::apply` does. Returns softmax(scale q k^T) v as [batch, tokens, heads * head_dim].
 pub(crate) fn attention(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
-    let (_, n, three_c) = qkv.dims3()?;
-    if heads == 0 || three_c % (3 * heads) != 0 {
-        candle_core::bail!("attention: last dim {three_c} is not 3 x {heads} heads");
-    }
-    let op = FusedAttention {
-        heads,
-        head_dim: three_c / (3 * heads),
-        scale,
-    };
+    let op = FusedAttention::checked(qkv, heads, scale, rope)?;
     match rope {
         None => qkv.apply_op1_no_bwd(&op),
-        Some((cos, sin)) => {
+        Some((cos, sin)) => qkv.apply_op3_no_bwd(cos, sin, &op),
+    }
+}
+
+pub(super) struct FusedAttention {
+    pub(super) heads: usize,
+    pub(super) head_dim: usize,
+    pub(super) scale: f32,
+}
+
+impl FusedAttention {
+    /// The op for qkv [batch, tokens, 3 * heads * head_dim] and optional [tokens, head_dim] tables.
+    pub(super) fn checked(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Self> {
+        let (_, n, three_c) = qkv.dims3()?;
+        if heads == 0 || three_c % (3 * heads) != 0 {
+            candle_core::bail!("attention: last dim {three_c} is not 3 x {heads} heads");
+        }
+        let op = FusedAttention {
+            heads,
+            head_dim: three_c / (3 * heads),
+            scale,
+        };
+        if let Some((cos, sin)) = rope {
             if cos.dims() != [n, op.head_dim] || sin.dims() != [n, op.head_dim] || !op.head_dim.is_multiple_of(2) {
                 candle_core::bail!(
                     "attention: rope tables {:?} do not fit {n} tokens x {}",
@@ -30,19 +44,16 @@ pub(crate) fn attention(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&T
                     op.head_dim
                 );
             }
-            qkv.apply_op3_no_bwd(cos, sin, &op)
         }
+        Ok(op)
     }
-}
 
-struct FusedAttention {
-    heads: usize,
-    head_dim: usize,
-    scale: f32,
-}
-
-impl FusedAttention {
-    fn run(&self, qkv: &CpuStorage, l: &Layout, rope: Option<(&[f32], &[f32])>) -> Result<(CpuStorage, Shape)> {
+    pub(super) fn run(
+        &self,
+        qkv: &CpuStorage,
+        l: &Layout,
+        rope: Option<(&[f32], &[f32])>,
+    ) -> Result<(CpuStorage, Shape)> {
         let qkv = contiguous_f32(qkv, l, "attention")?;
         let (b, n, three_c) = l.shape().dims3()?;
         let out = attention_f32(qkv, b, n, self.heads, three_c / 3 / self.heads, self.scale, rope);
@@ -57,6 +68,10 @@ impl CustomOp1 for FusedAttention {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         self.run(s, l, None)
+    }
+
+    fn bwd(&self, qkv: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(self.backward(qkv, grad, None)?))
     }
 }
 
@@ -77,6 +92,17 @@ impl CustomOp3 for FusedAttention {
         let cos = contiguous_f32(cos, cos_l, "rope cos")?;
         let sin = contiguous_f32(sin, sin_l, "rope sin")?;
         self.run(s, l, Some((cos, sin)))
+    }
+
+    fn bwd(
+        &self,
+        qkv: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        Ok((Some(self.backward(qkv, grad, Some((cos, sin)))?), None, None))
     }
 }
 
@@ -206,7 +232,7 @@ fn one_head(
 }
 
 /// out = (x * cos + pair_swap(x) * sin) * scale, pairs (x0, x1) -> (-x1, x0).
-fn rotate(out: &mut [f32], x: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
+pub(super) fn rotate(out: &mut [f32], x: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
     for i in (0..x.len()).step_by(2) {
         out[i] = (x[i] * cos[i] - x[i + 1] * sin[i]) * scale;
         out[i + 1] = (x[i + 1] * cos[i + 1] + x[i] * sin[i + 1]) * scale;

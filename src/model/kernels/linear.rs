@@ -33,13 +33,13 @@ pub(crate) fn linear_gelu(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) ->
 /// A [n, k] weight as the GEMM reads it: its data and the (row, column) strides of W^T [k, n].
 /// The weight may be row-major [n, k] or the transposed view of a row-major [k, n] (see
 /// `layers::Linear`, which stores inference weights that way).
-struct WeightView<'a> {
-    data: &'a [f32],
-    rs: isize,
-    cs: isize,
+pub(super) struct WeightView<'a> {
+    pub(super) data: &'a [f32],
+    pub(super) rs: isize,
+    pub(super) cs: isize,
 }
 
-fn weight_view<'a>(s: &'a CpuStorage, l: &Layout) -> Result<WeightView<'a>> {
+pub(super) fn weight_view<'a>(s: &'a CpuStorage, l: &Layout) -> Result<WeightView<'a>> {
     let (n, k) = l.shape().dims2()?;
     let data = s.as_slice::<f32>()?;
     let start = l.start_offset();
@@ -141,7 +141,7 @@ impl CustomOp2 for LinearOp {
 const RAYON_GEMM_FROM_MACS: usize = 256 << 20;
 
 /// dst[rows, n] (+)= x[rows, k] w[n, k]^T on candle's thread count.
-fn gemm_into(
+pub(super) fn gemm_into(
     dst: *mut f32,
     accumulate: bool,
     x: &[f32],

@@ -7,10 +7,12 @@
 //! softmax, a second batched matmul and a transpose. docs/PERFORMANCE.md has the figures.
 //!
 //! These ops have no backward. `layers.rs` calls them only when nothing is tracked for autograd and
-//! the tensors are f32 on the CPU; training keeps the differentiable composition, and
-//! `layers::tests` checks that the two agree.
+//! the tensors are f32 on the CPU, and `layers::tests` checks them against candle's composition.
+//! Tracked tensors (training) go through `autograd`: the same loops as custom ops with backward
+//! passes, checked gradient by gradient against the composition.
 
 mod attention;
+pub(crate) mod autograd;
 mod linear;
 pub(crate) mod simd;
 
@@ -33,15 +35,25 @@ pub(crate) enum Kernel {
     /// The kernels' parallel loops, and every GEMM split by rows, on candle's spinning worker pool;
     /// off: rayon, with the GEMM's own threading for large products.
     SpinPool,
+    /// The differentiable forms (`autograd`) for tracked tensors; off: candle's composed ops.
+    Backward,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 4] = [
+    const ALL: [Kernel; 6] = [
         Kernel::Attention,
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::WeightLayout,
+        Kernel::SpinPool,
+        Kernel::Backward,
     ];
+
+    /// Whether `all` switches it off: every kernel but the thread pool, which is not a kernel of its
+    /// own (`all` meant these before the pool existed, and the figures of docs/PERFORMANCE.md keep it).
+    fn in_all(self) -> bool {
+        self != Kernel::SpinPool
+    }
 
     pub(crate) fn name(self) -> &'static str {
         match self {
@@ -50,6 +62,7 @@ impl Kernel {
             Kernel::LayerNorm => "layer_norm",
             Kernel::WeightLayout => "weight_layout",
             Kernel::SpinPool => "spin_pool",
+            Kernel::Backward => "backward",
         }
     }
 }
@@ -62,7 +75,7 @@ pub(crate) fn enabled(kernel: Kernel) -> bool {
         let names: Vec<&str> = list.split(',').map(str::trim).filter(|s| !s.is_empty()).collect();
         let off: Vec<Kernel> = Kernel::ALL
             .into_iter()
-            .filter(|k| names.iter().any(|n| *n == "all" || *n == k.name()))
+            .filter(|k| names.iter().any(|n| (*n == "all" && k.in_all()) || *n == k.name()))
             .collect();
         for n in &names {
             if *n != "all" && !Kernel::ALL.iter().any(|k| k.name() == *n) {
@@ -70,7 +83,7 @@ pub(crate) fn enabled(kernel: Kernel) -> bool {
             }
         }
         if !off.is_empty() {
-            tracing::info!(disabled = ?off, "inference kernels switched off by SURGWAM_DISABLE_KERNELS");
+            tracing::info!(disabled = ?off, "kernels switched off by SURGWAM_DISABLE_KERNELS");
         }
         off
     });
@@ -294,5 +307,16 @@ impl CustomOp3 for LayerNormOp {
             simd::layer_norm_rows(o, &x[i * chunk..i * chunk + o.len()], w, b, self.eps)
         });
         Ok((CpuStorage::F32(out), xl.shape().clone()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        self.backward(x, w, b, grad)
     }
 }

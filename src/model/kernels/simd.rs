@@ -102,6 +102,74 @@ fn layer_norm_body(out: &mut [f32], x: &[f32], w: &[f32], b: &[f32], eps: f32) {
     }
 }
 
+dispatched!(
+    /// x = gelu_erf(x).
+    gelu_in_place(x: &mut [f32]) -> () = gelu_in_place_body
+);
+
+#[inline(always)]
+fn gelu_in_place_body(x: &mut [f32]) {
+    x.iter_mut().for_each(|x| *x = gelu_erf(*x));
+}
+
+dispatched!(
+    /// g = g * gelu_erf'(x), element by element (x at least as long as g).
+    gelu_grad_in_place(g: &mut [f32], x: &[f32]) -> () = gelu_grad_in_place_body
+);
+
+#[inline(always)]
+fn gelu_grad_in_place_body(g: &mut [f32], x: &[f32]) {
+    for (g, &x) in g.iter_mut().zip(x) {
+        *g *= gelu_erf_grad(x);
+    }
+}
+
+dispatched!(
+    /// The LayerNorm backward of each row (row length = weight length): dx, and acc[..cols] +=
+    /// g xhat, acc[cols..] += g over the rows.
+    layer_norm_grad_rows(dx: &mut [f32], acc: &mut [f32], x: &[f32], g: &[f32], w: &[f32], eps: f32) -> () = layer_norm_grad_body
+);
+
+#[inline(always)]
+fn layer_norm_grad_body(dx: &mut [f32], acc: &mut [f32], x: &[f32], g: &[f32], w: &[f32], eps: f32) {
+    let n = w.len();
+    let (acc_w, acc_b) = acc.split_at_mut(n);
+    for ((dx, x), g) in dx.chunks_exact_mut(n).zip(x.chunks_exact(n)).zip(g.chunks_exact(n)) {
+        let mean = lane_sum(x, |v| v) / n as f32;
+        let var = lane_sum(x, |v| (v - mean) * (v - mean)) / n as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        // dx first holds gy = g w; the two row means follow from it.
+        let (mut sum_gy, mut sum_gy_xhat) = (0f32, 0f32);
+        let mut lanes = [[0f32; 2]; LANES];
+        for (i, ((((d, &x), &g), &w), (aw, ab))) in dx
+            .iter_mut()
+            .zip(x)
+            .zip(g)
+            .zip(w)
+            .zip(acc_w.iter_mut().zip(acc_b.iter_mut()))
+            .enumerate()
+        {
+            let xhat = (x - mean) * inv;
+            let gy = g * w;
+            *d = gy;
+            *aw += g * xhat;
+            *ab += g;
+            let l = &mut lanes[i % LANES];
+            l[0] += gy;
+            l[1] += gy * xhat;
+        }
+        for l in lanes {
+            sum_gy += l[0];
+            sum_gy_xhat += l[1];
+        }
+        let (mean_gy, mean_gy_xhat) = (sum_gy / n as f32, sum_gy_xhat / n as f32);
+        for (d, &x) in dx.iter_mut().zip(x) {
+            let xhat = (x - mean) * inv;
+            *d = (*d - mean_gy - xhat * mean_gy_xhat) * inv;
+        }
+    }
+}
+
 /// e^x to about 1 ulp (Cephes expf): x = n ln2 + r, 2^n from the exponent bits, e^r by a
 /// degree-7 polynomial. Inputs are clamped to where 2^n is a normal float: below, the result
 /// is 1.2e-38 rather than smaller (nothing here needs less).
@@ -130,6 +198,18 @@ pub(crate) fn gelu_erf(x: f32) -> f32 {
     let tail = poly * exp(-a * a); // 1 - erf(|x| / sqrt 2)
     let one_plus_erf = if x >= 0.0 { 2.0 - tail } else { tail };
     0.5 * x * one_plus_erf
+}
+
+/// d/dx gelu_erf(x) = Phi(x) + x phi(x), with erf as in `gelu_erf`.
+#[inline(always)]
+pub(crate) fn gelu_erf_grad(x: f32) -> f32 {
+    let a = x.abs() * std::f32::consts::FRAC_1_SQRT_2;
+    let t = 1.0 / (1.0 + 0.327_591_1 * a);
+    let poly = ((((1.061_405_4 * t - 1.453_152_1) * t + 1.421_413_8) * t - 0.284_496_74) * t + 0.254_829_6) * t;
+    let density = exp(-a * a); // e^(-x^2 / 2)
+    let tail = poly * density;
+    let one_plus_erf = if x >= 0.0 { 2.0 - tail } else { tail };
+    0.5 * one_plus_erf + x * density * 0.398_942_3 // 1 / sqrt(2 pi)
 }
 
 #[cfg(test)]

@@ -1,0 +1,735 @@
+//! The kernels with backward passes, for training: linear (with bias), GELU, LayerNorm and multi-head
+//! attention as candle custom ops whose `bwd` computes the input (and, where tracked, parameter)
+//! gradients in one fused pass each.
+//!
+//! Composed from candle's ops, these layers record a dozen or more graph nodes each (LayerNorm: mean,
+//! subtract, square, mean, add, sqrt, divide, multiply, add; attention: copies, a batched matmul that
+//! is slow for many small per-head products, scale, a five-op softmax, a second matmul, a transpose),
+//! and the backward pass walks every node with a fresh tensor per step. Here each layer is one node:
+//! the forward runs the inference kernels' loops, and the backward recomputes what it needs (the
+//! normalised rows, the attention probabilities) instead of keeping it alive in the graph.
+//!
+//! `layers.rs` takes them for tracked f32 CPU tensors unless `SURGWAM_DISABLE_KERNELS` lists
+//! `backward`; the tests at the end check every gradient against candle's composition.
+
+use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+
+use super::attention::FusedAttention;
+use super::linear::{gemm_into, weight_view, WeightView};
+use super::{contiguous_f32, for_each_chunk_mut, for_each_range, gemm_f32, rows_per_task, simd, with_cpu_f32, MatRef};
+use super::{GemmOutput, LayerNormOp, OutPtr};
+
+/// True when `t` can go through these ops: f32 on the CPU (tracked or not).
+pub(crate) fn applies(t: &Tensor) -> bool {
+    t.device().is_cpu() && t.dtype() == candle_core::DType::F32
+}
+
+/// x W^T + bias, differentiable in all three. x: [..., in] (any leading dims: no reshape, which
+/// would cost a graph node and two passes over its gradient), weight: [out, in], bias: `[out]`;
+/// returns [..., out].
+pub(crate) fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    match bias {
+        Some(b) => x.apply_op3(weight, b, TrainLinear),
+        None => x.apply_op2(weight, TrainLinear),
+    }
+}
+
+/// Exact (erf) GELU, differentiable.
+pub(crate) fn gelu(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Gelu)
+}
+
+/// LayerNorm over the last dim (biased variance), differentiable in x, weight and bias.
+pub(crate) fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(weight, bias, LayerNormOp { eps })
+}
+
+/// `kernels::attention`, differentiable in qkv (the RoPE tables are constants).
+pub(crate) fn attention(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
+    let qkv = qkv.contiguous()?;
+    let op = FusedAttention::checked(&qkv, heads, scale, rope)?;
+    match rope {
+        None => qkv.apply_op1(op),
+        Some((cos, sin)) => qkv.apply_op3(&cos.contiguous()?, &sin.contiguous()?, op),
+    }
+}
+
+/// The horizontal and vertical Sobel responses of grey images [n, h, w] (no padding), as
+/// [n, 2, h - 2, w - 2]: candle's `conv2d` with the two 3 x 3 kernels, differentiable in the images.
+/// A stencil pass each way, where conv2d's backward unfolds the images and computes the (constant)
+/// kernels' gradient as well.
+pub(crate) fn sobel(grey: &Tensor) -> Result<Tensor> {
+    grey.contiguous()?.apply_op1(Sobel)
+}
+
+/// Sobel x: kx[i][j] = [-1, 0, 1] x [1, 2, 1] rows; Sobel y is its transpose.
+const SOBEL_X: [[f32; 3]; 3] = [[-1., 0., 1.], [-2., 0., 2.], [-1., 0., 1.]];
+
+struct Sobel;
+
+impl CustomOp1 for Sobel {
+    fn name(&self) -> &'static str {
+        "sobel"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "sobel")?;
+        let (n, h, w) = l.shape().dims3()?;
+        if h < 3 || w < 3 {
+            candle_core::bail!("sobel: images of {h} x {w} are smaller than the 3 x 3 kernel");
+        }
+        let (gh, gw) = (h - 2, w - 2);
+        let mut out = vec![0f32; n * 2 * gh * gw];
+        for_each_chunk_mut(&mut out, 2 * gh * gw, |i, o| {
+            let img = &x[i * h * w..(i + 1) * h * w];
+            let (ox, oy) = o.split_at_mut(gh * gw);
+            for y in 0..gh {
+                for xx in 0..gw {
+                    let (mut gx, mut gy) = (0f32, 0f32);
+                    for (di, row) in SOBEL_X.iter().enumerate() {
+                        for (dj, &k) in row.iter().enumerate() {
+                            let v = img[(y + di) * w + xx + dj];
+                            gx += k * v;
+                            gy += SOBEL_X[dj][di] * v;
+                        }
+                    }
+                    ox[y * gw + xx] = gx;
+                    oy[y * gw + xx] = gy;
+                }
+            }
+        });
+        Ok((CpuStorage::F32(out), Shape::from((n, 2, gh, gw))))
+    }
+
+    /// d image[y + i][x + j] += kx[i][j] d gx[y][x] + ky[i][j] d gy[y][x].
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (n, h, w) = x.dims3()?;
+        let (gh, gw) = (h - 2, w - 2);
+        let g = grad_vec(grad, "sobel grad")?;
+        if g.len() != n * 2 * gh * gw {
+            candle_core::bail!("sobel: gradient of {} for {n} images of {h} x {w}", g.len());
+        }
+        let mut dx = vec![0f32; n * h * w];
+        for_each_chunk_mut(&mut dx, h * w, |i, d| {
+            let (gx, gy) = g[i * 2 * gh * gw..(i + 1) * 2 * gh * gw].split_at(gh * gw);
+            for y in 0..gh {
+                for xx in 0..gw {
+                    let (a, b) = (gx[y * gw + xx], gy[y * gw + xx]);
+                    for (di, row) in SOBEL_X.iter().enumerate() {
+                        for (dj, &k) in row.iter().enumerate() {
+                            d[(y + di) * w + xx + dj] += k * a + SOBEL_X[dj][di] * b;
+                        }
+                    }
+                }
+            }
+        });
+        Ok(Some(Tensor::from_vec(dx, (n, h, w), x.device())?))
+    }
+}
+
+/// A gradient, contiguous, as f32 CPU data.
+fn grad_vec(t: &Tensor, what: &str) -> Result<Vec<f32>> {
+    with_cpu_f32(&t.contiguous()?, what, |g| Ok(g.to_vec()))
+}
+
+/// dst[m, n] = a[m, k] b[k, n] with the m rows split over the threads (one single-threaded GEMM
+/// each). SAFETY: as `gemm_f32`; dst is row-major with row stride n.
+unsafe fn par_gemm(m: usize, n: usize, k: usize, dst: *mut f32, a: MatRef, b: MatRef) {
+    let threads = candle_core::utils::get_num_threads().max(1);
+    let dst = OutPtr(dst);
+    let (a_ptr, b_ptr) = (SendPtr(a.ptr), SendPtr(b.ptr));
+    let share = m.div_ceil(threads).max(1);
+    for_each_range(m.div_ceil(share), |ts| {
+        for t in ts {
+            let r = t * share..((t + 1) * share).min(m);
+            let a = MatRef {
+                ptr: a_ptr.at(r.start as isize * a.rs),
+                rs: a.rs,
+                cs: a.cs,
+            };
+            let b = MatRef {
+                ptr: b_ptr.at(0),
+                rs: b.rs,
+                cs: b.cs,
+            };
+            gemm_f32(
+                r.len(),
+                n,
+                k,
+                dst.at(r.start * n),
+                n,
+                false,
+                a,
+                b,
+                gemm::Parallelism::None,
+            );
+        }
+    });
+}
+
+/// A read-only pointer that parallel tasks share.
+#[derive(Clone, Copy)]
+struct SendPtr(*const f32);
+unsafe impl Send for SendPtr {}
+unsafe impl Sync for SendPtr {}
+
+impl SendPtr {
+    fn at(self, offset: isize) -> *const f32 {
+        unsafe { self.0.offset(offset) }
+    }
+}
+
+/// The linear op of `linear`: its CustomOp2 form has no bias.
+struct TrainLinear;
+
+impl TrainLinear {
+    fn forward(
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (contiguous_f32(x, xl, "linear x")?, weight_view(w, wl)?);
+        let k = xl.shape().dims().last().copied().unwrap_or(0);
+        let rows = xl.shape().elem_count() / k.max(1);
+        let (n, k2) = wl.shape().dims2()?;
+        if k != k2 || bias.is_some_and(|b| b.len() != n) {
+            candle_core::bail!(
+                "linear: x {:?} does not fit weight {:?} and its bias",
+                xl.shape(),
+                wl.shape()
+            );
+        }
+        let out = match bias {
+            Some(b) => {
+                let mut out = b.repeat(rows);
+                gemm_into(out.as_mut_ptr(), true, x, &w, rows, k, n)?;
+                out
+            }
+            None => {
+                let mut out = GemmOutput::new(rows * n);
+                gemm_into(out.ptr().0, false, x, &w, rows, k, n)?;
+                // SAFETY: the GEMM wrote every element.
+                unsafe { out.assume_init() }
+            }
+        };
+        let mut dims = xl.shape().dims().to_vec();
+        *dims.last_mut().expect("k matched the weight") = n;
+        Ok((CpuStorage::F32(out), Shape::from(dims)))
+    }
+
+    /// (dx, dW, db), each only when its input is tracked.
+    fn backward(
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (n, k) = w.dims2()?;
+        let rows = x.elem_count() / k.max(1);
+        let g = grad_vec(grad, "linear grad")?;
+        let g_ref = MatRef::row_major(&g, n);
+        let dx = if x.track_op() {
+            let (storage, layout) = w.storage_and_layout();
+            let candle_core::Storage::Cpu(s) = &*storage else {
+                candle_core::bail!("linear: weight not on the CPU")
+            };
+            let WeightView { data, rs, cs } = weight_view(s, layout)?;
+            // W [n, k] is W^T read with swapped strides.
+            let w_ref = MatRef {
+                ptr: data.as_ptr(),
+                rs: cs,
+                cs: rs,
+            };
+            let mut dx = GemmOutput::new(rows * k);
+            // SAFETY: g is rows x n, W n x k, dx rows x k.
+            unsafe { par_gemm(rows, k, n, dx.ptr().0, g_ref, w_ref) };
+            // SAFETY: the GEMMs wrote every row.
+            Some(Tensor::from_vec(unsafe { dx.assume_init() }, x.shape(), x.device())?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            let g_t = MatRef {
+                ptr: g.as_ptr(),
+                rs: 1,
+                cs: n as isize,
+            };
+            let dw = with_cpu_f32(x, "linear x", |x| {
+                let mut dw = GemmOutput::new(n * k);
+                // SAFETY: g^T is n x rows, x rows x k, dW n x k.
+                unsafe { par_gemm(n, k, rows, dw.ptr().0, g_t, MatRef::row_major(x, k)) };
+                // SAFETY: the GEMMs wrote every row.
+                Ok(unsafe { dw.assume_init() })
+            })?;
+            Some(Tensor::from_vec(dw, (n, k), w.device())?)
+        } else {
+            None
+        };
+        let db = match bias {
+            Some(b) if b.track_op() => Some(Tensor::from_vec(column_sums(&g, n), n, b.device())?),
+            _ => None,
+        };
+        Ok((dx, dw, db))
+    }
+}
+
+/// Sums of the columns of a row-major [rows, n] matrix, by row chunks in parallel.
+fn column_sums(g: &[f32], n: usize) -> Vec<f32> {
+    let rows = g.len() / n.max(1);
+    let per_task = rows_per_task(n);
+    let tasks = rows.div_ceil(per_task);
+    let mut partial = vec![0f32; tasks * n];
+    for_each_chunk_mut(&mut partial, n, |t, acc| {
+        for row in g[t * per_task * n..((t + 1) * per_task).min(rows) * n].chunks_exact(n) {
+            acc.iter_mut().zip(row).for_each(|(a, v)| *a += v);
+        }
+    });
+    let mut sums = vec![0f32; n];
+    for p in partial.chunks_exact(n) {
+        sums.iter_mut().zip(p).for_each(|(s, v)| *s += v);
+    }
+    sums
+}
+
+impl CustomOp2 for TrainLinear {
+    fn name(&self) -> &'static str {
+        "linear-train"
+    }
+
+    fn cpu_fwd(&self, x: &CpuStorage, xl: &Layout, w: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
+        Self::forward(x, xl, w, wl, None)
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = Self::backward(x, w, None, grad)?;
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp3 for TrainLinear {
+    fn name(&self) -> &'static str {
+        "linear-bias-train"
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let b = contiguous_f32(b, bl, "linear bias")?;
+        Self::forward(x, xl, w, wl, Some(b))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        Self::backward(x, w, Some(b), grad)
+    }
+}
+
+struct Gelu;
+
+impl CustomOp1 for Gelu {
+    fn name(&self) -> &'static str {
+        "gelu-train"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "gelu")?;
+        let mut out = x.to_vec();
+        for_each_chunk_mut(&mut out, 65_536, |_, o| simd::gelu_in_place(o));
+        Ok((CpuStorage::F32(out), l.shape().clone()))
+    }
+
+    fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let mut g = grad_vec(grad, "gelu grad")?;
+        with_cpu_f32(x, "gelu x", |x| {
+            if x.len() != g.len() {
+                candle_core::bail!("gelu: gradient of {} for {} inputs", g.len(), x.len());
+            }
+            for_each_chunk_mut(&mut g, 65_536, |i, g| simd::gelu_grad_in_place(g, &x[i * 65_536..]));
+            Ok(())
+        })?;
+        Ok(Some(Tensor::from_vec(g, x.shape(), x.device())?))
+    }
+}
+
+impl LayerNormOp {
+    /// (dx, dw, db): per row, with xhat = (x - mean) / sigma and gy = g w,
+    /// dx = (gy - mean(gy) - xhat mean(gy xhat)) / sigma; dw = sum over rows of g xhat, db of g.
+    pub(super) fn backward(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g = grad_vec(grad, "layer_norm grad")?;
+        let cols = w.elem_count();
+        let rows = x.elem_count() / cols.max(1);
+        let per_task = rows_per_task(cols);
+        let tasks = rows.div_ceil(per_task);
+        let w_data = grad_vec(w, "layer_norm weight")?;
+        let mut dx = vec![0f32; rows * cols];
+        // Per task: the partial sums of g xhat and g over its rows.
+        let mut partial = vec![0f32; tasks * 2 * cols];
+        let partial_ptr = OutPtr(partial.as_mut_ptr());
+        with_cpu_f32(x, "layer_norm x", |x| {
+            if x.len() != g.len() {
+                candle_core::bail!("layer_norm: gradient of {} for {} inputs", g.len(), x.len());
+            }
+            for_each_chunk_mut(&mut dx, per_task * cols, |t, dx| {
+                let span = t * per_task * cols..t * per_task * cols + dx.len();
+                // SAFETY: each task owns its 2 cols of partial sums.
+                let acc = unsafe { std::slice::from_raw_parts_mut(partial_ptr.at(t * 2 * cols), 2 * cols) };
+                simd::layer_norm_grad_rows(dx, acc, &x[span.clone()], &g[span], &w_data, self.eps);
+            });
+            Ok(())
+        })?;
+        let mut sums = vec![0f32; 2 * cols];
+        for p in partial.chunks_exact(2 * cols) {
+            sums.iter_mut().zip(p).for_each(|(s, v)| *s += v);
+        }
+        let dx = x
+            .track_op()
+            .then(|| Tensor::from_vec(dx, x.shape(), x.device()))
+            .transpose()?;
+        let dw = w
+            .track_op()
+            .then(|| Tensor::from_slice(&sums[..cols], cols, w.device()))
+            .transpose()?;
+        let db = b
+            .track_op()
+            .then(|| Tensor::from_slice(&sums[cols..], cols, b.device()))
+            .transpose()?;
+        Ok((
+            dx,
+            dw.map(|t| t.reshape(w.shape())).transpose()?,
+            db.map(|t| t.reshape(b.shape())).transpose()?,
+        ))
+    }
+}
+
+impl FusedAttention {
+    /// d qkv from d out: per (batch, head), with P the attention probabilities recomputed,
+    /// dV = P^T dO, dP = dO V^T, dS = P (dP - rowsum(dP P)), dQ = scale dS K, dK = scale dS^T Q, and
+    /// the RoPE rotation's transpose applied to dQ and dK.
+    pub(super) fn backward(&self, qkv: &Tensor, grad: &Tensor, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
+        let (b, n, three_c) = qkv.dims3()?;
+        let g = grad_vec(grad, "attention grad")?;
+        let tables = match rope {
+            Some((cos, sin)) => Some((grad_vec(cos, "rope cos")?, grad_vec(sin, "rope sin")?)),
+            None => None,
+        };
+        let tables = tables.as_ref().map(|(c, s)| (c.as_slice(), s.as_slice()));
+        let (heads, hd, scale) = (self.heads, self.head_dim, self.scale);
+        let mut dqkv = GemmOutput::new(b * n * three_c);
+        let dst = dqkv.ptr();
+        with_cpu_f32(qkv, "attention qkv", |qkv| {
+            for_each_range(b * heads, |tasks| {
+                BACKWARD_SCRATCH.with_borrow_mut(|s| {
+                    s.fit(n, hd);
+                    for task in tasks {
+                        // SAFETY: each task writes only its head's q, k and v columns.
+                        unsafe { one_head_backward(s, qkv, &g, dst, task, n, heads, hd, scale, tables) };
+                    }
+                })
+            });
+            Ok(())
+        })?;
+        // SAFETY: the (batch, head) tasks tile dqkv: every row's q, k and v columns of every head.
+        Tensor::from_vec(unsafe { dqkv.assume_init() }, (b, n, three_c), qkv.device())
+    }
+}
+
+#[derive(Default)]
+struct BackwardScratch {
+    q: Vec<f32>,
+    k: Vec<f32>,
+    v: Vec<f32>,
+    d_out: Vec<f32>,
+    p: Vec<f32>,
+    dp: Vec<f32>,
+    dq: Vec<f32>,
+    dk: Vec<f32>,
+    dv: Vec<f32>,
+}
+
+impl BackwardScratch {
+    fn fit(&mut self, n: usize, hd: usize) {
+        for (v, len) in [
+            (&mut self.q, n * hd),
+            (&mut self.k, n * hd),
+            (&mut self.v, n * hd),
+            (&mut self.d_out, n * hd),
+            (&mut self.p, n * n),
+            (&mut self.dp, n * n),
+            (&mut self.dq, n * hd),
+            (&mut self.dk, n * hd),
+            (&mut self.dv, n * hd),
+        ] {
+            v.resize(len, 0.0);
+        }
+    }
+}
+
+thread_local! {
+    static BACKWARD_SCRATCH: std::cell::RefCell<BackwardScratch> = std::cell::RefCell::new(BackwardScratch::default());
+}
+
+#[allow(clippy::too_many_arguments)]
+unsafe fn one_head_backward(
+    s: &mut BackwardScratch,
+    qkv: &[f32],
+    g: &[f32],
+    dst: OutPtr,
+    task: usize,
+    n: usize,
+    heads: usize,
+    hd: usize,
+    scale: f32,
+    rope: Option<(&[f32], &[f32])>,
+) {
+    let c = heads * hd;
+    let (bi, hi) = (task / heads, task % heads);
+    for t in 0..n {
+        let row = (bi * n + t) * 3 * c + hi * hd;
+        let r = t * hd..(t + 1) * hd;
+        let (q, k, v) = (
+            &qkv[row..row + hd],
+            &qkv[row + c..row + c + hd],
+            &qkv[row + 2 * c..row + 2 * c + hd],
+        );
+        match rope {
+            Some((cos, sin)) => {
+                super::attention::rotate(&mut s.q[r.clone()], q, &cos[r.clone()], &sin[r.clone()], scale);
+                super::attention::rotate(&mut s.k[r.clone()], k, &cos[r.clone()], &sin[r.clone()], 1.0);
+            }
+            None => {
+                s.q[r.clone()].iter_mut().zip(q).for_each(|(o, x)| *o = x * scale);
+                s.k[r.clone()].copy_from_slice(k);
+            }
+        }
+        s.v[r.clone()].copy_from_slice(v);
+        let go = (bi * n + t) * c + hi * hd;
+        s.d_out[r].copy_from_slice(&g[go..go + hd]);
+    }
+    let none = gemm::Parallelism::None;
+    let t_of = |m: &[f32], cols: usize| MatRef {
+        ptr: m.as_ptr(),
+        rs: 1,
+        cs: cols as isize,
+    };
+    // P = softmax(q k^T), row by row.
+    gemm_f32(
+        n,
+        n,
+        hd,
+        s.p.as_mut_ptr(),
+        n,
+        false,
+        MatRef::row_major(&s.q, hd),
+        t_of(&s.k, hd),
+        none,
+    );
+    for row in s.p.chunks_exact_mut(n) {
+        let inv = 1.0 / simd::softmax_unnormalised(row);
+        row.iter_mut().for_each(|p| *p *= inv);
+    }
+    // dV = P^T dO; dP = dO V^T.
+    gemm_f32(
+        n,
+        hd,
+        n,
+        s.dv.as_mut_ptr(),
+        hd,
+        false,
+        t_of(&s.p, n),
+        MatRef::row_major(&s.d_out, hd),
+        none,
+    );
+    gemm_f32(
+        n,
+        n,
+        hd,
+        s.dp.as_mut_ptr(),
+        n,
+        false,
+        MatRef::row_major(&s.d_out, hd),
+        t_of(&s.v, hd),
+        none,
+    );
+    // dS = P (dP - rowsum(dP P)), in dp.
+    for (dp, p) in s.dp.chunks_exact_mut(n).zip(s.p.chunks_exact(n)) {
+        let dot: f32 = dp.iter().zip(p).map(|(a, b)| a * b).sum();
+        dp.iter_mut().zip(p).for_each(|(d, p)| *d = p * (*d - dot));
+    }
+    // d(scaled rotated q) = dS K; d(rotated k) = dS^T (scaled rotated q).
+    gemm_f32(
+        n,
+        hd,
+        n,
+        s.dq.as_mut_ptr(),
+        hd,
+        false,
+        MatRef::row_major(&s.dp, n),
+        MatRef::row_major(&s.k, hd),
+        none,
+    );
+    gemm_f32(
+        n,
+        hd,
+        n,
+        s.dk.as_mut_ptr(),
+        hd,
+        false,
+        t_of(&s.dp, n),
+        MatRef::row_major(&s.q, hd),
+        none,
+    );
+    for t in 0..n {
+        let r = t * hd..(t + 1) * hd;
+        let row = (bi * n + t) * 3 * c + hi * hd;
+        let out = |off: usize| std::slice::from_raw_parts_mut(dst.at(row + off), hd);
+        let (dq, dk) = (out(0), out(c));
+        match rope {
+            Some((cos, sin)) => {
+                rotate_transpose(dq, &s.dq[r.clone()], &cos[r.clone()], &sin[r.clone()], scale);
+                rotate_transpose(dk, &s.dk[r.clone()], &cos[r.clone()], &sin[r.clone()], 1.0);
+            }
+            None => {
+                dq.iter_mut().zip(&s.dq[r.clone()]).for_each(|(o, x)| *o = x * scale);
+                dk.copy_from_slice(&s.dk[r.clone()]);
+            }
+        }
+        out(2 * c).copy_from_slice(&s.dv[r]);
+    }
+}
+
+/// The transpose of `attention::rotate`: out0 = (g0 cos0 + g1 sin1) scale, out1 = (g1 cos1 - g0 sin0) scale.
+fn rotate_transpose(out: &mut [f32], g: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
+    for i in (0..g.len()).step_by(2) {
+        out[i] = (g[i] * cos[i] + g[i + 1] * sin[i + 1]) * scale;
+        out[i + 1] = (g[i + 1] * cos[i + 1] - g[i] * sin[i]) * scale;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// max |a - b| / max |b|.
+    fn rel(a: &Tensor, b: &Tensor) -> f32 {
+        let d: f32 = a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        let m: f32 = b.abs().unwrap().max_all().unwrap().to_scalar().unwrap();
+        d / m.max(1e-30)
+    }
+
+    fn var(shape: &[usize], std: f32, seed: u64) -> Var {
+        let dev = Device::Cpu;
+        let mut rng = crate::rng::Rng::new(seed);
+        let data: Vec<f32> = (0..shape.iter().product()).map(|_| rng.normal() as f32 * std).collect();
+        Var::from_tensor(&Tensor::from_vec(data, shape, &dev).unwrap()).unwrap()
+    }
+
+    /// The gradients of sum(f(inputs) * r), r a fixed random tensor, for each input.
+    fn grads(out: &Tensor, inputs: &[&Var]) -> Vec<Tensor> {
+        let r = var(out.dims(), 1.0, 99);
+        let loss = out.mul(r.as_tensor()).unwrap().sum_all().unwrap();
+        let store = loss.backward().unwrap();
+        inputs
+            .iter()
+            .map(|v| store.get(v.as_tensor()).expect("no gradient").clone())
+            .collect()
+    }
+
+    fn check(name: &str, fused: &Tensor, composed: &Tensor, inputs: &[&Var]) {
+        let fwd = rel(fused, composed);
+        assert!(fwd < 1e-5, "{name}: forward differs by {fwd} (relative)");
+        let (gf, gc) = (grads(fused, inputs), grads(composed, inputs));
+        for (i, (f, c)) in gf.iter().zip(&gc).enumerate() {
+            assert_eq!(f.dims(), c.dims(), "{name}: gradient {i} shape");
+            let e = rel(f, c);
+            assert!(e < 1e-4, "{name}: gradient {i} differs by {e} (relative)");
+        }
+    }
+
+    #[test]
+    fn linear_gradients_match_candles() {
+        // Rows not a multiple of the thread share; a weight both trainable and as the frozen
+        // transposed view the inference path stores.
+        let (x, w, b) = (var(&[37, 24], 1.0, 1), var(&[40, 24], 0.2, 2), var(&[40], 0.5, 3));
+        let fused = linear(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        let composed = x.matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+        check("linear + bias", &fused, &composed, &[&x, &w, &b]);
+        let fused = linear(x.as_tensor(), w.as_tensor(), None).unwrap();
+        let composed = x.matmul(&w.t().unwrap()).unwrap();
+        check("linear", &fused, &composed, &[&x, &w]);
+        let frozen = super::super::transpose_2d(&w.as_tensor().detach())
+            .unwrap()
+            .t()
+            .unwrap();
+        let fused = linear(x.as_tensor(), &frozen, Some(b.as_tensor())).unwrap();
+        let composed = x.matmul(&frozen.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+        check("linear, frozen weight", &fused, &composed, &[&x, &b]);
+        let x3 = var(&[3, 5, 24], 1.0, 10);
+        let fused = linear(x3.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        let composed = x3.broadcast_matmul(&w.t().unwrap()).unwrap().broadcast_add(&b).unwrap();
+        check("linear, 3-D input", &fused, &composed, &[&x3, &w, &b]);
+    }
+
+    #[test]
+    fn gelu_and_layer_norm_gradients_match_candles() {
+        let x = var(&[3, 70_000 / 3 + 1], 2.5, 4); // more than one parallel chunk
+        check("gelu", &gelu(x.as_tensor()).unwrap(), &x.gelu_erf().unwrap(), &[&x]);
+        let (x, w, b) = (var(&[2, 150, 48], 1.0, 5), var(&[48], 0.3, 6), var(&[48], 0.3, 7));
+        let shifted = (x.as_tensor() + 20.0).unwrap(); // a large mean: the variance must not cancel
+        let w1 = (w.as_tensor() + 1.0).unwrap();
+        let fused = layer_norm(&shifted, &w1, b.as_tensor(), 1e-6).unwrap();
+        let composed = candle_nn::ops::layer_norm_slow(&shifted, &w1, b.as_tensor(), 1e-6).unwrap();
+        check("layer norm", &fused, &composed, &[&x, &w, &b]);
+    }
+
+    #[test]
+    fn sobel_gradients_match_candles_conv2d() {
+        let x = var(&[3, 11, 9], 1.0, 20);
+        let k = Tensor::new(&SOBEL_X, &Device::Cpu).unwrap();
+        let kernels = Tensor::stack(&[&k, &k.t().unwrap()], 0).unwrap().unsqueeze(1).unwrap();
+        let composed = x.unsqueeze(1).unwrap().conv2d(&kernels, 0, 1, 1, 1).unwrap();
+        check("sobel", &sobel(x.as_tensor()).unwrap(), &composed, &[&x]);
+        assert!(sobel(&Tensor::zeros((1, 2, 9), candle_core::DType::F32, &Device::Cpu).unwrap()).is_err());
+    }
+
+    #[test]
+    fn attention_gradients_match_candles() {
+        let dev = Device::Cpu;
+        let (dim, heads) = (48, 3);
+        let rope = crate::model::encoder::rope_3d_tables(dim / heads, (1, 3, 7), 10_000.0, &dev).unwrap();
+        for (n, rope) in [(21, None), (21, Some(&rope)), (5, None)] {
+            let qkv = var(&[2, n, 3 * dim], 1.0, 8 + n as u64);
+            let scale = 1.0 / ((dim / heads) as f64).sqrt();
+            let tables = rope.map(|r| (&r.cos, &r.sin));
+            let fused = attention(qkv.as_tensor(), heads, scale as f32, tables).unwrap();
+            let composed = crate::model::layers::attention_composed(qkv.as_tensor(), heads, scale, rope).unwrap();
+            check(
+                &format!("attention, {n} tokens, rope {}", rope.is_some()),
+                &fused,
+                &composed,
+                &[&qkv],
+            );
+        }
+    }
+}
