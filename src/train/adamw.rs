@@ -19,6 +19,8 @@ pub struct AdamW {
     v: Vec<Tensor>,
     step: u64,
     cfg: OptimConfig,
+    #[cfg(test)]
+    composed_only: bool,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -45,6 +47,8 @@ impl AdamW {
             v,
             step: 0,
             cfg,
+            #[cfg(test)]
+            composed_only: false,
         })
     }
 
@@ -77,8 +81,34 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bc1 = 1.0 - b1.powi(self.step as i32);
         let bc2 = 1.0 - b2.powi(self.step as i32);
+        let consts = UpdateConsts {
+            clip: clip as f32,
+            b1: b1 as f32,
+            one_minus_b1: (1.0 - b1) as f32,
+            b2: b2 as f32,
+            one_minus_b2: (1.0 - b2) as f32,
+            inv_bc1: (1.0 / bc1) as f32,
+            inv_bc2: (1.0 / bc2) as f32,
+            eps: self.cfg.eps as f32,
+            decay: (1.0 - lr * self.cfg.weight_decay) as f32,
+            lr: lr as f32,
+        };
         for (i, (_, p)) in self.params.iter().enumerate() {
             let Some(g) = grads.get(p.as_tensor()) else { continue };
+            #[cfg(test)]
+            let fuse = !self.composed_only;
+            #[cfg(not(test))]
+            let fuse = true;
+            if let Some((theta, m, v)) = fuse
+                .then(|| fused_update(p.as_tensor(), g, &self.m[i], &self.v[i], &consts))
+                .transpose()?
+                .flatten()
+            {
+                p.set(&theta)?;
+                self.m[i] = m;
+                self.v[i] = v;
+                continue;
+            }
             let g = (g * clip)?;
             let m = ((&self.m[i] * b1)? + (&g * (1.0 - b1))?)?;
             let v = ((&self.v[i] * b2)? + (g.sqr()? * (1.0 - b2))?)?;
@@ -89,6 +119,13 @@ impl AdamW {
             self.v[i] = v;
         }
         Ok(StepStats { grad_norm })
+    }
+
+    /// The same step with candle's element-wise ops throughout (the reference of the fused loop).
+    #[cfg(test)]
+    fn without_fusion(&mut self) -> &mut Self {
+        self.composed_only = true;
+        self
     }
 
     /// (name -> first moment, name -> second moment, steps taken), for checkpoints.
@@ -123,6 +160,63 @@ impl AdamW {
     }
 }
 
+/// The step's scalars, as f32 the way candle's affine ops convert them.
+struct UpdateConsts {
+    clip: f32,
+    b1: f32,
+    one_minus_b1: f32,
+    b2: f32,
+    one_minus_b2: f32,
+    inv_bc1: f32,
+    inv_bc2: f32,
+    eps: f32,
+    decay: f32,
+    lr: f32,
+}
+
+/// One parameter's AdamW update in a single pass over its f32 CPU data: (theta, m, v), or None when a
+/// tensor is elsewhere (the caller then takes candle's ops). The composed step is ten element-wise
+/// ops, each a pass over memory with a fresh tensor; this computes the same expressions in the same
+/// order, with the scalars converted as candle's affine converts them (`x * mul + add`, division by a
+/// scalar as multiplication by its f32 reciprocal), so it gives the same bits (`tests` checks).
+fn fused_update(
+    p: &Tensor,
+    g: &Tensor,
+    m: &Tensor,
+    v: &Tensor,
+    c: &UpdateConsts,
+) -> Result<Option<(Tensor, Tensor, Tensor)>> {
+    use crate::model::kernels::with_cpu_f32;
+    let applies = |t: &Tensor| t.device().is_cpu() && t.dtype() == candle_core::DType::F32 && t.is_contiguous();
+    if ![p, g, m, v].into_iter().all(applies) || [g, m, v].iter().any(|t| t.shape() != p.shape()) {
+        return Ok(None);
+    }
+    let n = p.elem_count();
+    let (mut theta, mut m_new, mut v_new) = (vec![0f32; n], vec![0f32; n], vec![0f32; n]);
+    with_cpu_f32(p, "adamw theta", |p| {
+        with_cpu_f32(g, "adamw grad", |g| {
+            with_cpu_f32(m, "adamw m", |m| {
+                with_cpu_f32(v, "adamw v", |v| {
+                    let outs = theta.iter_mut().zip(m_new.iter_mut()).zip(v_new.iter_mut());
+                    let ins = p.iter().zip(g).zip(m).zip(v);
+                    for (((t, m_out), v_out), (((&p, &g), &m), &v)) in outs.zip(ins) {
+                        let g = g * c.clip + 0.0;
+                        let m = (m * c.b1 + 0.0) + (g * c.one_minus_b1 + 0.0);
+                        let v = (v * c.b2 + 0.0) + ((g * g) * c.one_minus_b2 + 0.0);
+                        let update = (m * c.inv_bc1 + 0.0) / ((v * c.inv_bc2 + 0.0).sqrt() * 1.0 + c.eps);
+                        *t = (p * c.decay + 0.0) - (update * c.lr + 0.0);
+                        *m_out = m;
+                        *v_out = v;
+                    }
+                    Ok(())
+                })
+            })
+        })
+    })?;
+    let t = |data: Vec<f32>| Tensor::from_vec(data, p.shape(), p.device());
+    Ok(Some((t(theta)?, t(m_new)?, t(v_new)?)))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -152,6 +246,63 @@ mod tests {
             assert!((a - want).abs() < 1e-5, "{after:?}");
         }
         assert_eq!(opt.step, 1);
+    }
+
+    /// The fused loop against candle's ops, bit for bit, over steps with clipping and weight decay.
+    #[test]
+    fn fused_update_gives_the_bits_of_the_composed_one() {
+        let dev = Device::Cpu;
+        let run = |fused: bool| -> Vec<Vec<f32>> {
+            let vars = VarMap::new();
+            let vb = candle_nn::VarBuilder::from_varmap(&vars, DType::F32, &dev);
+            // Seeded data (candle's randn draws from a global generator, different in each run).
+            let mut rng = crate::rng::Rng::new(5);
+            let mut draw = |n: usize| -> Vec<f32> { (0..n).map(|_| rng.normal() as f32).collect() };
+            let w = vb.get_with_hints((7, 33), "w", candle_nn::Init::Const(0.)).unwrap();
+            vars.data().lock().unwrap()["w"]
+                .set(&Tensor::from_vec(draw(7 * 33), (7, 33), &dev).unwrap())
+                .unwrap();
+            let b = vb.get_with_hints(33, "b", candle_nn::Init::Const(0.5)).unwrap();
+            let cfg = OptimConfig {
+                grad_clip: 0.5,
+                weight_decay: 0.05,
+                ..OptimConfig::default()
+            };
+            let mut opt = AdamW::new(&vars, cfg).unwrap();
+            if !fused {
+                opt.without_fusion();
+            }
+            let x = Tensor::from_vec(draw(5 * 7), (5, 7), &dev).unwrap();
+            for step in 0..4 {
+                let y = x.matmul(&w).unwrap().broadcast_add(&b).unwrap();
+                let loss = (y.sqr().unwrap().mean_all().unwrap() * (step + 1) as f64).unwrap();
+                opt.step(&loss.backward().unwrap(), 1e-2).unwrap();
+            }
+            let (m, v, _) = opt.state();
+            [
+                w.flatten_all().unwrap(),
+                b,
+                m["w"].flatten_all().unwrap(),
+                v["b"].clone(),
+            ]
+            .iter()
+            .map(|t| t.to_vec1().unwrap())
+            .collect()
+        };
+        let (fused, composed) = (run(true), run(false));
+        for (i, (f, c)) in fused.iter().zip(&composed).enumerate() {
+            let worst = f
+                .iter()
+                .zip(c)
+                .map(|(a, b)| (a - b).abs() / b.abs().max(1e-30))
+                .fold(0f32, f32::max);
+            let same = f.iter().zip(c).filter(|(a, b)| a.to_bits() == b.to_bits()).count();
+            assert!(
+                same == f.len(),
+                "tensor {i}: {same} of {} equal, worst relative {worst}",
+                f.len()
+            );
+        }
     }
 
     #[test]

@@ -63,7 +63,8 @@ pub(crate) fn sobel(grey: &Tensor) -> Result<Tensor> {
     grey.contiguous()?.apply_op1(Sobel)
 }
 
-/// Sobel x: kx[i][j] = [-1, 0, 1] x [1, 2, 1] rows; Sobel y is its transpose.
+/// Sobel x: `kx[i][j]`, the outer product of `[1, 2, 1]` down and `[-1, 0, 1]` across; Sobel y is its
+/// transpose.
 const SOBEL_X: [[f32; 3]; 3] = [[-1., 0., 1.], [-2., 0., 2.], [-1., 0., 1.]];
 
 struct Sobel;
@@ -102,7 +103,7 @@ impl CustomOp1 for Sobel {
         Ok((CpuStorage::F32(out), Shape::from((n, 2, gh, gw))))
     }
 
-    /// d image[y + i][x + j] += kx[i][j] d gx[y][x] + ky[i][j] d gy[y][x].
+    /// `d image[y + i][x + j] += kx[i][j] d gx[y][x] + ky[i][j] d gy[y][x]`.
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         let (n, h, w) = x.dims3()?;
         let (gh, gw) = (h - 2, w - 2);
