@@ -183,27 +183,21 @@ fn one_head(
     let c = heads * hd;
     {
         let (bi, hi) = (task / heads, task % heads);
-        for t in 0..n {
-            let row = (bi * n + t) * 3 * c + hi * hd;
-            let (q, k, v) = (
-                &qkv[row..row + hd],
-                &qkv[row + c..row + c + hd],
-                &qkv[row + 2 * c..row + 2 * c + hd],
-            );
-            let dst = t * hd..(t + 1) * hd;
-            match rope {
-                Some((cos, sin)) => {
-                    let (cos, sin) = (&cos[dst.clone()], &sin[dst.clone()]);
-                    rotate(&mut s.q[dst.clone()], q, cos, sin, scale);
-                    rotate(&mut s.k[dst.clone()], k, cos, sin, 1.0);
-                }
-                None => {
-                    s.q[dst.clone()].iter_mut().zip(q).for_each(|(o, x)| *o = x * scale);
-                    s.k[dst.clone()].copy_from_slice(k);
-                }
-            }
-            s.v[dst].copy_from_slice(v);
-        }
+        gather_head(
+            HeadRows {
+                q: &mut s.q,
+                k: &mut s.k,
+                v: &mut s.v,
+            },
+            qkv,
+            bi * n,
+            n,
+            hi,
+            heads,
+            hd,
+            scale,
+            rope,
+        );
         // scores = q k^T, [n, n] row-major; k^T is k read with swapped strides.
         let k_t = MatRef {
             ptr: s.k.as_ptr(),
@@ -231,8 +225,53 @@ fn one_head(
     }
 }
 
+/// One head's rows, each [n, head_dim] row-major: q (rotated and scaled), k (rotated), v.
+pub(super) struct HeadRows<'a> {
+    pub(super) q: &'a mut [f32],
+    pub(super) k: &'a mut [f32],
+    pub(super) v: &'a mut [f32],
+}
+
+/// Gathers head `hi` of tokens first..first + n from a fused qkv [.., 3 * heads * hd] into `out`,
+/// with RoPE (when given: [n, hd] tables) on q and k and `scale` on q.
+#[allow(clippy::too_many_arguments)]
+pub(super) fn gather_head(
+    out: HeadRows,
+    qkv: &[f32],
+    first: usize,
+    n: usize,
+    hi: usize,
+    heads: usize,
+    hd: usize,
+    scale: f32,
+    rope: Option<(&[f32], &[f32])>,
+) {
+    let c = heads * hd;
+    for t in 0..n {
+        let row = (first + t) * 3 * c + hi * hd;
+        let (q, k, v) = (
+            &qkv[row..row + hd],
+            &qkv[row + c..row + c + hd],
+            &qkv[row + 2 * c..row + 2 * c + hd],
+        );
+        let dst = t * hd..(t + 1) * hd;
+        match rope {
+            Some((cos, sin)) => {
+                let (cos, sin) = (&cos[dst.clone()], &sin[dst.clone()]);
+                rotate(&mut out.q[dst.clone()], q, cos, sin, scale);
+                rotate(&mut out.k[dst.clone()], k, cos, sin, 1.0);
+            }
+            None => {
+                out.q[dst.clone()].iter_mut().zip(q).for_each(|(o, x)| *o = x * scale);
+                out.k[dst.clone()].copy_from_slice(k);
+            }
+        }
+        out.v[dst].copy_from_slice(v);
+    }
+}
+
 /// out = (x * cos + pair_swap(x) * sin) * scale, pairs (x0, x1) -> (-x1, x0).
-pub(super) fn rotate(out: &mut [f32], x: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
+fn rotate(out: &mut [f32], x: &[f32], cos: &[f32], sin: &[f32], scale: f32) {
     for i in (0..x.len()).step_by(2) {
         out[i] = (x[i] * cos[i] - x[i + 1] * sin[i]) * scale;
         out[i + 1] = (x[i + 1] * cos[i + 1] + x[i] * sin[i + 1]) * scale;

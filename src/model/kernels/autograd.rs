@@ -14,7 +14,7 @@
 
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
-use super::attention::FusedAttention;
+use super::attention::{gather_head, FusedAttention, HeadRows};
 use super::linear::{gemm_into, weight_view, WeightView};
 use super::{contiguous_f32, for_each_chunk_mut, for_each_range, gemm_f32, rows_per_task, simd, with_cpu_f32, MatRef};
 use super::{GemmOutput, LayerNormOp, OutPtr};
@@ -505,27 +505,15 @@ unsafe fn one_head_backward(
 ) {
     let c = heads * hd;
     let (bi, hi) = (task / heads, task % heads);
+    let rows = HeadRows {
+        q: &mut s.q,
+        k: &mut s.k,
+        v: &mut s.v,
+    };
+    gather_head(rows, qkv, bi * n, n, hi, heads, hd, scale, rope);
     for t in 0..n {
-        let row = (bi * n + t) * 3 * c + hi * hd;
-        let r = t * hd..(t + 1) * hd;
-        let (q, k, v) = (
-            &qkv[row..row + hd],
-            &qkv[row + c..row + c + hd],
-            &qkv[row + 2 * c..row + 2 * c + hd],
-        );
-        match rope {
-            Some((cos, sin)) => {
-                super::attention::rotate(&mut s.q[r.clone()], q, &cos[r.clone()], &sin[r.clone()], scale);
-                super::attention::rotate(&mut s.k[r.clone()], k, &cos[r.clone()], &sin[r.clone()], 1.0);
-            }
-            None => {
-                s.q[r.clone()].iter_mut().zip(q).for_each(|(o, x)| *o = x * scale);
-                s.k[r.clone()].copy_from_slice(k);
-            }
-        }
-        s.v[r.clone()].copy_from_slice(v);
         let go = (bi * n + t) * c + hi * hd;
-        s.d_out[r].copy_from_slice(&g[go..go + hd]);
+        s.d_out[t * hd..(t + 1) * hd].copy_from_slice(&g[go..go + hd]);
     }
     let none = gemm::Parallelism::None;
     let t_of = |m: &[f32], cols: usize| MatRef {
