@@ -16,6 +16,7 @@ use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
 
 use super::config::{DecoderConfig, EncoderConfig};
+use super::kernels::autograd::{broadcast_add, broadcast_mul};
 use super::layers::{embedding_param, Block, LayerNorm, Linear};
 
 #[derive(Debug, Clone)]
@@ -79,7 +80,7 @@ impl Decoder {
     /// [0, 1] (unclamped, so losses see the raw output; clamp when exporting images).
     pub(crate) fn forward(&self, grids: &Tensor) -> Result<Tensor> {
         let f = grids.dim(0)?;
-        let mut x = self.embed.forward(grids)?.broadcast_add(&self.pos_embed)?;
+        let mut x = broadcast_add(&self.embed.forward(grids)?, &self.pos_embed)?;
         for block in &self.blocks {
             x = block.forward(&x, None)?;
         }
@@ -102,7 +103,7 @@ impl Decoder {
                     .reshape((f, 3, side, side))?
             }
         };
-        img.broadcast_mul(&self.std)?.broadcast_add(&self.mean)
+        broadcast_add(&broadcast_mul(&img, &self.std)?, &self.mean)
     }
 
     /// Decodes every step of [batch, steps, tokens, channels] into [batch, steps, 3, size, size].

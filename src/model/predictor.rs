@@ -10,6 +10,7 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 
 use super::config::{EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool};
+use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
 use super::state::LatentState;
 
@@ -192,10 +193,10 @@ impl Predictor {
         let x = self
             .phi_mid
             .forward(&window.mid)?
-            .add(&self.phi_final.forward(&window.last)?)?
-            .broadcast_add(&traj)?
-            .broadcast_add(&self.time_embed.unsqueeze(1)?)?
-            .broadcast_add(&self.space_embed)?;
+            .add(&self.phi_final.forward(&window.last)?)?;
+        let x = broadcast_add(&x, &traj)?;
+        let x = broadcast_add(&x, &self.time_embed.unsqueeze(1)?)?;
+        let x = broadcast_add(&x, &self.space_embed)?;
         let mut x = x;
         for block in &self.blocks {
             x = block.forward(&x)?;
@@ -203,7 +204,7 @@ impl Predictor {
 
         // Context at the latest step, made step-specific by the future-step embeddings.
         let context = x.narrow(1, k - 1, 1)?; // [b, 1, n, d]
-        let steps_repr = context.broadcast_add(&self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
+        let steps_repr = broadcast_add(&context, &self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
 
         // (4): residual on the latest latent.
         let mut v = steps_repr.reshape((b * steps, n, d))?;
@@ -213,7 +214,7 @@ impl Predictor {
         let delta = self.visual_out.forward(&self.visual_norm.forward(&v)?)?;
         let delta = delta.reshape((b, steps, n, delta.dim(D::Minus1)?))?;
         let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
-        let grids = delta.broadcast_add(&latest)?;
+        let grids = broadcast_add(&delta, &latest)?;
 
         // (5)-(7): residual on the constant-velocity estimate.
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]

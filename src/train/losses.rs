@@ -23,6 +23,20 @@ fn weighted(err: &Tensor, w: &Tensor) -> Result<Tensor> {
     per_step.mul(w)?.sum_all()
 }
 
+/// `token_mse` and `token_cosine` together: on the CPU in f32 with a tracked `pred` from one fused
+/// op (`kernels::autograd::token_errors`), otherwise composed.
+pub(crate) fn token_terms(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<(Tensor, Tensor)> {
+    use crate::model::kernels::{self, autograd};
+    if autograd::applies(pred) && pred.track_op() && pred.rank() == 4 && kernels::enabled(kernels::Kernel::Backward) {
+        let errors = autograd::token_errors(pred, gt)?; // [b, s, 2]
+        return Ok((
+            weighted(&errors.narrow(2, 0, 1)?, w)?,
+            weighted(&errors.narrow(2, 1, 1)?, w)?,
+        ));
+    }
+    Ok((token_mse(pred, gt, w)?, token_cosine(pred, gt, w)?))
+}
+
 pub(crate) fn token_mse(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
     weighted(&pred.sub(gt)?.sqr()?, w)
 }
@@ -137,6 +151,21 @@ mod tests {
                 .abs()
                 < 1e-6
         );
+    }
+
+    #[test]
+    fn fused_token_terms_equal_the_composed_ones() {
+        let gt = t(&[1., 0., 0., 1., 0.5, -2., 3., 1.], &[1, 2, 2, 2]);
+        let pred = candle_core::Var::new(&[1f32, 0.5, 1., 2., -1., 0.25, 2., 2.], &dev()).unwrap();
+        let pred = pred.reshape((1, 2, 2, 2)).unwrap();
+        let w = t(&[0.25, 0.75], &[2]);
+        let (mse, cos) = token_terms(&pred, &gt, &w).unwrap();
+        let (want_mse, want_cos) = (
+            token_mse(&pred, &gt, &w).unwrap(),
+            token_cosine(&pred, &gt, &w).unwrap(),
+        );
+        assert!((scalar(&mse).unwrap() - scalar(&want_mse).unwrap()).abs() < 1e-6);
+        assert!((scalar(&cos).unwrap() - scalar(&want_cos).unwrap()).abs() < 1e-6);
     }
 
     #[test]

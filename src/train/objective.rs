@@ -6,6 +6,7 @@ use serde::Serialize;
 
 use super::config::{LossConfig, TrainConfig};
 use super::losses;
+use crate::model::kernels::autograd::{broadcast_add, broadcast_mul};
 use crate::model::state::{slide_window, LatentState};
 use crate::model::{Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
@@ -111,9 +112,10 @@ fn mix_states(pred: &LatentState, truth: &LatentState, feed: &TrainFeedback, rng
         let pick = |p: &Tensor, t: &Tensor| -> Result<Tensor> {
             let mut shape = vec![b, s];
             shape.resize(p.rank(), 1);
-            let m = m.reshape(shape)?.broadcast_as(p.shape())?;
+            // [b, s, 1, ..]: broadcast by the ops, so the backward sums no gradient for the mask.
+            let m = m.reshape(shape)?;
             let p = if feed.backprop { p.clone() } else { p.detach() };
-            p.mul(&m)?.add(&t.mul(&m.affine(-1.0, 1.0)?)?)
+            broadcast_add(&broadcast_mul(&p, &m)?, &t.broadcast_mul(&m.affine(-1.0, 1.0)?)?)
         };
         LatentState {
             mid: pick(&pred.mid, &truth.mid)?,
@@ -198,12 +200,9 @@ pub(crate) fn predictor_loss(
         }
         Ok(())
     };
-    add(losses::token_mse(&pg, &tg, &w)?, loss.token_mse, &mut terms.token_mse)?;
-    add(
-        losses::token_cosine(&pg, &tg, &w)?,
-        loss.token_cosine,
-        &mut terms.token_cosine,
-    )?;
+    let (token_mse, token_cosine) = losses::token_terms(&pg, &tg, &w)?;
+    add(token_mse, loss.token_mse, &mut terms.token_mse)?;
+    add(token_cosine, loss.token_cosine, &mut terms.token_cosine)?;
     add(
         losses::trajectory_position(&pred.points, &gt.points, &w)?,
         loss.traj_position,

@@ -63,6 +63,284 @@ pub(crate) fn sobel(grey: &Tensor) -> Result<Tensor> {
     grey.contiguous()?.apply_op1(Sobel)
 }
 
+/// a + b with candle's broadcasting (either may be broadcast, ranks padded on the left), when either
+/// is tracked and both are f32 on the CPU; otherwise candle's `broadcast_add`. The result is the same
+/// sum, element for element. Why: candle records a Broadcast node for a tracked input that is
+/// broadcast, and its backward sums the gradient back with two integer divisions per element and
+/// reduced dim (its reduction's generic path); the positional, step and point embeddings of the
+/// predictor are all such sums, five chunks per step. And candle's backward of a binary op computes
+/// both inputs' gradients, tracked or not. Here each tracked input's gradient is one pass of
+/// contiguous runs, and an untracked one (a frozen embedding, a constant mask) gets none.
+pub(crate) fn broadcast_add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    broadcast_binary(a, b, BinaryKind::Add)
+}
+
+/// a * b with broadcasting, as `broadcast_add` (candle's `broadcast_mul` otherwise).
+pub(crate) fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    broadcast_binary(a, b, BinaryKind::Mul)
+}
+
+fn broadcast_binary(a: &Tensor, b: &Tensor, kind: BinaryKind) -> Result<Tensor> {
+    let fused = applies(a) && applies(b) && (a.track_op() || b.track_op()) && super::enabled(super::Kernel::Backward);
+    if !fused {
+        return match kind {
+            BinaryKind::Add => a.broadcast_add(b),
+            BinaryKind::Mul => a.broadcast_mul(b),
+        };
+    }
+    let out = a.shape().broadcast_shape_binary_op(b.shape(), kind.name())?;
+    let rank = out.rank();
+    let pad = |t: &Tensor| -> Result<Tensor> {
+        let mut dims = vec![1; rank - t.rank()];
+        dims.extend_from_slice(t.dims());
+        t.contiguous()?.reshape(dims)
+    };
+    pad(a)?.apply_op2(&pad(b)?, BroadcastBinary { out, kind })
+}
+
+#[derive(Clone, Copy, PartialEq, Eq)]
+enum BinaryKind {
+    Add,
+    Mul,
+}
+
+impl BinaryKind {
+    fn name(self) -> &'static str {
+        match self {
+            BinaryKind::Add => "broadcast-add",
+            BinaryKind::Mul => "broadcast-mul",
+        }
+    }
+}
+
+struct BroadcastBinary {
+    out: Shape,
+    kind: BinaryKind,
+}
+
+/// How two same-rank inputs map onto their broadcast output: the output is `outer()` runs of `run`
+/// contiguous elements, over the longest suffix of dims on which each input is either whole (a run
+/// of its own, step 1) or constant (one element for the whole run, step 0: a per-channel scale over
+/// an image's pixels); run `o` starts at `offset(o, dims)` in an input of those dims.
+struct Runs {
+    run: usize,
+    split: usize,
+    outer_dims: Vec<usize>,
+}
+
+impl Runs {
+    fn new(out: &[usize], a: &[usize], b: &[usize]) -> Self {
+        let fits = |x: &[usize], from: usize| x[from..] == out[from..] || x[from..].iter().all(|&d| d == 1);
+        let mut split = out.len();
+        while split > 0 && fits(a, split - 1) && fits(b, split - 1) {
+            split -= 1;
+        }
+        Runs {
+            run: out[split..].iter().product(),
+            split,
+            outer_dims: out[..split].to_vec(),
+        }
+    }
+
+    fn outer(&self) -> usize {
+        self.outer_dims.iter().product()
+    }
+
+    /// 1 when an input of `dims` is whole over a run, 0 when it is constant.
+    fn step(&self, dims: &[usize]) -> usize {
+        usize::from(self.run > 1 && dims[self.split..].iter().product::<usize>() == self.run)
+    }
+
+    /// A dim of 1 in the outer dims is broadcast (stride 0).
+    fn offset(&self, mut o: usize, dims: &[usize]) -> usize {
+        let (mut off, mut stride) = (0, dims[self.split..].iter().product::<usize>());
+        for i in (0..self.split).rev() {
+            let n = self.outer_dims[i];
+            if dims[i] != 1 {
+                off += (o % n) * stride;
+            }
+            o /= n;
+            stride *= dims[i];
+        }
+        off
+    }
+}
+
+/// Run `o`'s elements of an input: a slice of `run`, or one value repeated.
+enum RunOf<'a> {
+    Slice(&'a [f32]),
+    Value(f32),
+}
+
+impl<'a> RunOf<'a> {
+    fn of(data: &'a [f32], runs: &Runs, o: usize, dims: &[usize]) -> Self {
+        let off = runs.offset(o, dims);
+        match runs.step(dims) {
+            1 => RunOf::Slice(&data[off..off + runs.run]),
+            _ => RunOf::Value(data[off]),
+        }
+    }
+}
+
+impl CustomOp2 for BroadcastBinary {
+    fn name(&self) -> &'static str {
+        self.kind.name()
+    }
+
+    fn cpu_fwd(&self, a: &CpuStorage, al: &Layout, b: &CpuStorage, bl: &Layout) -> Result<(CpuStorage, Shape)> {
+        let (x, y) = (
+            contiguous_f32(a, al, "broadcast lhs")?,
+            contiguous_f32(b, bl, "broadcast rhs")?,
+        );
+        let runs = Runs::new(self.out.dims(), al.dims(), bl.dims());
+        let run = runs.run;
+        let op = |p: f32, q: f32| match self.kind {
+            BinaryKind::Add => p + q,
+            BinaryKind::Mul => p * q,
+        };
+        let mut out = vec![0f32; self.out.elem_count()];
+        for o in 0..runs.outer() {
+            let dst = &mut out[o * run..(o + 1) * run];
+            match (RunOf::of(x, &runs, o, al.dims()), RunOf::of(y, &runs, o, bl.dims())) {
+                (RunOf::Slice(p), RunOf::Slice(q)) => {
+                    dst.iter_mut().zip(p).zip(q).for_each(|((d, &p), &q)| *d = op(p, q))
+                }
+                (RunOf::Slice(p), RunOf::Value(q)) => dst.iter_mut().zip(p).for_each(|(d, &p)| *d = op(p, q)),
+                (RunOf::Value(p), RunOf::Slice(q)) => dst.iter_mut().zip(q).for_each(|(d, &q)| *d = op(p, q)),
+                (RunOf::Value(p), RunOf::Value(q)) => dst.fill(op(p, q)),
+            }
+        }
+        Ok((CpuStorage::F32(out), self.out.clone()))
+    }
+
+    /// d a = sum over the broadcast of g (times b for the product), likewise d b.
+    fn bwd(&self, a: &Tensor, b: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let runs = Runs::new(self.out.dims(), a.dims(), b.dims());
+        let grad = grad.contiguous()?;
+        let reduce = |t: &Tensor, other: &Tensor| -> Result<Option<Tensor>> {
+            if !t.track_op() {
+                return Ok(None);
+            }
+            if self.kind == BinaryKind::Add && t.dims() == self.out.dims() {
+                return Ok(Some(grad.clone()));
+            }
+            let other_data = match self.kind {
+                BinaryKind::Add => None,
+                BinaryKind::Mul => Some(grad_vec(other, "broadcast_mul operand")?),
+            };
+            let mut sum = vec![0f32; t.elem_count()];
+            with_cpu_f32(&grad, "broadcast grad", |g| {
+                let run = runs.run;
+                let mut scaled = vec![0f32; run];
+                for o in 0..runs.outer() {
+                    let mut src = &g[o * run..(o + 1) * run];
+                    if let Some(u) = &other_data {
+                        match RunOf::of(u, &runs, o, other.dims()) {
+                            RunOf::Slice(u) => scaled.iter_mut().zip(src).zip(u).for_each(|((s, x), y)| *s = x * y),
+                            RunOf::Value(u) => scaled.iter_mut().zip(src).for_each(|(s, x)| *s = x * u),
+                        }
+                        src = &scaled;
+                    }
+                    let off = runs.offset(o, t.dims());
+                    match runs.step(t.dims()) {
+                        1 => sum[off..off + run].iter_mut().zip(src).for_each(|(s, x)| *s += x),
+                        _ => sum[off] += src.iter().sum::<f32>(),
+                    }
+                }
+                Ok(())
+            })?;
+            Ok(Some(Tensor::from_vec(sum, t.shape(), t.device())?))
+        };
+        Ok((reduce(a, b)?, reduce(b, a)?))
+    }
+}
+
+/// The two latent loss terms per (batch, step) of predicted grids `pred` [b, s, n, c] against
+/// constant targets `gt` of the same shape: [b, s, 2] holding the mean over tokens and channels of
+/// (pred - gt)^2, and the mean over tokens of 1 - cos(pred, gt) with candle's composition's
+/// denominator |pred| |gt| + 1e-8. Differentiable in `pred`. One pass each way where the composed
+/// terms record a dozen graph nodes over the whole [b, s, n, c] tensor, each with its own gradient
+/// buffers, and compute the (unused) gradient of every product with the targets as well.
+pub(crate) fn token_errors(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
+    if pred.dims() != gt.dims() || pred.rank() != 4 {
+        candle_core::bail!(
+            "token_errors: predictions {:?} and targets {:?}",
+            pred.dims(),
+            gt.dims()
+        );
+    }
+    pred.contiguous()?.apply_op1(TokenErrors {
+        gt: gt.detach().contiguous()?,
+    })
+}
+
+struct TokenErrors {
+    gt: Tensor,
+}
+
+/// One token's dot product, |pred|^2 and |gt|^2, in f64.
+fn token_dots(p: &[f32], g: &[f32]) -> (f64, f64, f64) {
+    p.iter().zip(g).fold((0.0, 0.0, 0.0), |(d, pp, gg), (&x, &y)| {
+        let (x, y) = (x as f64, y as f64);
+        (d + x * y, pp + x * x, gg + y * y)
+    })
+}
+
+impl CustomOp1 for TokenErrors {
+    fn name(&self) -> &'static str {
+        "token-errors"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let p = contiguous_f32(s, l, "token_errors")?;
+        let (b, st, n, c) = l.shape().dims4()?;
+        let mut out = vec![0f32; b * st * 2];
+        with_cpu_f32(&self.gt, "token_errors targets", |g| {
+            for_each_chunk_mut(&mut out, 2, |i, o| {
+                let (p, g) = (&p[i * n * c..(i + 1) * n * c], &g[i * n * c..(i + 1) * n * c]);
+                let (mut sq, mut cos) = (0f64, 0f64);
+                for (pt, gt) in p.chunks_exact(c).zip(g.chunks_exact(c)) {
+                    sq += pt.iter().zip(gt).map(|(&x, &y)| ((x - y) as f64).powi(2)).sum::<f64>();
+                    let (d, pp, gg) = token_dots(pt, gt);
+                    cos += 1.0 - d / (pp.sqrt() * gg.sqrt() + 1e-8);
+                }
+                o[0] = (sq / (n * c) as f64) as f32;
+                o[1] = (cos / n as f64) as f32;
+            });
+            Ok(())
+        })?;
+        Ok((CpuStorage::F32(out), Shape::from((b, st, 2))))
+    }
+
+    /// d pred = g_mse 2 (p - t) / (n c) - (g_cos / n) (t / N - dot |t| p / (|p| N^2)), N = |p| |t| + 1e-8.
+    fn bwd(&self, pred: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (_, _, n, c) = pred.dims4()?;
+        let gr = grad_vec(grad, "token_errors grad")?;
+        let mut dp = vec![0f32; pred.elem_count()];
+        with_cpu_f32(pred, "token_errors pred", |p| {
+            with_cpu_f32(&self.gt, "token_errors targets", |g| {
+                for_each_chunk_mut(&mut dp, n * c, |i, d| {
+                    let (p, g) = (&p[i * n * c..(i + 1) * n * c], &g[i * n * c..(i + 1) * n * c]);
+                    let (g_sq, g_cos) = (gr[2 * i] as f64 * 2.0 / (n * c) as f64, gr[2 * i + 1] as f64 / n as f64);
+                    for ((dt, pt), gt) in d.chunks_exact_mut(c).zip(p.chunks_exact(c)).zip(g.chunks_exact(c)) {
+                        let (dot, pp, gg) = token_dots(pt, gt);
+                        let (np, ng) = (pp.sqrt(), gg.sqrt());
+                        let big_n = np * ng + 1e-8;
+                        // An all-zero token: the p / |p| direction is undefined; its term is dropped.
+                        let along_p = if np > 0.0 { dot * ng / (np * big_n * big_n) } else { 0.0 };
+                        for ((o, &x), &y) in dt.iter_mut().zip(pt).zip(gt) {
+                            let (x, y) = (x as f64, y as f64);
+                            *o = (g_sq * (x - y) - g_cos * (y / big_n - along_p * x)) as f32;
+                        }
+                    }
+                });
+                Ok(())
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dp, pred.shape(), pred.device())?))
+    }
+}
+
 /// Sobel x: `kx[i][j]`, the outer product of `[1, 2, 1]` down and `[-1, 0, 1]` across; Sobel y is its
 /// transpose.
 const SOBEL_X: [[f32; 3]; 3] = [[-1., 0., 1.], [-2., 0., 2.], [-1., 0., 1.]];
@@ -690,6 +968,83 @@ mod tests {
         let fused = layer_norm(&shifted, &w1, b.as_tensor(), 1e-6).unwrap();
         let composed = candle_nn::ops::layer_norm_slow(&shifted, &w1, b.as_tensor(), 1e-6).unwrap();
         check("layer norm", &fused, &composed, &[&x, &w, &b]);
+    }
+
+    #[test]
+    fn broadcast_add_and_mul_gradients_match_candles() {
+        // Both inputs broadcast (context + future-step embedding), a rank-padded one, a full one,
+        // and an untracked one (no gradient computed, the tracked one still right).
+        let cases: [(&[usize], &[usize]); 6] = [
+            (&[2, 1, 5, 6], &[3, 1, 6]),
+            (&[2, 4, 5, 6], &[5, 6]),
+            (&[2, 4, 5, 6], &[2, 1, 5, 6]),
+            (&[3, 7], &[3, 7]),
+            (&[4, 3, 5, 6], &[1, 3, 1, 1]), // a per-channel scale over the pixels
+            (&[3, 1, 1], &[2, 3, 4, 5]),
+        ];
+        for (i, (da, db)) in cases.into_iter().enumerate() {
+            let (a, b) = (var(da, 1.0, 30 + i as u64), var(db, 1.0, 40 + i as u64));
+            let fused = broadcast_add(a.as_tensor(), b.as_tensor()).unwrap();
+            let composed = a.broadcast_add(b.as_tensor()).unwrap();
+            assert_eq!(fused.dims(), composed.dims());
+            check(&format!("broadcast add {da:?} + {db:?}"), &fused, &composed, &[&a, &b]);
+            let fused = broadcast_mul(a.as_tensor(), b.as_tensor()).unwrap();
+            let composed = a.broadcast_mul(b.as_tensor()).unwrap();
+            check(&format!("broadcast mul {da:?} * {db:?}"), &fused, &composed, &[&a, &b]);
+        }
+        let (a, b) = (var(&[2, 4, 5, 6], 1.0, 50), var(&[4, 1, 6], 1.0, 51));
+        let frozen = b.as_tensor().detach();
+        let fused = broadcast_add(a.as_tensor(), &frozen).unwrap();
+        check(
+            "broadcast add, frozen rhs",
+            &fused,
+            &a.broadcast_add(&frozen).unwrap(),
+            &[&a],
+        );
+        let fused = broadcast_mul(&frozen, a.as_tensor()).unwrap();
+        check(
+            "broadcast mul, frozen lhs",
+            &fused,
+            &frozen.broadcast_mul(&a).unwrap(),
+            &[&a],
+        );
+        assert!(broadcast_add(a.as_tensor(), &var(&[3, 6], 1.0, 52)).is_err());
+    }
+
+    #[test]
+    fn token_error_gradients_match_candles() {
+        let (p, g) = (var(&[2, 3, 5, 7], 1.0, 60), var(&[2, 3, 5, 7], 1.0, 61));
+        let gt = g.as_tensor().detach();
+        let fused = token_errors(p.as_tensor(), &gt).unwrap();
+        let mse = p
+            .sub(&gt)
+            .unwrap()
+            .sqr()
+            .unwrap()
+            .reshape((2, 3, ()))
+            .unwrap()
+            .mean(2)
+            .unwrap();
+        let dot = p.mul(&gt).unwrap().sum(3).unwrap();
+        let norms = p
+            .sqr()
+            .unwrap()
+            .sum(3)
+            .unwrap()
+            .sqrt()
+            .unwrap()
+            .mul(&gt.sqr().unwrap().sum(3).unwrap().sqrt().unwrap())
+            .unwrap();
+        let cos = dot
+            .div(&(norms + 1e-8).unwrap())
+            .unwrap()
+            .affine(-1.0, 1.0)
+            .unwrap()
+            .mean(2)
+            .unwrap();
+        let composed = Tensor::stack(&[&mse, &cos], 2).unwrap();
+        check("token errors", &fused, &composed, &[&p]);
+        assert!(token_errors(p.as_tensor(), &gt.narrow(3, 0, 6).unwrap()).is_err());
     }
 
     #[test]
