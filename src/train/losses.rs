@@ -37,6 +37,36 @@ pub(crate) fn token_terms(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<(Ten
     Ok((token_mse(pred, gt, w)?, token_cosine(pred, gt, w)?))
 }
 
+/// `rgb_mse`, `sobel_l1` and (with `w_diff`, one weight per difference) `temporal_difference`
+/// together, from one fused op (`kernels::autograd::frame_errors`) when `token_terms` would take
+/// its fused op, otherwise composed.
+pub(crate) fn frame_terms(
+    pred: &Tensor,
+    gt: &Tensor,
+    w: &Tensor,
+    w_diff: Option<&Tensor>,
+) -> Result<(Tensor, Tensor, Option<Tensor>)> {
+    use crate::model::kernels::{self, autograd};
+    if autograd::applies(pred) && pred.track_op() && pred.rank() == 5 && kernels::enabled(kernels::Kernel::Backward) {
+        let errors = autograd::frame_errors(pred, gt)?; // [b, s, 3]
+        let s = errors.dim(1)?;
+        let temporal = match w_diff {
+            Some(wd) if s >= 2 => Some(weighted(&errors.narrow(1, 1, s - 1)?.narrow(2, 2, 1)?, wd)?),
+            _ => None,
+        };
+        return Ok((
+            weighted(&errors.narrow(2, 0, 1)?, w)?,
+            weighted(&errors.narrow(2, 1, 1)?, w)?,
+            temporal,
+        ));
+    }
+    let temporal = match w_diff {
+        Some(wd) if pred.dim(1)? >= 2 => Some(temporal_difference(pred, gt, wd)?),
+        _ => None,
+    };
+    Ok((rgb_mse(pred, gt, w)?, sobel_l1(pred, gt, w)?, temporal))
+}
+
 pub(crate) fn token_mse(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
     weighted(&pred.sub(gt)?.sqr()?, w)
 }
@@ -166,6 +196,26 @@ mod tests {
         );
         assert!((scalar(&mse).unwrap() - scalar(&want_mse).unwrap()).abs() < 1e-6);
         assert!((scalar(&cos).unwrap() - scalar(&want_cos).unwrap()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn fused_frame_terms_equal_the_composed_ones() {
+        let mut rng = crate::rng::Rng::new(5);
+        let n = 2 * 3 * 3 * 5 * 6;
+        let data = |rng: &mut crate::rng::Rng| (0..n).map(|_| rng.f64() as f32).collect::<Vec<_>>();
+        let gt = t(&data(&mut rng), &[2, 3, 3, 5, 6]);
+        let pred = candle_core::Var::from_vec(data(&mut rng), (2, 3, 3, 5, 6), &dev()).unwrap();
+        let (w, wd) = (t(&[0.2, 0.3, 0.5], &[3]), t(&[0.4, 0.6], &[2]));
+        let (rgb, sobel, temporal) = frame_terms(&pred, &gt, &w, Some(&wd)).unwrap();
+        let pairs = [
+            (rgb, rgb_mse(&pred, &gt, &w).unwrap()),
+            (sobel, sobel_l1(&pred, &gt, &w).unwrap()),
+            (temporal.unwrap(), temporal_difference(&pred, &gt, &wd).unwrap()),
+        ];
+        for (fused, composed) in pairs {
+            let (f, c) = (scalar(&fused).unwrap(), scalar(&composed).unwrap());
+            assert!((f - c).abs() < 1e-6 * c.abs().max(1.0), "{f} against {c}");
+        }
     }
 
     #[test]

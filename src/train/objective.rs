@@ -234,15 +234,21 @@ pub(crate) fn predictor_loss(
         let target = frames.narrow(1, history + start, n)?;
         let run_steps: Vec<usize> = (start + 1..=start + n).collect();
         let wr = losses::step_weights(&run_steps, h, loss.step_weight_first, loss.step_weight_last, &dev)?;
-        add(losses::rgb_mse(&decoded, &target, &wr)?, loss.rgb, &mut terms.rgb)?;
-        add(losses::sobel_l1(&decoded, &target, &wr)?, loss.sobel, &mut terms.sobel)?;
-        if n >= 2 {
-            let wd = losses::step_weights(&run_steps[1..], h, loss.step_weight_first, loss.step_weight_last, &dev)?;
-            add(
-                losses::temporal_difference(&decoded, &target, &wd)?,
-                loss.temporal_diff,
-                &mut terms.temporal_diff,
-            )?;
+        let wd = match n >= 2 {
+            true => Some(losses::step_weights(
+                &run_steps[1..],
+                h,
+                loss.step_weight_first,
+                loss.step_weight_last,
+                &dev,
+            )?),
+            false => None,
+        };
+        let (rgb, sobel, temporal) = losses::frame_terms(&decoded, &target, &wr, wd.as_ref())?;
+        add(rgb, loss.rgb, &mut terms.rgb)?;
+        add(sobel, loss.sobel, &mut terms.sobel)?;
+        if let Some(temporal) = temporal {
+            add(temporal, loss.temporal_diff, &mut terms.temporal_diff)?;
         }
         decoded_run = Some((start, decoded));
     }

@@ -341,6 +341,153 @@ impl CustomOp1 for TokenErrors {
     }
 }
 
+/// The three image loss terms per (batch, step) of decoded frames `pred` [b, s, 3, h, w] against
+/// constant targets `gt` of the same shape, as [b, s, 3]: the mean of (pred - gt)^2; the mean of
+/// |sobel(grey pred) - sobel(grey gt)| over both responses (grey: the channel mean); and, from the
+/// second step on, the mean of ((pred_t - pred_{t-1}) - (gt_t - gt_{t-1}))^2 (0 at the first step).
+/// Differentiable in `pred`; one pass each way for what the composed terms spend some twenty graph
+/// nodes over the frames on. |x| has candle's derivative: +1 at 0.
+pub(crate) fn frame_errors(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
+    let (_, _, c, h, w) = pred.dims5()?;
+    if pred.dims() != gt.dims() || c != 3 || h < 3 || w < 3 {
+        candle_core::bail!(
+            "frame_errors: predictions {:?} and targets {:?}",
+            pred.dims(),
+            gt.dims()
+        );
+    }
+    pred.contiguous()?.apply_op1(FrameErrors {
+        gt: gt.detach().contiguous()?,
+    })
+}
+
+struct FrameErrors {
+    gt: Tensor,
+}
+
+/// The channel mean of one [3, h * w] image.
+fn grey(img: &[f32], hw: usize) -> Vec<f32> {
+    (0..hw)
+        .map(|i| (img[i] + img[hw + i] + img[2 * hw + i]) / 3.0)
+        .collect()
+}
+
+/// Sobel x and y of a grey [h, w] image at output pixel (y, x) (no padding).
+fn sobel_at(g: &[f32], w: usize, y: usize, x: usize) -> (f32, f32) {
+    let (mut gx, mut gy) = (0f32, 0f32);
+    for (di, row) in SOBEL_X.iter().enumerate() {
+        for (dj, &k) in row.iter().enumerate() {
+            let v = g[(y + di) * w + x + dj];
+            gx += k * v;
+            gy += SOBEL_X[dj][di] * v;
+        }
+    }
+    (gx, gy)
+}
+
+impl CustomOp1 for FrameErrors {
+    fn name(&self) -> &'static str {
+        "frame-errors"
+    }
+
+    fn cpu_fwd(&self, st: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let p = contiguous_f32(st, l, "frame_errors")?;
+        let (b, s, c, h, w) = l.shape().dims5()?;
+        let (hw, len) = (h * w, c * h * w);
+        let (gh, gw) = (h - 2, w - 2);
+        let mut out = vec![0f32; b * s * 3];
+        with_cpu_f32(&self.gt, "frame_errors targets", |g| {
+            for_each_chunk_mut(&mut out, 3, |i, o| {
+                let (pi, ti) = (&p[i * len..(i + 1) * len], &g[i * len..(i + 1) * len]);
+                let sq: f64 = pi.iter().zip(ti).map(|(&x, &y)| ((x - y) as f64).powi(2)).sum();
+                o[0] = (sq / len as f64) as f32;
+                let (gp, gt) = (grey(pi, hw), grey(ti, hw));
+                let mut l1 = 0f64;
+                for y in 0..gh {
+                    for x in 0..gw {
+                        let ((px, py), (tx, ty)) = (sobel_at(&gp, w, y, x), sobel_at(&gt, w, y, x));
+                        l1 += ((px - tx).abs() + (py - ty).abs()) as f64;
+                    }
+                }
+                o[1] = (l1 / (2 * gh * gw) as f64) as f32;
+                if i % s > 0 {
+                    let (pp, tp) = (&p[(i - 1) * len..i * len], &g[(i - 1) * len..i * len]);
+                    let d: f64 = (0..len)
+                        .map(|k| (((pi[k] - pp[k]) - (ti[k] - tp[k])) as f64).powi(2))
+                        .sum();
+                    o[2] = (d / len as f64) as f32;
+                }
+            });
+            Ok(())
+        })?;
+        Ok((CpuStorage::F32(out), Shape::from((b, s, 3))))
+    }
+
+    fn bwd(&self, pred: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let (_, s, c, h, w) = pred.dims5()?;
+        let (hw, len) = (h * w, c * h * w);
+        let (gh, gw) = (h - 2, w - 2);
+        let gr = grad_vec(grad, "frame_errors grad")?;
+        let mut dp = vec![0f32; pred.elem_count()];
+        with_cpu_f32(pred, "frame_errors pred", |p| {
+            with_cpu_f32(&self.gt, "frame_errors targets", |g| {
+                for_each_chunk_mut(&mut dp, len, |i, d| {
+                    let (pi, ti) = (&p[i * len..(i + 1) * len], &g[i * len..(i + 1) * len]);
+                    // (pred - gt)^2, and the temporal term of this step and of the next one.
+                    let g_sq = gr[3 * i] * 2.0 / len as f32;
+                    let g_here = if i % s > 0 {
+                        gr[3 * i + 2] * 2.0 / len as f32
+                    } else {
+                        0.0
+                    };
+                    let g_next = if i % s + 1 < s {
+                        gr[3 * (i + 1) + 2] * 2.0 / len as f32
+                    } else {
+                        0.0
+                    };
+                    for k in 0..len {
+                        let mut v = g_sq * (pi[k] - ti[k]);
+                        if g_here != 0.0 {
+                            let (pp, tp) = (p[(i - 1) * len + k], g[(i - 1) * len + k]);
+                            v += g_here * ((pi[k] - pp) - (ti[k] - tp));
+                        }
+                        if g_next != 0.0 {
+                            let (pn, tn) = (p[(i + 1) * len + k], g[(i + 1) * len + k]);
+                            v -= g_next * ((pn - pi[k]) - (tn - ti[k]));
+                        }
+                        d[k] = v;
+                    }
+                    // |sobel difference|: the sign, through the stencil's transpose onto the grey
+                    // image, and a third of that to each channel.
+                    let g_l1 = gr[3 * i + 1] / (2 * gh * gw) as f32;
+                    let (gp, gt) = (grey(pi, hw), grey(ti, hw));
+                    let mut dgrey = vec![0f32; hw];
+                    let sign = |v: f32| if v >= 0.0 { g_l1 } else { -g_l1 };
+                    for y in 0..gh {
+                        for x in 0..gw {
+                            let ((px, py), (tx, ty)) = (sobel_at(&gp, w, y, x), sobel_at(&gt, w, y, x));
+                            let (a, bb) = (sign(px - tx), sign(py - ty));
+                            for (di, row) in SOBEL_X.iter().enumerate() {
+                                for (dj, &k) in row.iter().enumerate() {
+                                    dgrey[(y + di) * w + x + dj] += k * a + SOBEL_X[dj][di] * bb;
+                                }
+                            }
+                        }
+                    }
+                    for ch in 0..c {
+                        d[ch * hw..(ch + 1) * hw]
+                            .iter_mut()
+                            .zip(&dgrey)
+                            .for_each(|(o, &v)| *o += v / 3.0);
+                    }
+                });
+                Ok(())
+            })
+        })?;
+        Ok(Some(Tensor::from_vec(dp, pred.shape(), pred.device())?))
+    }
+}
+
 /// Sobel x: `kx[i][j]`, the outer product of `[1, 2, 1]` down and `[-1, 0, 1]` across; Sobel y is its
 /// transpose.
 const SOBEL_X: [[f32; 3]; 3] = [[-1., 0., 1.], [-2., 0., 2.], [-1., 0., 1.]];
@@ -1045,6 +1192,39 @@ mod tests {
         let composed = Tensor::stack(&[&mse, &cos], 2).unwrap();
         check("token errors", &fused, &composed, &[&p]);
         assert!(token_errors(p.as_tensor(), &gt.narrow(3, 0, 6).unwrap()).is_err());
+    }
+
+    #[test]
+    fn frame_error_gradients_match_candles() {
+        let (p, g) = (var(&[2, 3, 3, 6, 7], 1.0, 70), var(&[2, 3, 3, 6, 7], 1.0, 71));
+        let gt = g.as_tensor().detach();
+        let fused = frame_errors(p.as_tensor(), &gt).unwrap();
+        let per_step = |e: Tensor| -> Tensor {
+            let (b, s) = (e.dim(0).unwrap(), e.dim(1).unwrap());
+            e.reshape((b, s, ())).unwrap().mean(2).unwrap()
+        };
+        let composed_sobel = |x: &Tensor| -> Tensor {
+            let (b, s, _, h, w) = x.dims5().unwrap();
+            let grey = x.mean_keepdim(2).unwrap().reshape((b * s, 1, h, w)).unwrap();
+            let k = Tensor::new(&SOBEL_X, &Device::Cpu).unwrap();
+            let kernels = Tensor::stack(&[&k, &k.t().unwrap()], 0).unwrap().unsqueeze(1).unwrap();
+            grey.conv2d(&kernels, 0, 1, 1, 1)
+                .unwrap()
+                .reshape((b, s, 2, h - 2, w - 2))
+                .unwrap()
+        };
+        let rgb = per_step(p.sub(&gt).unwrap().sqr().unwrap());
+        let sobel = per_step(composed_sobel(&p).sub(&composed_sobel(&gt)).unwrap().abs().unwrap());
+        let d = |x: &Tensor| x.narrow(1, 1, 2).unwrap().sub(&x.narrow(1, 0, 2).unwrap()).unwrap();
+        let temporal = per_step(d(&p).sub(&d(&gt)).unwrap().sqr().unwrap());
+        let temporal = Tensor::cat(
+            &[&temporal.zeros_like().unwrap().narrow(1, 0, 1).unwrap(), &temporal],
+            1,
+        )
+        .unwrap();
+        let composed = Tensor::stack(&[&rgb, &sobel, &temporal], 2).unwrap();
+        check("frame errors", &fused, &composed, &[&p]);
+        assert!(frame_errors(p.as_tensor(), &gt.narrow(4, 0, 6).unwrap()).is_err());
     }
 
     #[test]
