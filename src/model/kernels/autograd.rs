@@ -90,7 +90,12 @@ fn broadcast_binary(a: &Tensor, b: &Tensor, kind: BinaryKind) -> Result<Tensor> 
     }
     let out = a.shape().broadcast_shape_binary_op(b.shape(), kind.name())?;
     let rank = out.rank();
+    // A reshape is a graph node (a zeroed buffer and an addition in the backward) even to the same
+    // shape, so only the input of lower rank gets one.
     let pad = |t: &Tensor| -> Result<Tensor> {
+        if t.rank() == rank {
+            return t.contiguous();
+        }
         let mut dims = vec![1; rank - t.rank()];
         dims.extend_from_slice(t.dims());
         t.contiguous()?.reshape(dims)
