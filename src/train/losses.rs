@@ -23,12 +23,18 @@ fn weighted(err: &Tensor, w: &Tensor) -> Result<Tensor> {
     per_step.mul(w)?.sum_all()
 }
 
+/// Whether a loss on `pred` of this rank takes its fused op: f32 on the CPU, tracked (training), and
+/// the training kernels not switched off.
+fn fused_applies(pred: &Tensor, rank: usize) -> bool {
+    use crate::model::kernels::{self, autograd};
+    autograd::applies(pred) && pred.track_op() && pred.rank() == rank && kernels::enabled(kernels::Kernel::Backward)
+}
+
 /// `token_mse` and `token_cosine` together: on the CPU in f32 with a tracked `pred` from one fused
 /// op (`kernels::autograd::token_errors`), otherwise composed.
 pub(crate) fn token_terms(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<(Tensor, Tensor)> {
-    use crate::model::kernels::{self, autograd};
-    if autograd::applies(pred) && pred.track_op() && pred.rank() == 4 && kernels::enabled(kernels::Kernel::Backward) {
-        let errors = autograd::token_errors(pred, gt)?; // [b, s, 2]
+    if fused_applies(pred, 4) {
+        let errors = crate::model::kernels::autograd::token_errors(pred, gt)?; // [b, s, 2]
         return Ok((
             weighted(&errors.narrow(2, 0, 1)?, w)?,
             weighted(&errors.narrow(2, 1, 1)?, w)?,
@@ -46,9 +52,8 @@ pub(crate) fn frame_terms(
     w: &Tensor,
     w_diff: Option<&Tensor>,
 ) -> Result<(Tensor, Tensor, Option<Tensor>)> {
-    use crate::model::kernels::{self, autograd};
-    if autograd::applies(pred) && pred.track_op() && pred.rank() == 5 && kernels::enabled(kernels::Kernel::Backward) {
-        let errors = autograd::frame_errors(pred, gt)?; // [b, s, 3]
+    if fused_applies(pred, 5) {
+        let errors = crate::model::kernels::autograd::frame_errors(pred, gt)?; // [b, s, 3]
         let s = errors.dim(1)?;
         let temporal = match w_diff {
             Some(wd) if s >= 2 => Some(weighted(&errors.narrow(1, 1, s - 1)?.narrow(2, 2, 1)?, wd)?),

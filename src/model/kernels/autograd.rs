@@ -15,7 +15,7 @@
 use candle_core::{CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 
 use super::attention::{gather_head, FusedAttention, HeadRows};
-use super::linear::{gemm_into, weight_view, WeightView};
+use super::linear::{gemm_onto, weight_view, WeightView};
 use super::{contiguous_f32, for_each_chunk_mut, for_each_range, gemm_f32, rows_per_task, simd, with_cpu_f32, MatRef};
 use super::{GemmOutput, LayerNormOp, OutPtr};
 
@@ -390,6 +390,16 @@ fn sobel_at(g: &[f32], w: usize, y: usize, x: usize) -> (f32, f32) {
     (gx, gy)
 }
 
+/// The transpose of `sobel_at`: adds the gradients (dx, dy) of output pixel (y, x) onto the 3 x 3
+/// neighbourhood of a grey [h, w] image's gradient `d`.
+fn sobel_transpose_at(d: &mut [f32], w: usize, y: usize, x: usize, dx: f32, dy: f32) {
+    for (di, row) in SOBEL_X.iter().enumerate() {
+        for (dj, &k) in row.iter().enumerate() {
+            d[(y + di) * w + x + dj] += k * dx + SOBEL_X[dj][di] * dy;
+        }
+    }
+}
+
 impl CustomOp1 for FrameErrors {
     fn name(&self) -> &'static str {
         "frame-errors"
@@ -471,12 +481,7 @@ impl CustomOp1 for FrameErrors {
                     for y in 0..gh {
                         for x in 0..gw {
                             let ((px, py), (tx, ty)) = (sobel_at(&gp, w, y, x), sobel_at(&gt, w, y, x));
-                            let (a, bb) = (sign(px - tx), sign(py - ty));
-                            for (di, row) in SOBEL_X.iter().enumerate() {
-                                for (dj, &k) in row.iter().enumerate() {
-                                    dgrey[(y + di) * w + x + dj] += k * a + SOBEL_X[dj][di] * bb;
-                                }
-                            }
+                            sobel_transpose_at(&mut dgrey, w, y, x, sign(px - tx), sign(py - ty));
                         }
                     }
                     for ch in 0..c {
@@ -517,16 +522,7 @@ impl CustomOp1 for Sobel {
             let (ox, oy) = o.split_at_mut(gh * gw);
             for y in 0..gh {
                 for xx in 0..gw {
-                    let (mut gx, mut gy) = (0f32, 0f32);
-                    for (di, row) in SOBEL_X.iter().enumerate() {
-                        for (dj, &k) in row.iter().enumerate() {
-                            let v = img[(y + di) * w + xx + dj];
-                            gx += k * v;
-                            gy += SOBEL_X[dj][di] * v;
-                        }
-                    }
-                    ox[y * gw + xx] = gx;
-                    oy[y * gw + xx] = gy;
+                    (ox[y * gw + xx], oy[y * gw + xx]) = sobel_at(img, w, y, xx);
                 }
             }
         });
@@ -546,12 +542,7 @@ impl CustomOp1 for Sobel {
             let (gx, gy) = g[i * 2 * gh * gw..(i + 1) * 2 * gh * gw].split_at(gh * gw);
             for y in 0..gh {
                 for xx in 0..gw {
-                    let (a, b) = (gx[y * gw + xx], gy[y * gw + xx]);
-                    for (di, row) in SOBEL_X.iter().enumerate() {
-                        for (dj, &k) in row.iter().enumerate() {
-                            d[(y + di) * w + xx + dj] += k * a + SOBEL_X[dj][di] * b;
-                        }
-                    }
+                    sobel_transpose_at(d, w, y, xx, gx[y * gw + xx], gy[y * gw + xx]);
                 }
             }
         });
@@ -633,19 +624,7 @@ impl TrainLinear {
                 wl.shape()
             );
         }
-        let out = match bias {
-            Some(b) => {
-                let mut out = b.repeat(rows);
-                gemm_into(out.as_mut_ptr(), true, x, &w, rows, k, n)?;
-                out
-            }
-            None => {
-                let mut out = GemmOutput::new(rows * n);
-                gemm_into(out.ptr().0, false, x, &w, rows, k, n)?;
-                // SAFETY: the GEMM wrote every element.
-                unsafe { out.assume_init() }
-            }
-        };
+        let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
         let mut dims = xl.shape().dims().to_vec();
         *dims.last_mut().expect("k matched the weight") = n;
         Ok((CpuStorage::F32(out), Shape::from(dims)))

@@ -119,18 +119,7 @@ impl CustomOp2 for LinearOp {
             });
             out
         } else {
-            match self.prefill(rows, n, bias.as_deref())? {
-                Some(mut out) => {
-                    gemm_into(out.as_mut_ptr(), true, x, &w, rows, k, n)?;
-                    out
-                }
-                None => {
-                    let mut out = GemmOutput::new(rows * n);
-                    gemm_into(out.ptr().0, false, x, &w, rows, k, n)?;
-                    // SAFETY: the GEMM wrote every element.
-                    unsafe { out.assume_init() }
-                }
-            }
+            gemm_onto(self.prefill(rows, n, bias.as_deref())?, x, &w, rows, k, n)?
         };
         Ok((CpuStorage::F32(out), Shape::from((rows, n))))
     }
@@ -139,6 +128,30 @@ impl CustomOp2 for LinearOp {
 /// With the spin pool switched off (`SURGWAM_DISABLE_KERNELS=spin_pool`), products from this many
 /// multiply-adds use the GEMM's own rayon threading, smaller ones the row split on rayon.
 const RAYON_GEMM_FROM_MACS: usize = 256 << 20;
+
+/// x[rows, k] w[n, k]^T added onto `prefill` ([rows, n]: a bias repeated per row, a residual), or
+/// into a fresh buffer that the GEMM writes in full when there is none.
+pub(super) fn gemm_onto(
+    prefill: Option<Vec<f32>>,
+    x: &[f32],
+    w: &WeightView,
+    rows: usize,
+    k: usize,
+    n: usize,
+) -> Result<Vec<f32>> {
+    match prefill {
+        Some(mut out) => {
+            gemm_into(out.as_mut_ptr(), true, x, w, rows, k, n)?;
+            Ok(out)
+        }
+        None => {
+            let mut out = GemmOutput::new(rows * n);
+            gemm_into(out.ptr().0, false, x, w, rows, k, n)?;
+            // SAFETY: the GEMM wrote every element.
+            Ok(unsafe { out.assume_init() })
+        }
+    }
+}
 
 /// dst[rows, n] (+)= x[rows, k] w[n, k]^T on candle's thread count.
 pub(super) fn gemm_into(
