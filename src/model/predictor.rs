@@ -271,6 +271,25 @@ fn head_point_features(
     }
 }
 
+/// The trajectory head's first-layer weight of a `Scaled` head ([hidden, d + 4]), rewritten for a
+/// `History` head ([hidden, d + 2 history]) that computes the same function: both read the pooled
+/// context and 2 (p_K - 0.5) first, and `History`'s last pair is `Scaled`'s s v_K, so those columns
+/// are kept and the columns of s v_2 .. s v_{K-1} start at zero. Training the widened head then
+/// starts where the trained one stands instead of from a fresh first layer.
+pub(crate) const TRAJ_HEAD_FIRST_WEIGHT: &str = "traj_head.mlp.fc1.weight";
+
+pub(crate) fn widen_traj_head_to_history(weight: &Tensor, d: usize, history: usize) -> Result<Tensor> {
+    let (hidden, width) = weight.dims2()?;
+    let scaled = d + PointFeatures::Scaled.width(history);
+    if width != scaled {
+        candle_core::bail!(
+            "{TRAJ_HEAD_FIRST_WEIGHT} is [{hidden}, {width}], a `scaled` head reads [{hidden}, {scaled}]"
+        );
+    }
+    let zeros = Tensor::zeros((hidden, 2 * (history - 2)), weight.dtype(), weight.device())?;
+    Tensor::cat(&[&weight.narrow(1, 0, d + 2)?, &zeros, &weight.narrow(1, d + 2, 2)?], 1)
+}
+
 /// Equation (6): p_K + j (p_K - p_{K-1}) for j = 1..steps. p_last, velocity: [b, 1, 2] -> [b, steps, 2].
 pub(crate) fn constant_velocity(p_last: &Tensor, velocity: &Tensor, steps: usize) -> Result<Tensor> {
     let j: Vec<f32> = (1..=steps).map(|j| j as f32).collect();
@@ -317,6 +336,93 @@ mod tests {
         let history = get(PointFeatures::History);
         assert!(close(&history, &want), "{history:?} vs {want:?}");
         assert_eq!(history.len(), PointFeatures::History.width(5));
+    }
+
+    #[test]
+    fn a_widened_history_head_is_the_same_function_as_the_scaled_one() {
+        use crate::model::init::seeded_var_builder;
+        use crate::model::ModelConfig;
+        use candle_nn::VarMap;
+        let dev = Device::Cpu;
+        let mut cfg = ModelConfig::tiny();
+        cfg.predictor.traj_head_features = PointFeatures::Scaled;
+        let build = |cfg: &ModelConfig, vb: VarBuilder| {
+            Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, RolloutMode::Chunked, vb).unwrap()
+        };
+        let vars = VarMap::new();
+        let scaled = build(&cfg, seeded_var_builder(&vars, 5, &dev));
+        // A head whose first layer is not small, so that a misplaced column shows in the output.
+        let mut tensors: std::collections::HashMap<String, Tensor> = vars
+            .data()
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
+            .collect();
+        let w = &tensors[TRAJ_HEAD_FIRST_WEIGHT];
+        let big = Tensor::randn(0f32, 0.5, w.shape(), &dev).unwrap();
+        vars.data().lock().unwrap()[TRAJ_HEAD_FIRST_WEIGHT].set(&big).unwrap();
+        tensors.insert(TRAJ_HEAD_FIRST_WEIGHT.into(), big.clone());
+
+        let (d, k) = (cfg.predictor.hidden_size, cfg.rollout.history);
+        tensors.insert(
+            TRAJ_HEAD_FIRST_WEIGHT.into(),
+            widen_traj_head_to_history(&big, d, k).unwrap(),
+        );
+        let mut wide_cfg = cfg.clone();
+        wide_cfg.predictor.traj_head_features = PointFeatures::History;
+        let history = build(
+            &wide_cfg,
+            VarBuilder::from_tensors(tensors, candle_core::DType::F32, &dev),
+        );
+
+        let (n, de) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
+        // Points that accelerate, so that every velocity of the window differs from v_K.
+        let pts: Vec<f32> = (0..2 * k)
+            .flat_map(|t| [0.2 + 0.01 * (t * t) as f32, 0.6 - 0.03 * t as f32])
+            .collect();
+        let window = LatentState {
+            mid: Tensor::randn(0f32, 1.0, (2, k, n, de), &dev).unwrap(),
+            last: Tensor::randn(0f32, 1.0, (2, k, n, de), &dev).unwrap(),
+            points: Tensor::from_vec(pts, (2, k, 2), &dev).unwrap(),
+        };
+        let a = scaled.forward(&window).unwrap().points;
+        let b = history.forward(&window).unwrap().points;
+        let diff: f32 = a
+            .sub(&b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(diff < 1e-6, "widened head differs by {diff}");
+        let cv = constant_velocity(
+            &window.points.narrow(1, k - 1, 1).unwrap(),
+            &window
+                .points
+                .narrow(1, k - 1, 1)
+                .unwrap()
+                .sub(&window.points.narrow(1, k - 2, 1).unwrap())
+                .unwrap(),
+            a.dim(1).unwrap(),
+        )
+        .unwrap();
+        let residual: f32 = a
+            .sub(&cv)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert!(
+            residual > 1e-3,
+            "the head's residual ({residual}) is too small for the test to see a misplaced column"
+        );
+        assert!(widen_traj_head_to_history(&big.narrow(1, 0, d + 3).unwrap(), d, k).is_err());
     }
 
     #[test]

@@ -291,8 +291,29 @@ pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tenso
 }
 
 /// Copies a model bundle with every weights file cast to `dtype` (e.g. F16 to halve the shipped size;
-/// loading casts back to F32). Returns the files written.
-pub fn convert_bundle(src: &Path, dst: &Path, dtype: DType) -> anyhow::Result<Vec<std::path::PathBuf>> {
+/// loading casts back to F32). With `widen_traj_head`, the predictors' trajectory heads are rewritten
+/// from `scaled` to `history` point features as the same function (`widen_traj_head_to_history`), and
+/// the config says so. Returns the files written.
+pub fn convert_bundle(
+    src: &Path,
+    dst: &Path,
+    dtype: DType,
+    widen_traj_head: bool,
+) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    let mut cfg = None;
+    if widen_traj_head {
+        let path = src.join(super::bundle::CONFIG);
+        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
+        let c = super::ModelConfig::from_toml_str(&text)?;
+        if c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
+            bail!(
+                "{} reads {:?} point features; only a `scaled` head can be widened to `history`",
+                path.display(),
+                c.predictor.traj_head_features
+            );
+        }
+        cfg = Some(c);
+    }
     std::fs::create_dir_all(dst).with_context(|| format!("cannot create {}", dst.display()))?;
     let mut written = Vec::new();
     let mut names: Vec<_> = std::fs::read_dir(src)
@@ -303,14 +324,33 @@ pub fn convert_bundle(src: &Path, dst: &Path, dtype: DType) -> anyhow::Result<Ve
     for name in names {
         let (from, to) = (src.join(&name), dst.join(&name));
         if name.ends_with(".safetensors") {
-            let tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
+            let mut tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
+            if let (Some(c), true) = (&cfg, name.starts_with("predictor_")) {
+                let key = super::predictor::TRAJ_HEAD_FIRST_WEIGHT;
+                let w = tensors
+                    .get(key)
+                    .with_context(|| format!("{} has no {key}", from.display()))?;
+                let wide = super::predictor::widen_traj_head_to_history(w, c.predictor.hidden_size, c.rollout.history)
+                    .with_context(|| format!("in {}", from.display()))?;
+                tensors.insert(key.to_string(), wide);
+            }
             let cast: HashMap<String, Tensor> = tensors
                 .into_iter()
                 .map(|(k, t)| Ok((k, t.to_dtype(dtype)?)))
                 .collect::<candle_core::Result<_>>()?;
             candle_core::safetensors::save(&cast, &to)?;
         } else if name == super::bundle::CONFIG {
-            std::fs::copy(&from, &to)?;
+            match &cfg {
+                Some(c) => {
+                    let mut c = c.clone();
+                    c.predictor.traj_head_features = super::config::PointFeatures::History;
+                    std::fs::write(&to, c.to_toml_string()?)
+                        .with_context(|| format!("cannot write {}", to.display()))?;
+                }
+                None => {
+                    std::fs::copy(&from, &to)?;
+                }
+            }
         } else {
             continue;
         }

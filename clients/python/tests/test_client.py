@@ -21,6 +21,7 @@ import socket
 import socketserver
 import struct
 import threading
+import time
 import unittest
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from typing import Any, Dict, List
@@ -536,6 +537,11 @@ class OfflineLiveTests(unittest.TestCase):
             self.assertEqual((session.close_code, session.close_reason), (1001, "idle"))
             with self.assertRaises(LiveSessionClosed):
                 session.send(self.frame, [0, 0])
+        # The stand-in records the client's close answer on its own thread, which may run after this
+        # one has left the session (a busy machine made that race fail once), so wait for it.
+        deadline = time.monotonic() + 10
+        while len(_FakeLive.pongs) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
         self.assertEqual(_FakeLive.pongs[-1], b"close:" + struct.pack("!H", 1001))
         self.assertEqual(_FakeLive.unmasked, [])  # every client frame was masked
 

@@ -124,6 +124,10 @@ enum Command {
         out: PathBuf,
         #[arg(long, default_value = "f16", value_parser = ["f16", "bf16", "f32"])]
         dtype: String,
+        /// Rewrite the predictors' trajectory heads from `scaled` to `history` point features (every
+        /// velocity of the window), computing the same function, to train on from there.
+        #[arg(long)]
+        widen_traj_head: bool,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(data::SynthArgs),
@@ -205,13 +209,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             }
             Ok(())
         }
-        Command::Convert { weights, out, dtype } => {
+        Command::Convert {
+            weights,
+            out,
+            dtype,
+            widen_traj_head,
+        } => {
             let dtype = match dtype.as_str() {
                 "f16" => candle_core::DType::F16,
                 "bf16" => candle_core::DType::BF16,
                 _ => candle_core::DType::F32,
             };
-            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype)? {
+            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype, widen_traj_head)? {
                 println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
             }
             Ok(())
