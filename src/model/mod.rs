@@ -45,6 +45,14 @@ pub mod bundle {
         format!("predictor_{}.safetensors", mode.as_str())
     }
 
+    /// The bundle's model config (`dir/config.toml`).
+    pub fn read_config(dir: &Path) -> anyhow::Result<super::ModelConfig> {
+        let path = dir.join(CONFIG);
+        let text =
+            std::fs::read_to_string(&path).with_context(|| format!("cannot read model config {}", path.display()))?;
+        super::ModelConfig::from_toml_str(&text).with_context(|| format!("in {}", path.display()))
+    }
+
     /// The files a bundle's checksum list covers: config.toml and every `.safetensors` file.
     fn bundle_files(dir: &Path) -> anyhow::Result<Vec<String>> {
         let mut names: Vec<String> = std::fs::read_dir(dir)
@@ -288,10 +296,7 @@ impl WorldModel {
                 bundle::CHECKSUMS
             );
         }
-        let cfg_path = dir.join(bundle::CONFIG);
-        let text = std::fs::read_to_string(&cfg_path)
-            .with_context(|| format!("cannot read model config {}", cfg_path.display()))?;
-        let cfg = ModelConfig::from_toml_str(&text).with_context(|| format!("in {}", cfg_path.display()))?;
+        let cfg = bundle::read_config(dir)?;
         let enc_path: PathBuf = encoder_override
             .map(Path::to_path_buf)
             .unwrap_or_else(|| dir.join(bundle::ENCODER));

@@ -271,14 +271,19 @@ fn head_point_features(
     }
 }
 
+/// The checkpoint name of the trajectory head's first layer, the one layer whose input width depends
+/// on `traj_head_features`.
+pub(crate) const TRAJ_HEAD_FIRST_WEIGHT: &str = "traj_head.mlp.fc1.weight";
+
 /// The trajectory head's first-layer weight of a `Scaled` head ([hidden, d + 4]), rewritten for a
 /// `History` head ([hidden, d + 2 history]) that computes the same function: both read the pooled
 /// context and 2 (p_K - 0.5) first, and `History`'s last pair is `Scaled`'s s v_K, so those columns
 /// are kept and the columns of s v_2 .. s v_{K-1} start at zero. Training the widened head then
 /// starts where the trained one stands instead of from a fresh first layer.
-pub(crate) const TRAJ_HEAD_FIRST_WEIGHT: &str = "traj_head.mlp.fc1.weight";
-
 pub(crate) fn widen_traj_head_to_history(weight: &Tensor, d: usize, history: usize) -> Result<Tensor> {
+    if history < 2 {
+        candle_core::bail!("a window of {history} steps has no velocity to widen the trajectory head with");
+    }
     let (hidden, width) = weight.dims2()?;
     let scaled = d + PointFeatures::Scaled.width(history);
     if width != scaled {
@@ -352,6 +357,7 @@ mod tests {
         let vars = VarMap::new();
         let scaled = build(&cfg, seeded_var_builder(&vars, 5, &dev));
         // A head whose first layer is not small, so that a misplaced column shows in the output.
+        let max_abs = |t: Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
         let mut tensors: std::collections::HashMap<String, Tensor> = vars
             .data()
             .lock()
@@ -359,10 +365,8 @@ mod tests {
             .iter()
             .map(|(k, v)| (k.clone(), v.as_tensor().clone()))
             .collect();
-        let w = &tensors[TRAJ_HEAD_FIRST_WEIGHT];
-        let big = Tensor::randn(0f32, 0.5, w.shape(), &dev).unwrap();
+        let big = Tensor::randn(0f32, 0.5, tensors[TRAJ_HEAD_FIRST_WEIGHT].shape(), &dev).unwrap();
         vars.data().lock().unwrap()[TRAJ_HEAD_FIRST_WEIGHT].set(&big).unwrap();
-        tensors.insert(TRAJ_HEAD_FIRST_WEIGHT.into(), big.clone());
 
         let (d, k) = (cfg.predictor.hidden_size, cfg.rollout.history);
         tensors.insert(
@@ -388,15 +392,7 @@ mod tests {
         };
         let a = scaled.forward(&window).unwrap().points;
         let b = history.forward(&window).unwrap().points;
-        let diff: f32 = a
-            .sub(&b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let diff = max_abs(a.sub(&b).unwrap());
         assert!(diff < 1e-6, "widened head differs by {diff}");
         let cv = constant_velocity(
             &window.points.narrow(1, k - 1, 1).unwrap(),
@@ -409,20 +405,13 @@ mod tests {
             a.dim(1).unwrap(),
         )
         .unwrap();
-        let residual: f32 = a
-            .sub(&cv)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
+        let residual = max_abs(a.sub(&cv).unwrap());
         assert!(
             residual > 1e-3,
             "the head's residual ({residual}) is too small for the test to see a misplaced column"
         );
         assert!(widen_traj_head_to_history(&big.narrow(1, 0, d + 3).unwrap(), d, k).is_err());
+        assert!(widen_traj_head_to_history(&big, d, 1).is_err());
     }
 
     #[test]

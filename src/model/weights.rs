@@ -300,20 +300,20 @@ pub fn convert_bundle(
     dtype: DType,
     widen_traj_head: bool,
 ) -> anyhow::Result<Vec<std::path::PathBuf>> {
-    let mut cfg = None;
-    if widen_traj_head {
-        let path = src.join(super::bundle::CONFIG);
-        let text = std::fs::read_to_string(&path).with_context(|| format!("cannot read {}", path.display()))?;
-        let c = super::ModelConfig::from_toml_str(&text)?;
+    let cfg = if widen_traj_head {
+        let c = super::bundle::read_config(src)?;
         if c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
             bail!(
-                "{} reads {:?} point features; only a `scaled` head can be widened to `history`",
-                path.display(),
+                "{}'s config reads {:?} point features; only a `scaled` head can be widened to `history`",
+                src.display(),
                 c.predictor.traj_head_features
             );
         }
-        cfg = Some(c);
-    }
+        Some(c)
+    } else {
+        None
+    };
+    let predictor_files = [super::RolloutMode::Chunked, super::RolloutMode::Oneshot].map(super::bundle::predictor);
     std::fs::create_dir_all(dst).with_context(|| format!("cannot create {}", dst.display()))?;
     let mut written = Vec::new();
     let mut names: Vec<_> = std::fs::read_dir(src)
@@ -325,7 +325,7 @@ pub fn convert_bundle(
         let (from, to) = (src.join(&name), dst.join(&name));
         if name.ends_with(".safetensors") {
             let mut tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
-            if let (Some(c), true) = (&cfg, name.starts_with("predictor_")) {
+            if let (Some(c), true) = (&cfg, predictor_files.contains(&name)) {
                 let key = super::predictor::TRAJ_HEAD_FIRST_WEIGHT;
                 let w = tensors
                     .get(key)

@@ -24,7 +24,7 @@ use sha2::Digest;
 
 pub use settings::ServeSettings;
 
-use crate::model::{ModelConfig, WorldModel};
+use crate::model::WorldModel;
 use output::{ModelIdentity, WeightsFile};
 
 /// The process-wide Prometheus recorder (metrics allows one per process).
@@ -63,9 +63,7 @@ pub(crate) fn load_model(
     if has_weights {
         return Ok((WorldModel::load(weights, encoder_weights, device)?, true));
     }
-    let cfg_path = weights.join(crate::model::bundle::CONFIG);
-    let text = std::fs::read_to_string(&cfg_path).with_context(|| format!("cannot read {}", cfg_path.display()))?;
-    let cfg = ModelConfig::from_toml_str(&text)?;
+    let cfg = crate::model::bundle::read_config(weights)?;
     tracing::warn!(
         dir = %weights.display(),
         "no trained weights found: serving a RANDOMLY INITIALISED {} model; its forecasts are meaningless",
