@@ -3,7 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
-use surgwam::model::{bundle, ModelConfig, WorldModel};
+use surgwam::model::{bundle, ModelConfig, RolloutMode, WorldModel};
 
 fn random_bundle(name: &str) -> PathBuf {
     let dir = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
@@ -95,4 +95,78 @@ fn the_shipped_bundle_carries_a_checksum_list_that_verifies() {
     let model = load(&weights).unwrap();
     let verified = model.verified.expect("weights/ must ship a SHA256SUMS");
     assert!(verified.contains_key(bundle::ENCODER) && verified.contains_key(bundle::CONFIG));
+}
+
+/// A synthetic bank: 40 clips on curving paths, 5 history and 15 future points each.
+fn bank() -> surgwam::model::neighbours::NeighbourBaseline {
+    let (mut h, mut f) = (Vec::new(), Vec::new());
+    for c in 0..40 {
+        let (x0, y0, vx, bend) = (
+            0.2 + 0.01 * c as f64,
+            0.3 + 0.007 * c as f64,
+            0.004 + 0.0003 * c as f64,
+            (c % 5) as f64 * 0.0004,
+        );
+        let p = |t: f64| [x0 + vx * t, y0 + bend * t * t];
+        h.push((0..5).map(|t| p(t as f64)).collect());
+        f.push((5..20).map(|t| p(t as f64)).collect());
+    }
+    surgwam::model::neighbours::NeighbourBaseline::fit(&h, &f, 4).unwrap()
+}
+
+#[test]
+fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() {
+    let dir = random_bundle("bundle-prior-src");
+    let cfg = ModelConfig::tiny();
+    let (_, vars) = WorldModel::random_seeded(&cfg, 3, &Device::Cpu).unwrap();
+    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-prior-dst");
+    std::fs::remove_dir_all(&dst).ok();
+    let bank = bank();
+    surgwam::model::weights::convert_bundle(&dir, &dst, candle_core::DType::F32, false, Some(&bank)).unwrap();
+    let model = load(&dst).unwrap();
+    assert!(
+        model.verified.is_some(),
+        "the converted bundle lists its files, the bank included"
+    );
+    let text = std::fs::read_to_string(dst.join(bundle::CONFIG)).unwrap();
+    assert!(
+        text.contains("traj_prior = \"neighbour\"") && text.contains("traj_prior_k = 4"),
+        "{text}"
+    );
+
+    // A query near clip 7's path, but no clip's own.
+    let hist: Vec<[f64; 2]> = (0..5)
+        .map(|t| [0.27 + 0.006 * t as f64, 0.35 + 0.0008 * (t * t) as f64])
+        .collect();
+    let want = bank.predict(&hist).unwrap();
+    let points: Vec<f32> = hist.iter().flat_map(|p| [p[0] as f32, p[1] as f32]).collect();
+    let points = candle_core::Tensor::from_vec(points, (1, 5, 2), &Device::Cpu).unwrap();
+    let frames = candle_core::Tensor::rand(0f32, 1.0, (1, 5, 3, 128, 128), &Device::Cpu).unwrap();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        let got = model.forecast(&frames, &points, mode, 15, false).unwrap();
+        let got = got.points().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+        for (j, (g, w)) in got.iter().zip(&want).enumerate() {
+            assert!(
+                (g[0] as f64 - w[0]).abs() < 1e-5 && (g[1] as f64 - w[1]).abs() < 1e-5,
+                "{mode:?} step {j}: {g:?} vs the bank's {w:?}"
+            );
+        }
+    }
+    // The source's residual was not zero: its forecast is not the bank's.
+    let src = load(&dir).unwrap();
+    let got = src.forecast(&frames, &points, RolloutMode::Chunked, 15, false).unwrap();
+    let got = got.points().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+    assert!(got.iter().zip(&want).any(|(g, w)| (g[0] as f64 - w[0]).abs() > 1e-4));
+
+    // Without its bank the bundle does not load, and says why.
+    std::fs::remove_file(dst.join(bundle::TRAJECTORY_PRIOR)).unwrap();
+    std::fs::remove_file(dst.join(bundle::CHECKSUMS)).unwrap();
+    let err = format!(
+        "{:#}",
+        load(&dst)
+            .err()
+            .expect("a neighbour bundle without its bank must not load")
+    );
+    assert!(err.contains("trajectory prior"), "{err}");
 }

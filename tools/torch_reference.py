@@ -109,6 +109,9 @@ class Model:
     def __init__(self, bundle: Path, sdpa: bool = True):
         self.cfg = tomllib.loads((bundle / "config.toml").read_text())
         self.e, self.p, self.d, self.r = (self.cfg[k] for k in ("encoder", "predictor", "decoder", "rollout"))
+        if self.p.get("traj_prior", "constant_velocity") != "constant_velocity":
+            # The neighbour prior (a bank search) is not mirrored here; refuse rather than differ.
+            raise SystemExit(f"{bundle}: traj_prior {self.p['traj_prior']!r} is not implemented in the PyTorch peer")
         self.sdpa = sdpa
         enc = bundle / "encoder.safetensors"  # absent in a training step's directory (predictor stage)
         self.enc = load_file(enc) if enc.exists() else None

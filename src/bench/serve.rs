@@ -22,6 +22,7 @@ pub(crate) fn share(m: &WorldModel) -> WorldModel {
         decoder: m.decoder.clone(),
         chunked: m.chunked.clone(),
         oneshot: m.oneshot.clone(),
+        trajectory_prior: m.trajectory_prior.clone(),
         weights_sha256: m.weights_sha256.clone(),
         verified: m.verified.clone(),
     }

@@ -119,6 +119,7 @@ impl TrainSetup {
             decoder: Decoder::new(&cfg.decoder, &cfg.encoder, frozen_var_builder(&decoder_vars, dev))?,
             chunked: None,
             oneshot: None,
+            trajectory_prior: None,
             weights_sha256: Vec::new(),
             verified: None,
         };

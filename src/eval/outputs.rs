@@ -129,6 +129,7 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "preset": eval.preset,
             "image_size": eval.image_size,
             "frame_composition": eval.composition.as_str(),
+            "trajectory_prior": eval.trajectory_prior,
             "weights_sha256": eval.weights_sha256.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
             "device": "cpu",
         },

@@ -155,6 +155,9 @@ pub struct Evaluation {
     pub(crate) image_size: usize,
     pub(crate) preset: String,
     pub(crate) composition: crate::model::FrameComposition,
+    /// What the model rows' trajectory residual is added to (`predictor.traj_prior`), in words.
+    #[serde(default)]
+    pub(crate) trajectory_prior: String,
     pub(crate) weights_sha256: Vec<(String, String)>,
     pub(crate) dataset_clips: usize,
     /// Clips of the whole evaluation (the split, or `--max-clips` of it); more than `clips` holds in a

@@ -189,6 +189,7 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
         image_size: cfg.encoder.image_size,
         preset: cfg.preset.clone(),
         composition: cfg.decoder.composition,
+        trajectory_prior: model.trajectory_prior_description(),
         weights_sha256: model.weights_sha256.clone(),
         dataset_clips: ds.len(),
         clips_total: n,
@@ -433,26 +434,44 @@ fn fit_neighbours_with(
     skip_bad: bool,
 ) -> std::result::Result<NeighbourFit, String> {
     let one_line = |e: anyhow::Error| format!("{e:#}").replace('\n', "; ");
+    let (hist, fut, ids) = train_trajectories_with(root, image_size, skip_bad).map_err(one_line)?;
+    let mut train_index = std::collections::HashMap::new();
+    for (i, id) in ids.into_iter().enumerate() {
+        train_index.entry(id).or_insert(i);
+    }
+    let baseline = NeighbourBaseline::fit(&hist, &fut, k).map_err(one_line)?;
+    Ok(NeighbourFit { baseline, train_index })
+}
+
+/// The normalised history (anchors 1-5) and future (anchors 6-20) of every clip of `root`'s train
+/// split (annotations only; no frame is decoded): what a nearest-neighbour bank is fitted on.
+pub fn train_trajectories(root: &Path, image_size: usize) -> Result<(Paths, Paths)> {
+    let (h, f, _) = train_trajectories_with(root, image_size, false)?;
+    Ok((h, f))
+}
+
+/// One path of points per clip.
+pub type Paths = Vec<Vec<Point>>;
+/// Histories, futures and clip ids of a split.
+type Trajectories = (Paths, Paths, Vec<String>);
+
+fn train_trajectories_with(root: &Path, image_size: usize, skip_bad: bool) -> Result<Trajectories> {
     let opened = if skip_bad {
         Dataset::open_skipping_bad(root, Split::Train, image_size).map(|(ds, _)| ds)
     } else {
         Dataset::open(root, Split::Train, image_size)
     };
-    let ds = opened.map_err(|e| format!("cannot read the train split of {}: {}", root.display(), one_line(e)))?;
-    if ds.is_empty() {
-        return Err(format!("the train split of {} has no clips", root.display()));
-    }
-    let (mut hist, mut fut) = (Vec::with_capacity(ds.len()), Vec::with_capacity(ds.len()));
-    let mut train_index = std::collections::HashMap::new();
-    for (i, c) in ds.clips().iter().enumerate() {
+    let ds = opened.with_context(|| format!("cannot read the train split of {}", root.display()))?;
+    ensure!(!ds.is_empty(), "the train split of {} has no clips", root.display());
+    let (mut hist, mut fut, mut ids) = (Vec::new(), Vec::new(), Vec::new());
+    for c in ds.clips() {
         let norm = c.points_norm();
         let (h, f) = norm.split_at(HISTORY);
         hist.push(h.to_vec());
         fut.push(f[..TARGETS].to_vec());
-        train_index.entry(c.clip_id.clone()).or_insert(i);
+        ids.push(c.clip_id.clone());
     }
-    let baseline = NeighbourBaseline::fit(&hist, &fut, k).map_err(one_line)?;
-    Ok(NeighbourFit { baseline, train_index })
+    Ok((hist, fut, ids))
 }
 
 /// The table's rows in order: requested model modes (unavailable when the bundle lacks the predictor),

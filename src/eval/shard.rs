@@ -122,8 +122,12 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
         if e.weights_sha256 != f.weights_sha256 {
             differs("model weights (sha256)")?;
         }
-        if e.rows != f.rows || e.lpips != f.lpips || e.composition != f.composition {
-            differs("rows, LPIPS status or frame composition")?;
+        if e.rows != f.rows
+            || e.lpips != f.lpips
+            || e.composition != f.composition
+            || e.trajectory_prior != f.trajectory_prior
+        {
+            differs("rows, LPIPS status, frame composition or trajectory prior")?;
         }
         let opened_without = |e: &Evaluation| {
             e.skipped

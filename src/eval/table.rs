@@ -356,6 +356,12 @@ pub(crate) fn notes(eval: &Evaluation) -> Result<Vec<String>> {
             n.push(s);
         }
     }
+    if eval.trajectory_prior.starts_with("neighbour") {
+        n.push(format!(
+            "Model rows: the trajectory residual is added to the {} (predictor.traj_prior), not to constant velocity",
+            eval.trajectory_prior
+        ));
+    }
     if !eval.skipped.is_empty() {
         let shown: Vec<String> = eval
             .skipped

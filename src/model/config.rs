@@ -112,6 +112,17 @@ pub struct PredictorConfig {
     /// *where* on the grid something is (the marks the tip heads for), which a mean discards.
     #[serde(default)]
     pub(crate) traj_head_pool: TrajPool,
+    /// What the trajectory head's residual is added to. `constant_velocity` (the paper's eq. (6), and
+    /// what bundles made before this field existed hold) extrapolates p_K by v_K; `neighbour` (an
+    /// option beyond the paper) takes the mean relative future of the `traj_prior_k` training
+    /// trajectories whose histories are nearest the forecast's history (`model::neighbours`), from
+    /// the bundle's `trajectory_prior.safetensors`. A chunked rollout computes that forecast once
+    /// from the observed history and gives chunk j its steps, re-anchored on the window's last point.
+    #[serde(default)]
+    pub(crate) traj_prior: TrajPrior,
+    /// Neighbours averaged by the `neighbour` prior.
+    #[serde(default = "default_traj_prior_k")]
+    pub(crate) traj_prior_k: usize,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -127,6 +138,19 @@ pub(crate) enum PointFeatures {
     Raw,
     Scaled,
     History,
+}
+
+fn default_traj_prior_k() -> usize {
+    8
+}
+
+/// The prior of the trajectory head's residual (see `PredictorConfig::traj_prior`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum TrajPrior {
+    #[default]
+    ConstantVelocity,
+    Neighbour,
 }
 
 /// The trajectory head's spatial pooling (see `PredictorConfig::traj_head_pool`).
@@ -316,6 +340,8 @@ impl ModelConfig {
                 traj_velocity_scale: 20.0,
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
+                traj_prior: TrajPrior::ConstantVelocity,
+                traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -368,6 +394,8 @@ impl ModelConfig {
                 traj_velocity_scale: 20.0,
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
+                traj_prior: TrajPrior::ConstantVelocity,
+                traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -445,6 +473,9 @@ impl ModelConfig {
                 "decoder.patch_overlap {} must be at most half of encoder.patch_size {}",
                 d.patch_overlap, e.patch_size
             ));
+        }
+        if p.traj_prior_k == 0 {
+            problems.push("predictor.traj_prior_k must be at least 1".into());
         }
         if r.history < 2 {
             problems.push("rollout.history must be at least 2 (the velocity needs two points)".into());

@@ -6,6 +6,7 @@ pub mod encoder;
 pub mod init;
 pub(crate) mod kernels;
 pub mod layers;
+pub mod neighbours;
 pub(crate) mod predictor;
 pub mod rollout;
 pub mod state;
@@ -40,6 +41,8 @@ pub mod bundle {
     pub const DECODER: &str = "decoder.safetensors";
     /// sha256 of every file of the bundle, in `sha256sum` format (`sha256sum -c SHA256SUMS` checks it).
     pub const CHECKSUMS: &str = "SHA256SUMS";
+    /// The bank of the `neighbour` trajectory prior (`predictor.traj_prior`), kept in f32.
+    pub const TRAJECTORY_PRIOR: &str = "trajectory_prior.safetensors";
     /// The predictor weights of `mode`.
     pub fn predictor(mode: super::RolloutMode) -> String {
         format!("predictor_{}.safetensors", mode.as_str())
@@ -165,6 +168,8 @@ pub struct WorldModel {
     pub chunked: Option<Predictor>,
     /// The one-shot predictor, when the bundle has one.
     pub oneshot: Option<Predictor>,
+    /// The bank of the `neighbour` trajectory prior, when the config asks for it.
+    pub(crate) trajectory_prior: Option<std::sync::Arc<neighbours::NeighbourBaseline>>,
     /// sha256 of each weights file the model was loaded from, by file name.
     pub weights_sha256: Vec<(String, String)>,
     /// The bundle's files as verified against its `SHA256SUMS` at load; `None`: not verified (no
@@ -201,6 +206,7 @@ impl WorldModel {
             decoder: Decoder::new(&cfg.decoder, &cfg.encoder, decoder)?,
             chunked: chunked.map(|vb| predictor(vb, RolloutMode::Chunked)).transpose()?,
             oneshot: oneshot.map(|vb| predictor(vb, RolloutMode::Oneshot)).transpose()?,
+            trajectory_prior: None,
             weights_sha256: Vec::new(),
             verified: None,
         })
@@ -266,7 +272,9 @@ impl WorldModel {
                 weights::read_tensors(&p, None)?,
                 device,
                 |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
-            )?;
+            )?
+            .with_prior(model.trajectory_prior.clone())
+            .with_context(|| format!("in {}", p.display()))?;
             let hash = loaded_sha256(dir, &p, model.verified.as_ref())?;
             model.weights_sha256.push((bundle::predictor(mode), hash));
             match mode {
@@ -315,16 +323,43 @@ impl WorldModel {
             device,
             |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
         )?;
-        let weights_sha256 = vec![
+        let mut weights_sha256 = vec![
             (file_name(&enc_path), loaded_sha256(dir, &enc_path, verified.as_ref())?),
             (file_name(&dec_path), loaded_sha256(dir, &dec_path, verified.as_ref())?),
         ];
+        let trajectory_prior = match cfg.predictor.traj_prior {
+            config::TrajPrior::ConstantVelocity => None,
+            config::TrajPrior::Neighbour => {
+                let path = dir.join(bundle::TRAJECTORY_PRIOR);
+                let tensors = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| {
+                    format!(
+                        "the config asks for the neighbour trajectory prior; cannot read its bank {}",
+                        path.display()
+                    )
+                })?;
+                let bank = neighbours::NeighbourBaseline::from_tensors(&tensors, cfg.predictor.traj_prior_k)
+                    .with_context(|| format!("in {}", path.display()))?;
+                anyhow::ensure!(
+                    bank.steps() >= cfg.rollout.horizon,
+                    "{} holds {}-step futures; the rollout's horizon is {}",
+                    path.display(),
+                    bank.steps(),
+                    cfg.rollout.horizon
+                );
+                weights_sha256.push((
+                    bundle::TRAJECTORY_PRIOR.to_string(),
+                    loaded_sha256(dir, &path, verified.as_ref())?,
+                ));
+                Some(std::sync::Arc::new(bank))
+            }
+        };
         Ok(Self {
             cfg,
             encoder,
             decoder,
             chunked: None,
             oneshot: None,
+            trajectory_prior,
             weights_sha256,
             verified,
         })
@@ -333,6 +368,19 @@ impl WorldModel {
     /// sha256 of the encoder file this model was loaded from (the latent cache's key).
     pub(crate) fn encoder_sha256(&self) -> Option<&str> {
         self.weights_sha256.first().map(|(_, h)| h.as_str())
+    }
+
+    /// What the predictors' trajectory residual is added to, in words: `constant_velocity`, or
+    /// `neighbour prior (k = 8, 4200 training trajectories)`.
+    pub fn trajectory_prior_description(&self) -> String {
+        match &self.trajectory_prior {
+            None => "constant_velocity".to_string(),
+            Some(bank) => format!(
+                "neighbour prior (k = {}, {} training trajectories)",
+                bank.k(),
+                bank.len()
+            ),
+        }
     }
 
     /// The device the model runs on (its weights' device); inputs are built there.

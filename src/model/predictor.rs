@@ -9,9 +9,12 @@
 use candle_core::{Result, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 
-use super::config::{EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool};
+use std::sync::Arc;
+
+use super::config::{EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool, TrajPrior};
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
+use super::neighbours::NeighbourBaseline;
 use super::state::LatentState;
 
 /// One temporal-spatial layer: attention across the history steps at each grid location, then
@@ -117,6 +120,9 @@ pub struct Predictor {
     history: usize,
     velocity_scale: f64,
     head_features: PointFeatures,
+    prior_kind: TrajPrior,
+    /// The bank of the `neighbour` prior (`with_prior`).
+    prior: Option<Arc<NeighbourBaseline>>,
 }
 
 impl Predictor {
@@ -165,7 +171,56 @@ impl Predictor {
             history: rollout.history,
             velocity_scale: cfg.traj_velocity_scale,
             head_features: cfg.traj_head_features,
+            prior_kind: cfg.traj_prior,
+            prior: None,
         })
+    }
+
+    /// Attaches the bank of the `neighbour` trajectory prior. A `neighbour` predictor needs one, a
+    /// `constant_velocity` one takes none.
+    pub(crate) fn with_prior(mut self, bank: Option<Arc<NeighbourBaseline>>) -> Result<Self> {
+        match (self.prior_kind, &bank) {
+            (TrajPrior::Neighbour, None) => {
+                candle_core::bail!("predictor.traj_prior = \"neighbour\" needs the bundle's trajectory prior bank")
+            }
+            (TrajPrior::ConstantVelocity, Some(_)) => {
+                candle_core::bail!("a constant-velocity predictor takes no trajectory prior bank")
+            }
+            _ => {}
+        }
+        self.prior = bank;
+        Ok(self)
+    }
+
+    /// The trajectory prior of a whole rollout, from its history window's points [b, k, 2]: per future
+    /// step, its displacement from p_K, [b, steps of the bank, 2]; `None` for the constant-velocity
+    /// prior, which each forward computes from its own window. With `leave_out_exact` (training on
+    /// clips that are in the bank) a bank entry with the query's own history is not its neighbour.
+    pub(crate) fn rollout_prior(&self, history_points: &Tensor, leave_out_exact: bool) -> Result<Option<Tensor>> {
+        let Some(bank) = &self.prior else {
+            return Ok(None);
+        };
+        let (b, k, _) = history_points.dims3()?;
+        let pts = history_points.to_dtype(candle_core::DType::F32)?.to_vec3::<f32>()?;
+        let steps = bank.steps();
+        let mut out = Vec::with_capacity(b * steps * 2);
+        for h in &pts {
+            let h: Vec<[f64; 2]> = h.iter().map(|p| [p[0] as f64, p[1] as f64]).collect();
+            let f = if leave_out_exact {
+                bank.predict_leaving_out_exact(&h)
+            } else {
+                bank.predict(&h)
+            }
+            .map_err(|e| candle_core::Error::Msg(format!("trajectory prior: {e:#}")))?;
+            let last = h[k - 1];
+            out.extend(
+                f.iter()
+                    .flat_map(|p| [(p[0] - last[0]) as f32, (p[1] - last[1]) as f32]),
+            );
+        }
+        Tensor::from_vec(out, (b, steps, 2), history_points.device())?
+            .to_dtype(history_points.dtype())
+            .map(Some)
     }
 
     pub(crate) fn mode(&self) -> RolloutMode {
@@ -176,8 +231,19 @@ impl Predictor {
         self.future_embed.dim(0)
     }
 
-    /// Predicts the next `steps_per_forward` states from a window of `history` states.
+    /// Predicts the next `steps_per_forward` states from a window of `history` states, the window
+    /// taken as the observed history (with the `neighbour` prior: the rollout's first forward).
     pub fn forward(&self, window: &LatentState) -> Result<LatentState> {
+        let plan = self.rollout_prior(&window.points, false)?;
+        let prior = plan
+            .map(|p| chunk_prior(&p, 0, self.steps_per_forward()?))
+            .transpose()?;
+        self.forward_with_prior(window, prior.as_ref())
+    }
+
+    /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
+    /// displacements from the window's last point, `chunk_prior`); `None` for constant velocity.
+    pub(crate) fn forward_with_prior(&self, window: &LatentState, prior: Option<&Tensor>) -> Result<LatentState> {
         let (b, k, n, _) = window.mid.dims4()?;
         if k != self.history {
             candle_core::bail!("predictor expects a window of {} steps, got {k}", self.history);
@@ -216,7 +282,7 @@ impl Predictor {
         let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
         let grids = broadcast_add(&delta, &latest)?;
 
-        // (5)-(7): residual on the constant-velocity estimate.
+        // (5)-(7): residual on the constant-velocity estimate (or on the neighbour prior).
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
         let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
         let pooled = match &self.traj_pool {
@@ -233,7 +299,17 @@ impl Predictor {
         )?; // [b, 1, f]
         let feats = Tensor::cat(&[&pooled, &head.broadcast_as((b, steps, head.dim(2)?))?], 2)?;
         let residual = self.traj_mlp.forward(&feats)?;
-        let points = constant_velocity(&p_last, &velocity, steps)?.add(&residual)?;
+        let base = match (self.prior_kind, prior) {
+            (TrajPrior::ConstantVelocity, None) => constant_velocity(&p_last, &velocity, steps)?,
+            (TrajPrior::Neighbour, Some(d)) => {
+                if d.dims() != [b, steps, 2] {
+                    candle_core::bail!("the trajectory prior is {:?}, expected [{b}, {steps}, 2]", d.dims());
+                }
+                p_last.broadcast_add(d)?
+            }
+            (kind, _) => candle_core::bail!("a {kind:?} predictor was given the wrong trajectory prior"),
+        };
+        let points = base.add(&residual)?;
 
         LatentState::from_grids(&grids, points)
     }
@@ -275,6 +351,9 @@ fn head_point_features(
 /// on `traj_head_features`.
 pub(crate) const TRAJ_HEAD_FIRST_WEIGHT: &str = "traj_head.mlp.fc1.weight";
 
+/// The checkpoint names of the trajectory head's output layer (zeroed when a bundle's prior changes).
+pub(crate) const TRAJ_HEAD_OUTPUT: [&str; 2] = ["traj_head.mlp.fc2.weight", "traj_head.mlp.fc2.bias"];
+
 /// The trajectory head's first-layer weight of a `Scaled` head ([hidden, d + 4]), rewritten for a
 /// `History` head ([hidden, d + 2 history]) that computes the same function: both read the pooled
 /// context and 2 (p_K - 0.5) first, and `History`'s last pair is `Scaled`'s s v_K, so those columns
@@ -295,6 +374,26 @@ pub(crate) fn widen_traj_head_to_history(weight: &Tensor, d: usize, history: usi
     Tensor::cat(&[&weight.narrow(1, 0, d + 2)?, &zeros, &weight.narrow(1, d + 2, 2)?], 1)
 }
 
+/// Forward `first / steps`'s slice of a rollout prior `plan` ([b, H, 2] displacements of steps
+/// 1..H from the history's last point): the displacements of steps first+1 .. first+steps from step
+/// `first` (the window's last point after `first` predicted steps), [b, steps, 2]. Re-anchoring on
+/// the window's own last point keeps a rollout whose residuals are zero exactly on the plan.
+pub(crate) fn chunk_prior(plan: &Tensor, first: usize, steps: usize) -> Result<Tensor> {
+    let have = plan.dim(1)?;
+    if first + steps > have {
+        candle_core::bail!(
+            "the trajectory prior covers {have} steps; steps {} to {} were asked",
+            first + 1,
+            first + steps
+        );
+    }
+    let part = plan.narrow(1, first, steps)?;
+    if first == 0 {
+        return Ok(part);
+    }
+    part.broadcast_sub(&plan.narrow(1, first - 1, 1)?)
+}
+
 /// Equation (6): p_K + j (p_K - p_{K-1}) for j = 1..steps. p_last, velocity: [b, 1, 2] -> [b, steps, 2].
 pub(crate) fn constant_velocity(p_last: &Tensor, velocity: &Tensor, steps: usize) -> Result<Tensor> {
     let j: Vec<f32> = (1..=steps).map(|j| j as f32).collect();
@@ -306,6 +405,43 @@ pub(crate) fn constant_velocity(p_last: &Tensor, velocity: &Tensor, steps: usize
 mod tests {
     use super::*;
     use candle_core::Device;
+
+    #[test]
+    fn a_chunks_prior_is_its_steps_of_the_plan_re_anchored_on_the_step_before() {
+        // Plan: displacements of steps 1..6 from p_K, for one clip.
+        let plan: Vec<f32> = (1..=6)
+            .flat_map(|j| [j as f32 * 0.01, (j * j) as f32 * 0.001])
+            .collect();
+        let plan = Tensor::from_vec(plan, (1, 6, 2), &Device::Cpu).unwrap();
+        let first = chunk_prior(&plan, 0, 3)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert_eq!(
+            first,
+            plan.narrow(1, 0, 3)
+                .unwrap()
+                .flatten_all()
+                .unwrap()
+                .to_vec1::<f32>()
+                .unwrap()
+        );
+        let second = chunk_prior(&plan, 3, 3)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        // Step 3 + i from step 3: (0.01 i, 0.001 ((3 + i)^2 - 9)).
+        for i in 1..=3 {
+            let (dx, dy) = (second[2 * (i - 1)], second[2 * (i - 1) + 1]);
+            assert!((dx - 0.01 * i as f32).abs() < 1e-6, "{second:?}");
+            assert!((dy - 0.001 * ((3 + i) * (3 + i) - 9) as f32).abs() < 1e-6, "{second:?}");
+        }
+        assert!(chunk_prior(&plan, 4, 3).is_err());
+    }
 
     #[test]
     fn head_point_features_are_the_documented_ones() {

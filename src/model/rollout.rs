@@ -3,7 +3,7 @@
 use candle_core::Result;
 
 use super::config::{RolloutConfig, RolloutMode};
-use super::predictor::Predictor;
+use super::predictor::{chunk_prior, Predictor};
 use super::state::{slide_window, LatentState};
 
 /// Forecasts `horizon` future states from a history window of `rollout.history` states.
@@ -13,6 +13,9 @@ use super::state::{slide_window, LatentState};
 /// the model's own predictions (fully closed loop).
 ///
 /// One-shot: one forward predicts all `rollout.horizon` states; the first `horizon` are kept.
+///
+/// With the `neighbour` trajectory prior, its forecast is made once from `history` and each chunk
+/// takes its own steps of it (`chunk_prior`).
 pub fn rollout(
     predictor: &Predictor,
     rollout: &RolloutConfig,
@@ -41,10 +44,12 @@ pub fn rollout_each(
         }
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
+            let plan = predictor.rollout_prior(&history.points, false)?;
             let mut window = history.clone();
             let mut chunks = Vec::with_capacity(horizon / chunk);
-            for _ in 0..horizon / chunk {
-                let pred = predictor.forward(&window)?;
+            for j in 0..horizon / chunk {
+                let prior = plan.as_ref().map(|p| chunk_prior(p, j * chunk, chunk)).transpose()?;
+                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
                 on_predicted(&pred)?;
                 window = slide_window(&window, &pred)?;
                 chunks.push(pred);
@@ -120,10 +125,12 @@ pub fn rollout_with_feedback(
         RolloutMode::Oneshot => rollout(predictor, rollout_cfg, &history, horizon),
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
+            let plan = predictor.rollout_prior(&history.points, false)?;
             let mut window = history;
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {
-                let pred = predictor.forward(&window)?;
+                let prior = plan.as_ref().map(|p| chunk_prior(p, j * chunk, chunk)).transpose()?;
+                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
                 let fed = if feed.uses_truth() {
                     let t = truth.narrow_steps(k + j * chunk, chunk)?;
                     let (mid, last) = if feed.true_latents {

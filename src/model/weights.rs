@@ -291,23 +291,38 @@ pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tenso
 }
 
 /// Copies a model bundle with every weights file cast to `dtype` (e.g. F16 to halve the shipped size;
-/// loading casts back to F32). With `widen_traj_head`, the predictors' trajectory heads are rewritten
-/// from `scaled` to `history` point features as the same function (`widen_traj_head_to_history`), and
-/// the config says so. Returns the files written.
+/// loading casts back to F32); the trajectory prior's bank stays f32. With `widen_traj_head`, the
+/// predictors' trajectory heads are rewritten from `scaled` to `history` point features as the same
+/// function (`widen_traj_head_to_history`), and the config says so. With `prior`, the bundle gets
+/// that bank as its `neighbour` trajectory prior (`predictor.traj_prior`, `traj_prior_k` = the
+/// bank's k) and the trajectory heads' output layers are set to zero, since their residual was
+/// learned on another prior: the converted model forecasts the prior itself until it is trained.
+/// Returns the files written.
 pub fn convert_bundle(
     src: &Path,
     dst: &Path,
     dtype: DType,
     widen_traj_head: bool,
+    prior: Option<&super::neighbours::NeighbourBaseline>,
 ) -> anyhow::Result<Vec<std::path::PathBuf>> {
-    let cfg = if widen_traj_head {
-        let c = super::bundle::read_config(src)?;
-        if c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
+    let cfg = if widen_traj_head || prior.is_some() {
+        let mut c = super::bundle::read_config(src)?;
+        if widen_traj_head && c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
             bail!(
                 "{}'s config reads {:?} point features; only a `scaled` head can be widened to `history`",
                 src.display(),
                 c.predictor.traj_head_features
             );
+        }
+        if let Some(bank) = prior {
+            anyhow::ensure!(
+                bank.steps() >= c.rollout.horizon,
+                "the trajectory prior's bank holds {}-step futures; the rollout's horizon is {}",
+                bank.steps(),
+                c.rollout.horizon
+            );
+            c.predictor.traj_prior = super::config::TrajPrior::Neighbour;
+            c.predictor.traj_prior_k = bank.k();
         }
         Some(c)
     } else {
@@ -323,9 +338,28 @@ pub fn convert_bundle(
     names.sort();
     for name in names {
         let (from, to) = (src.join(&name), dst.join(&name));
+        if name == super::bundle::TRAJECTORY_PRIOR {
+            if prior.is_none() {
+                std::fs::copy(&from, &to)?;
+                written.push(to);
+            }
+            continue;
+        }
         if name.ends_with(".safetensors") {
             let mut tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
-            if let (Some(c), true) = (&cfg, predictor_files.contains(&name)) {
+            if prior.is_some() && predictor_files.contains(&name) {
+                for key in super::predictor::TRAJ_HEAD_OUTPUT {
+                    let t = tensors
+                        .get(key)
+                        .with_context(|| format!("{} has no {key}", from.display()))?;
+                    let zero = t.zeros_like()?;
+                    tensors.insert(key.to_string(), zero);
+                }
+            }
+            if let (Some(c), true) = (
+                cfg.as_ref().filter(|_| widen_traj_head),
+                predictor_files.contains(&name),
+            ) {
                 let key = super::predictor::TRAJ_HEAD_FIRST_WEIGHT;
                 let w = tensors
                     .get(key)
@@ -343,7 +377,9 @@ pub fn convert_bundle(
             match &cfg {
                 Some(c) => {
                     let mut c = c.clone();
-                    c.predictor.traj_head_features = super::config::PointFeatures::History;
+                    if widen_traj_head {
+                        c.predictor.traj_head_features = super::config::PointFeatures::History;
+                    }
                     std::fs::write(&to, c.to_toml_string()?)
                         .with_context(|| format!("cannot write {}", to.display()))?;
                 }
@@ -354,6 +390,11 @@ pub fn convert_bundle(
         } else {
             continue;
         }
+        written.push(to);
+    }
+    if let Some(bank) = prior {
+        let to = dst.join(super::bundle::TRAJECTORY_PRIOR);
+        candle_core::safetensors::save(&bank.to_tensors()?, &to)?;
         written.push(to);
     }
     written.push(super::bundle::write_checksums(dst)?);

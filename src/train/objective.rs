@@ -7,6 +7,7 @@ use serde::Serialize;
 use super::config::{LossConfig, TrainConfig};
 use super::losses;
 use crate::model::kernels::autograd::{broadcast_add, broadcast_mul};
+use crate::model::predictor::chunk_prior;
 use crate::model::state::{slide_window, LatentState};
 use crate::model::{Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
@@ -146,15 +147,25 @@ pub(crate) fn training_rollout(
 ) -> Result<LatentState> {
     let total = truth.steps()?;
     let window = truth.narrow_steps(0, history)?;
+    // The clips trained on are in the neighbour prior's bank: leave each one's own entry out.
+    let plan = predictor.rollout_prior(&window.points, true)?;
+    let steps = predictor.steps_per_forward()?;
     match predictor.mode() {
-        RolloutMode::Oneshot => predictor.forward(&window),
+        RolloutMode::Oneshot => {
+            let prior = plan.map(|p| chunk_prior(&p, 0, steps)).transpose()?;
+            predictor.forward_with_prior(&window, prior.as_ref())
+        }
         RolloutMode::Chunked => {
-            let chunk = predictor.steps_per_forward()?;
+            let chunk = steps;
             let mut window = window;
             let mut preds = Vec::new();
             let mut next = history;
             while next < total {
-                let pred = predictor.forward(&window)?;
+                let prior = plan
+                    .as_ref()
+                    .map(|p| chunk_prior(p, next - history, chunk))
+                    .transpose()?;
+                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
                 let gt = truth.narrow_steps(next, chunk)?;
                 window = slide_window(&window, &mix_states(&pred, &gt, feed, rng)?)?;
                 preds.push(pred);
@@ -385,6 +396,67 @@ mod tests {
         );
         let g = last_chunk_grad_norm(true);
         assert!(g.is_finite() && g > 0.0, "gradient norm through the rollout: {g}");
+    }
+
+    #[test]
+    fn training_with_the_neighbour_prior_never_takes_the_clips_own_future() {
+        let mut cfg = ModelConfig::tiny();
+        cfg.predictor.traj_prior = crate::model::config::TrajPrior::Neighbour;
+        let (truth, _) = truth(&cfg);
+        let own: Vec<[f64; 2]> = truth
+            .points
+            .squeeze(0)
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+            .iter()
+            .map(|p| [p[0] as f64, p[1] as f64])
+            .collect();
+        // The clip itself and three others whose futures bend away from it.
+        let (mut h, mut f) = (vec![own[..5].to_vec()], vec![own[5..].to_vec()]);
+        for c in 1..=3 {
+            let bent: Vec<[f64; 2]> = own
+                .iter()
+                .enumerate()
+                .map(|(t, p)| {
+                    [
+                        p[0] + 1e-4 * c as f64,
+                        p[1] + if t >= 5 { 0.002 * c as f64 * (t - 4) as f64 } else { 0.0 },
+                    ]
+                })
+                .collect();
+            h.push(bent[..5].to_vec());
+            f.push(bent[5..].to_vec());
+        }
+        let bank = crate::model::neighbours::NeighbourBaseline::fit(&h, &f, 2).unwrap();
+        let vars = VarMap::new();
+        let vb = seeded_var_builder(&vars, 3, &Device::Cpu);
+        let predictor = Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, RolloutMode::Chunked, vb)
+            .unwrap()
+            .with_prior(Some(std::sync::Arc::new(bank.clone())))
+            .unwrap();
+        for (name, var) in vars.data().lock().unwrap().iter() {
+            if crate::model::predictor::TRAJ_HEAD_OUTPUT.contains(&name.as_str()) {
+                var.set(&var.zeros_like().unwrap()).unwrap();
+            }
+        }
+        let feed = TrainFeedback {
+            rho: 1.0,
+            backprop: false,
+            point_noise: 0.0,
+        };
+        let pred = training_rollout(&predictor, 5, &truth, &feed, &mut Rng::new(1)).unwrap();
+        let got = pred.points.squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+        let close = |want: &[[f64; 2]]| {
+            got.iter()
+                .zip(want)
+                .all(|(g, w)| (g[0] as f64 - w[0]).abs() < 1e-5 && (g[1] as f64 - w[1]).abs() < 1e-5)
+        };
+        assert!(close(&bank.predict_leaving_out_exact(&own[..5]).unwrap()), "{got:?}");
+        assert!(
+            !close(&bank.predict(&own[..5]).unwrap()),
+            "the clip's own entry was a neighbour"
+        );
     }
 
     #[test]

@@ -126,7 +126,8 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
         Stage::Predictor => {
             let model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
             let c = &model.cfg;
-            let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?;
+            let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?
+                .with_prior(model.trajectory_prior.clone())?;
             if cfg.init_from_bundle {
                 init_from_bundle(
                     &vars,

@@ -128,6 +128,14 @@ enum Command {
         /// velocity of the window), computing the same function, to train on from there.
         #[arg(long)]
         widen_traj_head: bool,
+        /// Give the bundle the `neighbour` trajectory prior (an option beyond the paper), its bank made
+        /// of the train split of each dataset named (repeat the flag for several); the trajectory
+        /// heads' output layers start at zero, so the result forecasts the prior until trained.
+        #[arg(long, value_name = "DATA")]
+        neighbour_prior: Vec<PathBuf>,
+        /// Neighbours the prior averages (with --neighbour-prior).
+        #[arg(long, default_value_t = 8, requires = "neighbour_prior")]
+        prior_k: usize,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(data::SynthArgs),
@@ -214,13 +222,30 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             out,
             dtype,
             widen_traj_head,
+            neighbour_prior,
+            prior_k,
         } => {
             let dtype = match dtype.as_str() {
                 "f16" => candle_core::DType::F16,
                 "bf16" => candle_core::DType::BF16,
                 _ => candle_core::DType::F32,
             };
-            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype, widen_traj_head)? {
+            let bank = if neighbour_prior.is_empty() {
+                None
+            } else {
+                let image_size = surgwam::model::bundle::read_config(&weights)?.encoder.image_size;
+                let (mut hist, mut fut) = (Vec::new(), Vec::new());
+                for root in &neighbour_prior {
+                    let (h, f) = surgwam::eval::run::train_trajectories(root, image_size)?;
+                    eprintln!("trajectory prior: {} train clips of {}", h.len(), root.display());
+                    hist.extend(h);
+                    fut.extend(f);
+                }
+                Some(surgwam::model::neighbours::NeighbourBaseline::fit(
+                    &hist, &fut, prior_k,
+                )?)
+            };
+            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype, widen_traj_head, bank.as_ref())? {
                 println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
             }
             Ok(())
