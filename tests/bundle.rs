@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use candle_core::Device;
+use surgwam::model::weights::ConvertOptions;
 use surgwam::model::{bundle, ModelConfig, RolloutMode, WorldModel};
 
 fn random_bundle(name: &str) -> PathBuf {
@@ -123,7 +124,13 @@ fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() 
     let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-prior-dst");
     std::fs::remove_dir_all(&dst).ok();
     let bank = bank();
-    surgwam::model::weights::convert_bundle(&dir, &dst, candle_core::DType::F32, false, Some(&bank)).unwrap();
+    let opts = ConvertOptions {
+        dtype: candle_core::DType::F32,
+        widen_traj_head: false,
+        prior: Some(&bank),
+        tip_action: false,
+    };
+    surgwam::model::weights::convert_bundle(&dir, &dst, &opts).unwrap();
     let model = load(&dst).unwrap();
     assert!(
         model.verified.is_some(),
@@ -169,4 +176,51 @@ fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() 
             .expect("a neighbour bundle without its bank must not load")
     );
     assert!(err.contains("trajectory prior"), "{err}");
+}
+
+#[test]
+fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
+    let dir = random_bundle("bundle-tip-src");
+    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-tip-dst");
+    std::fs::remove_dir_all(&dst).ok();
+    let opts = ConvertOptions {
+        dtype: candle_core::DType::F32,
+        widen_traj_head: false,
+        prior: None,
+        tip_action: true,
+    };
+    surgwam::model::weights::convert_bundle(&dir, &dst, &opts).unwrap();
+    let text = std::fs::read_to_string(dst.join(bundle::CONFIG)).unwrap();
+    assert!(text.contains("visual_head_action = \"tip\""), "{text}");
+    let (src, tip) = (load(&dir).unwrap(), load(&dst).unwrap());
+    assert!(tip.verified.is_some());
+    let points: Vec<f32> = (0..5)
+        .flat_map(|t| [0.3 + 0.02 * t as f32, 0.6 - 0.01 * t as f32])
+        .collect();
+    let points = candle_core::Tensor::from_vec(points, (1, 5, 2), &Device::Cpu).unwrap();
+    let frames = candle_core::Tensor::rand(0f32, 1.0, (1, 5, 3, 128, 128), &Device::Cpu).unwrap();
+    let a = src.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
+    let b = tip.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
+    let max_abs = |x: &candle_core::Tensor, y: &candle_core::Tensor| -> f32 {
+        x.sub(y).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    };
+    assert!(max_abs(a.points(), b.points()) < 1e-6);
+    assert!(max_abs(a.frames.as_ref().unwrap(), b.frames.as_ref().unwrap()) < 1e-6);
+
+    // A source whose files no longer match its list is refused, not converted and vouched for.
+    let damaged = random_bundle("bundle-tip-damaged");
+    bundle::write_checksums(&damaged).unwrap();
+    let (_, other) = WorldModel::random_seeded(&ModelConfig::tiny(), 9, &Device::Cpu).unwrap();
+    other
+        .chunked
+        .save(damaged.join("predictor_chunked.safetensors"))
+        .unwrap();
+    let out = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-tip-damaged-out");
+    let err = surgwam::model::weights::convert_bundle(&damaged, &out, &opts).unwrap_err();
+    assert!(format!("{err:#}").contains("refusing to convert"), "{err:#}");
+
+    // Converting it again is refused rather than silently zeroing a trained layer.
+    let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-tip-again");
+    let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
+    assert!(format!("{err:#}").contains("already reads the tip"), "{err:#}");
 }

@@ -112,6 +112,8 @@ class Model:
         if self.p.get("traj_prior", "constant_velocity") != "constant_velocity":
             # The neighbour prior (a bank search) is not mirrored here; refuse rather than differ.
             raise SystemExit(f"{bundle}: traj_prior {self.p['traj_prior']!r} is not implemented in the PyTorch peer")
+        if self.p.get("visual_head_action", "none") != "none":
+            raise SystemExit(f"{bundle}: visual_head_action {self.p['visual_head_action']!r} is not implemented in the PyTorch peer")
         self.sdpa = sdpa
         enc = bundle / "encoder.safetensors"  # absent in a training step's directory (predictor stage)
         self.enc = load_file(enc) if enc.exists() else None

@@ -123,6 +123,14 @@ pub struct PredictorConfig {
     /// Neighbours averaged by the `neighbour` prior.
     #[serde(default = "default_traj_prior_k")]
     pub(crate) traj_prior_k: usize,
+    /// What the visual head knows of the forecast's own action. `none` (the paper's eq. (4), and what
+    /// bundles made before this field existed hold): only the context and the future-step
+    /// embedding. `tip` (an option beyond the paper): each token of step K+j also gets where the
+    /// forecast tip p_hat_{K+j} lies relative to the token's patch, and how far it moved from p_K,
+    /// through a linear layer that starts at zero, so the head can draw the instrument where the
+    /// trajectory head puts it. The points are detached: image losses do not move the trajectory.
+    #[serde(default)]
+    pub(crate) visual_head_action: VisualAction,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -151,6 +159,15 @@ pub(crate) enum TrajPrior {
     #[default]
     ConstantVelocity,
     Neighbour,
+}
+
+/// What the visual head is told of the forecast points (see `PredictorConfig::visual_head_action`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum VisualAction {
+    #[default]
+    None,
+    Tip,
 }
 
 /// The trajectory head's spatial pooling (see `PredictorConfig::traj_head_pool`).
@@ -340,6 +357,7 @@ impl ModelConfig {
                 traj_velocity_scale: 20.0,
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
+                visual_head_action: VisualAction::None,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
@@ -394,6 +412,7 @@ impl ModelConfig {
                 traj_velocity_scale: 20.0,
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
+                visual_head_action: VisualAction::None,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,

@@ -11,7 +11,9 @@ use candle_nn::{Module, VarBuilder};
 
 use std::sync::Arc;
 
-use super::config::{EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool, TrajPrior};
+use super::config::{
+    EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool, TrajPrior, VisualAction,
+};
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
 use super::neighbours::NeighbourBaseline;
@@ -112,6 +114,9 @@ pub struct Predictor {
     visual_blocks: Vec<Block>,
     visual_norm: LayerNorm,
     visual_out: Linear,
+    /// `visual_head_action = "tip"`: the layer from each token's tip features to the hidden width,
+    /// and the token centres [tokens, 2] (x, y in [0, 1]) the features are measured from.
+    visual_action: Option<(Linear, Tensor)>,
     /// `None`: the mean over the grid.
     traj_pool: Option<AttentionPool>,
     traj_norm: LayerNorm,
@@ -155,6 +160,14 @@ impl Predictor {
                 .collect::<Result<_>>()?,
             visual_norm: LayerNorm::new(d, cfg.layer_norm_eps, vh.pp("norm"))?,
             visual_out: Linear::with_std(d, 2 * de, true, cfg.head_init_std, vh.pp("out"))?,
+            visual_action: match cfg.visual_head_action {
+                VisualAction::None => None,
+                // Zero at the start, so a bundle trained without it forecasts the same frames.
+                VisualAction::Tip => Some((
+                    Linear::with_std(TIP_FEATURES, d, true, 0.0, vh.pp("action"))?,
+                    token_centres(enc.grid_side(), vb.device())?,
+                )),
+            },
             traj_pool: match cfg.traj_head_pool {
                 TrajPool::Mean => None,
                 TrajPool::Attention => Some(AttentionPool::new(d, cfg.num_heads, th.pp("pool"))?),
@@ -272,16 +285,6 @@ impl Predictor {
         let context = x.narrow(1, k - 1, 1)?; // [b, 1, n, d]
         let steps_repr = broadcast_add(&context, &self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
 
-        // (4): residual on the latest latent.
-        let mut v = steps_repr.reshape((b * steps, n, d))?;
-        for block in &self.visual_blocks {
-            v = block.forward(&v, None)?;
-        }
-        let delta = self.visual_out.forward(&self.visual_norm.forward(&v)?)?;
-        let delta = delta.reshape((b, steps, n, delta.dim(D::Minus1)?))?;
-        let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
-        let grids = broadcast_add(&delta, &latest)?;
-
         // (5)-(7): residual on the constant-velocity estimate (or on the neighbour prior).
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
         let velocity = p_last.sub(&window.points.narrow(1, k - 2, 1)?)?;
@@ -311,6 +314,23 @@ impl Predictor {
         };
         let points = base.add(&residual)?;
 
+        // (4): residual on the latest latent.
+        let v = match &self.visual_action {
+            None => steps_repr,
+            Some((layer, centres)) => {
+                let feats = tip_features(&points.detach(), &p_last, centres, self.velocity_scale)?;
+                steps_repr.add(&layer.forward(&feats)?)?
+            }
+        };
+        let mut v = v.reshape((b * steps, n, d))?;
+        for block in &self.visual_blocks {
+            v = block.forward(&v, None)?;
+        }
+        let delta = self.visual_out.forward(&self.visual_norm.forward(&v)?)?;
+        let delta = delta.reshape((b, steps, n, delta.dim(D::Minus1)?))?;
+        let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
+        let grids = broadcast_add(&delta, &latest)?;
+
         LatentState::from_grids(&grids, points)
     }
 }
@@ -323,6 +343,44 @@ impl Predictor {
         let velocity = (points.sub(&prev)? * self.velocity_scale)?;
         Tensor::cat(&[&points.affine(2.0, -1.0)?, &velocity], 2)
     }
+}
+
+/// Width of `tip_features`.
+pub(crate) const TIP_FEATURES: usize = 5;
+
+/// The variables of the visual head's tip layer (`visual_head_action = "tip"`).
+pub(crate) const VISUAL_ACTION: [&str; 2] = ["visual_head.action.weight", "visual_head.action.bias"];
+
+/// Centres of a side x side token grid, row-major, as (x, y) in [0, 1]: [side * side, 2]. Frames
+/// are resized to the model's square without a crop, so normalised points map onto them directly.
+fn token_centres(side: usize, device: &candle_core::Device) -> Result<Tensor> {
+    let centres: Vec<f32> = (0..side * side)
+        .flat_map(|i| {
+            [
+                ((i % side) as f32 + 0.5) / side as f32,
+                ((i / side) as f32 + 0.5) / side as f32,
+            ]
+        })
+        .collect();
+    Tensor::from_vec(centres, (side * side, 2), device)
+}
+
+/// Per token of each forecast step, where the forecast tip lies from the token's patch and how far it
+/// moved: [dx, dy, exp(-(dx^2 + dy^2) / 2), s mx, s my], with (dx, dy) = (p_hat - centre) in patches
+/// and (mx, my) = p_hat - p_K. `points` [b, s, 2], `p_last` [b, 1, 2], `centres` [n, 2] -> [b, s, n, 5].
+fn tip_features(points: &Tensor, p_last: &Tensor, centres: &Tensor, velocity_scale: f64) -> Result<Tensor> {
+    let (b, s, _) = points.dims3()?;
+    let n = centres.dim(0)?;
+    let side = (n as f64).sqrt();
+    let offset = points
+        .unsqueeze(2)?
+        .broadcast_sub(&centres.unsqueeze(0)?.unsqueeze(0)?)?
+        .affine(side, 0.0)?; // [b, s, n, 2]
+    let near = (offset.sqr()?.sum_keepdim(3)? * -0.5)?.exp()?; // [b, s, n, 1]
+    let moved = (points.broadcast_sub(p_last)? * velocity_scale)?
+        .unsqueeze(2)?
+        .broadcast_as((b, s, n, 2))?;
+    Tensor::cat(&[&offset, &near, &moved.contiguous()?], 3)
 }
 
 /// The point features the trajectory head reads beside the pooled context (`PointFeatures`), from a
@@ -584,5 +642,67 @@ mod tests {
             .unwrap();
         drop(data);
         assert!(diff(&pool.forward(&tokens).unwrap(), &mean) > 1e-3);
+    }
+
+    #[test]
+    fn tip_features_say_which_patch_holds_the_tip_and_how_far_it_moved() {
+        let dev = Device::Cpu;
+        let centres = token_centres(4, &dev).unwrap();
+        // The centre of the token in row 1, column 2 of a 4 x 4 grid.
+        let points = Tensor::from_vec(vec![0.625f32, 0.375], (1, 1, 2), &dev).unwrap();
+        let p_last = Tensor::from_vec(vec![0.6f32, 0.4], (1, 1, 2), &dev).unwrap();
+        let f = tip_features(&points, &p_last, &centres, 20.0).unwrap();
+        assert_eq!(f.dims(), [1, 1, 16, TIP_FEATURES]);
+        let f: Vec<Vec<f32>> = f.squeeze(0).unwrap().squeeze(0).unwrap().to_vec2().unwrap();
+        let at = 4 + 2;
+        assert!(f[at][0].abs() < 1e-6 && f[at][1].abs() < 1e-6 && (f[at][2] - 1.0).abs() < 1e-6);
+        // One patch to the left: the tip is one patch to its right, e^-0.5 near.
+        assert!((f[at - 1][0] - 1.0).abs() < 1e-5 && f[at - 1][1].abs() < 1e-5);
+        assert!((f[at - 1][2] - (-0.5f32).exp()).abs() < 1e-5);
+        for row in &f {
+            assert!((row[3] - 0.5).abs() < 1e-5 && (row[4] + 0.5).abs() < 1e-5, "{row:?}");
+        }
+    }
+
+    #[test]
+    fn a_fresh_tip_action_forecasts_what_the_bundle_did_and_gets_a_gradient() {
+        use crate::model::init::seeded_var_builder;
+        use crate::model::ModelConfig;
+        use candle_nn::VarMap;
+        let dev = Device::Cpu;
+        let cfg = ModelConfig::tiny();
+        let mut tip_cfg = cfg.clone();
+        tip_cfg.predictor.visual_head_action = VisualAction::Tip;
+        let build = |cfg: &ModelConfig, vb: VarBuilder| {
+            Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, RolloutMode::Chunked, vb).unwrap()
+        };
+        let vars = VarMap::new();
+        let plain = build(&cfg, seeded_var_builder(&vars, 5, &dev));
+        let tip = build(&tip_cfg, seeded_var_builder(&vars, 5, &dev));
+        let (k, n, de) = (
+            cfg.rollout.history,
+            cfg.encoder.tokens_per_grid(),
+            cfg.encoder.hidden_size,
+        );
+        let pts: Vec<f32> = (0..2 * k).flat_map(|t| [0.3 + 0.02 * t as f32, 0.5]).collect();
+        let window = LatentState {
+            mid: Tensor::randn(0f32, 1.0, (2, k, n, de), &dev).unwrap(),
+            last: Tensor::randn(0f32, 1.0, (2, k, n, de), &dev).unwrap(),
+            points: Tensor::from_vec(pts, (2, k, 2), &dev).unwrap(),
+        };
+        let max_abs = |t: Tensor| -> f32 { t.abs().unwrap().max_all().unwrap().to_scalar().unwrap() };
+        let a = plain.forward(&window).unwrap();
+        let b = tip.forward(&window).unwrap();
+        assert!(max_abs(a.last.sub(&b.last).unwrap()) < 1e-6);
+        assert!(max_abs(a.points.sub(&b.points).unwrap()) < 1e-6);
+
+        // The layer starts at zero but its weight gets a gradient from the frames.
+        let loss = b.last.sqr().unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let data = vars.data().lock().unwrap();
+        let weight = data["visual_head.action.weight"].as_tensor().clone();
+        assert_eq!(max_abs(weight.clone()), 0.0);
+        let g = grads.get(&weight).expect("the tip layer gets a gradient");
+        assert!(max_abs(g.clone()) > 0.0);
     }
 }

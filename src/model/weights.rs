@@ -290,6 +290,19 @@ pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tenso
     Ok(tensors)
 }
 
+/// What `convert_bundle` changes besides the dtype.
+#[derive(Debug, Clone, Copy)]
+pub struct ConvertOptions<'a> {
+    /// The dtype of every weights file written (the prior's bank stays f32).
+    pub dtype: DType,
+    /// Rewrite the trajectory heads from `scaled` to `history` point features.
+    pub widen_traj_head: bool,
+    /// Give the bundle this bank as its `neighbour` trajectory prior.
+    pub prior: Option<&'a super::neighbours::NeighbourBaseline>,
+    /// Give the visual heads the tip features, starting at zero.
+    pub tip_action: bool,
+}
+
 /// Copies a model bundle with every weights file cast to `dtype` (e.g. F16 to halve the shipped size;
 /// loading casts back to F32); the trajectory prior's bank stays f32. With `widen_traj_head`, the
 /// predictors' trajectory heads are rewritten from `scaled` to `history` point features as the same
@@ -297,15 +310,19 @@ pub fn read_encoder_tensors(path: &Path) -> anyhow::Result<HashMap<String, Tenso
 /// that bank as its `neighbour` trajectory prior (`predictor.traj_prior`, `traj_prior_k` = the
 /// bank's k) and the trajectory heads' output layers are set to zero, since their residual was
 /// learned on another prior: the converted model forecasts the prior itself until it is trained.
-/// Returns the files written.
-pub fn convert_bundle(
-    src: &Path,
-    dst: &Path,
-    dtype: DType,
-    widen_traj_head: bool,
-    prior: Option<&super::neighbours::NeighbourBaseline>,
-) -> anyhow::Result<Vec<std::path::PathBuf>> {
-    let cfg = if widen_traj_head || prior.is_some() {
+/// With `tip_action`, the predictors' visual heads get the tip features
+/// (`predictor.visual_head_action = "tip"`) through a layer of zeros, so the forecast is unchanged
+/// until the predictor is trained. Returns the files written.
+pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::Result<Vec<std::path::PathBuf>> {
+    let ConvertOptions {
+        dtype,
+        widen_traj_head,
+        prior,
+        tip_action,
+    } = *opts;
+    // A damaged source must not be converted into a bundle whose fresh list vouches for it.
+    super::bundle::verify_checksums(src).with_context(|| format!("refusing to convert {}", src.display()))?;
+    let cfg = if widen_traj_head || prior.is_some() || tip_action {
         let mut c = super::bundle::read_config(src)?;
         if widen_traj_head && c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
             bail!(
@@ -323,6 +340,14 @@ pub fn convert_bundle(
             );
             c.predictor.traj_prior = super::config::TrajPrior::Neighbour;
             c.predictor.traj_prior_k = bank.k();
+        }
+        if tip_action {
+            anyhow::ensure!(
+                c.predictor.visual_head_action == super::config::VisualAction::None,
+                "{}'s visual head already reads the tip",
+                src.display()
+            );
+            c.predictor.visual_head_action = super::config::VisualAction::Tip;
         }
         Some(c)
     } else {
@@ -367,6 +392,14 @@ pub fn convert_bundle(
                 let wide = super::predictor::widen_traj_head_to_history(w, c.predictor.hidden_size, c.rollout.history)
                     .with_context(|| format!("in {}", from.display()))?;
                 tensors.insert(key.to_string(), wide);
+            }
+            if let (Some(c), true) = (cfg.as_ref().filter(|_| tip_action), predictor_files.contains(&name)) {
+                // Zero: the tip features change nothing until the predictor is trained with them.
+                let d = c.predictor.hidden_size;
+                let [weight, bias] = super::predictor::VISUAL_ACTION;
+                let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &Device::Cpu);
+                tensors.insert(weight.to_string(), zeros(&[d, super::predictor::TIP_FEATURES])?);
+                tensors.insert(bias.to_string(), zeros(&[d])?);
             }
             let cast: HashMap<String, Tensor> = tensors
                 .into_iter()

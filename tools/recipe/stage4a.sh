@@ -48,5 +48,6 @@ wait $pc
 rm -rf "$OUT/w-final32"
 cp -r "$OUT/w-prior-c" "$OUT/w-final32"
 cp "$OUT/w-prior-o/predictor_oneshot.safetensors" "$OUT/w-final32/"
+(cd "$OUT/w-final32" && sha256sum config.toml *.safetensors > SHA256SUMS)
 step convert-f16 "$BIN/surgwam" convert --weights "$OUT/w-final32" --out "$OUT/w-ship" --dtype f16
 echo "== $(date -u +%FT%TZ) stage 4a done: $OUT/w-ship" | tee -a "$log"

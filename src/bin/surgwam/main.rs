@@ -136,6 +136,10 @@ enum Command {
         /// Neighbours the prior averages (with --neighbour-prior).
         #[arg(long, default_value_t = 8, requires = "neighbour_prior")]
         prior_k: usize,
+        /// Tell the predictors' visual heads where the forecast tip is (`visual_head_action = "tip"`, an
+        /// option beyond the paper), through a layer that starts at zero, to train on from there.
+        #[arg(long)]
+        tip_action: bool,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(data::SynthArgs),
@@ -224,6 +228,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             widen_traj_head,
             neighbour_prior,
             prior_k,
+            tip_action,
         } => {
             let dtype = match dtype.as_str() {
                 "f16" => candle_core::DType::F16,
@@ -245,7 +250,13 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     &hist, &fut, prior_k,
                 )?)
             };
-            for p in surgwam::model::weights::convert_bundle(&weights, &out, dtype, widen_traj_head, bank.as_ref())? {
+            let opts = surgwam::model::weights::ConvertOptions {
+                dtype,
+                widen_traj_head,
+                prior: bank.as_ref(),
+                tip_action,
+            };
+            for p in surgwam::model::weights::convert_bundle(&weights, &out, &opts)? {
                 println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
             }
             Ok(())
