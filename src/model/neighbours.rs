@@ -43,35 +43,50 @@ impl NeighbourBaseline {
     /// Fits on `histories[i]` (n points each) and their `futures[i]` (the same number of points each).
     /// `k` is clamped to the number of training clips when it asks for more.
     pub fn fit(histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>], k: usize) -> anyhow::Result<Self> {
-        anyhow::ensure!(k >= 1, "k must be at least 1");
-        anyhow::ensure!(!histories.is_empty(), "no training trajectories to fit on");
         anyhow::ensure!(
             histories.len() == futures.len(),
             "{} histories but {} futures",
             histories.len(),
             futures.len()
         );
+        let futures_rel = histories
+            .iter()
+            .zip(futures)
+            .map(|(h, f)| {
+                let last = h.last().copied().unwrap_or_default();
+                f.iter().map(|p| [p[0] - last[0], p[1] - last[1]]).collect()
+            })
+            .collect();
+        Self::from_relative(histories.to_vec(), futures_rel, k)
+    }
+
+    /// The bank from histories and futures already relative to each history's last point (what
+    /// `fit` makes and the bundle's file stores), checked for equal lengths.
+    fn from_relative(histories: Vec<Vec<[f64; 2]>>, futures_rel: Vec<Vec<[f64; 2]>>, k: usize) -> anyhow::Result<Self> {
+        anyhow::ensure!(k >= 1, "k must be at least 1");
+        anyhow::ensure!(!histories.is_empty(), "no training trajectories to fit on");
+        anyhow::ensure!(
+            histories.len() == futures_rel.len(),
+            "{} histories but {} futures",
+            histories.len(),
+            futures_rel.len()
+        );
         let history_len = histories[0].len();
         anyhow::ensure!(history_len >= 2, "a history needs at least 2 points, got {history_len}");
-        let steps = futures[0].len();
-        let mut features = Vec::with_capacity(histories.len());
-        let mut futures_rel = Vec::with_capacity(histories.len());
-        for (i, (h, f)) in histories.iter().zip(futures).enumerate() {
+        let steps = futures_rel[0].len();
+        for (i, (h, f)) in histories.iter().zip(&futures_rel).enumerate() {
             anyhow::ensure!(
                 h.len() == history_len && f.len() == steps,
                 "training clip {i} has {} history and {} future points, expected {history_len} and {steps}",
                 h.len(),
                 f.len()
             );
-            let last = h[history_len - 1];
-            features.push(Self::feature(h));
-            futures_rel.push(f.iter().map(|p| [p[0] - last[0], p[1] - last[1]]).collect());
         }
         Ok(Self {
             k: k.min(histories.len()),
             history_len,
-            histories: histories.to_vec(),
-            features,
+            features: histories.iter().map(|h| Self::feature(h)).collect(),
+            histories,
             futures_rel,
         })
     }
@@ -109,6 +124,13 @@ impl NeighbourBaseline {
     /// Indices of the k nearest training clips, nearest first, leaving out `skip` (e.g. the query's own
     /// clip when the evaluated split overlaps the training split).
     pub(crate) fn neighbours(&self, history: &[[f64; 2]], skip: Option<usize>) -> anyhow::Result<Vec<usize>> {
+        self.nearest(history, |i, _| Some(i) == skip)
+    }
+
+    /// The k nearest training clips of `history` among those `left_out(index, squared distance)`
+    /// does not drop, nearest first; ties go to the earlier clip. The one search every prediction
+    /// goes through.
+    fn nearest(&self, history: &[[f64; 2]], left_out: impl Fn(usize, f64) -> bool) -> anyhow::Result<Vec<usize>> {
         anyhow::ensure!(
             history.len() == self.history_len,
             "the query has {} history points, the baseline was fitted on {}",
@@ -120,13 +142,27 @@ impl NeighbourBaseline {
             .features
             .iter()
             .enumerate()
-            .filter(|(i, _)| Some(*i) != skip)
             .map(|(i, f)| (f.iter().zip(&q).map(|(a, b)| (a - b).powi(2)).sum::<f64>(), i))
+            .filter(|&(dist, i)| !left_out(i, dist))
             .collect();
         anyhow::ensure!(!d.is_empty(), "no training clip is left to take neighbours from");
         // (distance, index) order: ties go to the earlier clip.
         d.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
         Ok(d.into_iter().take(self.k).map(|(_, i)| i).collect())
+    }
+
+    /// The query's last point plus the mean relative future of the clips `nn`.
+    fn mean_future(&self, history: &[[f64; 2]], nn: &[usize]) -> Vec<[f64; 2]> {
+        let last = history[history.len() - 1];
+        let n = nn.len() as f64;
+        (0..self.steps())
+            .map(|j| {
+                let (sx, sy) = nn.iter().fold((0.0, 0.0), |(x, y), &i| {
+                    (x + self.futures_rel[i][j][0], y + self.futures_rel[i][j][1])
+                });
+                [last[0] + sx / n, last[1] + sy / n]
+            })
+            .collect()
     }
 
     /// The forecast for `history`: its last point plus the mean relative future of its neighbours.
@@ -136,49 +172,14 @@ impl NeighbourBaseline {
 
     /// `predict` with training clip `skip` left out of the neighbours (leave-one-out).
     pub fn predict_excluding(&self, history: &[[f64; 2]], skip: Option<usize>) -> anyhow::Result<Vec<[f64; 2]>> {
-        let nn = self.neighbours(history, skip)?;
-        let last = history[history.len() - 1];
-        let steps = self.futures_rel[0].len();
-        let n = nn.len() as f64;
-        Ok((0..steps)
-            .map(|j| {
-                let (sx, sy) = nn.iter().fold((0.0, 0.0), |(x, y), &i| {
-                    (x + self.futures_rel[i][j][0], y + self.futures_rel[i][j][1])
-                });
-                [last[0] + sx / n, last[1] + sy / n]
-            })
-            .collect())
+        Ok(self.mean_future(history, &self.neighbours(history, skip)?))
     }
 
     /// `predict`, leaving out every training clip whose history is the query's own (squared feature
     /// distance under 1e-18). Training with the neighbour prior asks this of its own clips, which are
     /// in the bank: the prior then holds no copy of the future being learned, as at inference.
     pub(crate) fn predict_leaving_out_exact(&self, history: &[[f64; 2]]) -> anyhow::Result<Vec<[f64; 2]>> {
-        let q = Self::feature(history);
-        let same: Vec<usize> = self
-            .features
-            .iter()
-            .enumerate()
-            .filter(|(_, f)| f.iter().zip(&q).map(|(a, b)| (a - b).powi(2)).sum::<f64>() < 1e-18)
-            .map(|(i, _)| i)
-            .collect();
-        match same.as_slice() {
-            [] => self.predict(history),
-            [one] => self.predict_excluding(history, Some(*one)),
-            many => {
-                // Rare (duplicated clips): drop them all through a refit-free filter.
-                let keep: Vec<usize> = (0..self.len()).filter(|i| !many.contains(i)).collect();
-                anyhow::ensure!(!keep.is_empty(), "no training clip is left to take neighbours from");
-                let sub = Self {
-                    k: self.k.min(keep.len()),
-                    history_len: self.history_len,
-                    histories: keep.iter().map(|&i| self.histories[i].clone()).collect(),
-                    features: keep.iter().map(|&i| self.features[i].clone()).collect(),
-                    futures_rel: keep.iter().map(|&i| self.futures_rel[i].clone()).collect(),
-                };
-                sub.predict(history)
-            }
-        }
+        Ok(self.mean_future(history, &self.nearest(history, |_, dist| dist < 1e-18)?))
     }
 
     /// Future steps of each training clip.
@@ -225,23 +226,7 @@ impl NeighbourBaseline {
                 .map(|c| c.chunks(2).map(|p| [p[0] as f64, p[1] as f64]).collect())
                 .collect())
         };
-        let (histories, futures_rel) = (get("histories")?, get("futures_rel")?);
-        anyhow::ensure!(
-            histories.len() == futures_rel.len(),
-            "the trajectory prior has {} histories but {} futures",
-            histories.len(),
-            futures_rel.len()
-        );
-        // `fit` takes absolute futures: put each back on its clip's last point.
-        let futures: Vec<Vec<[f64; 2]>> = histories
-            .iter()
-            .zip(&futures_rel)
-            .map(|(h, f)| {
-                let last = h[h.len() - 1];
-                f.iter().map(|p| [last[0] + p[0], last[1] + p[1]]).collect()
-            })
-            .collect();
-        Self::fit(&histories, &futures, k)
+        Self::from_relative(get("histories")?, get("futures_rel")?, k)
     }
 }
 

@@ -248,15 +248,22 @@ impl Predictor {
     /// taken as the observed history (with the `neighbour` prior: the rollout's first forward).
     pub fn forward(&self, window: &LatentState) -> Result<LatentState> {
         let plan = self.rollout_prior(&window.points, false)?;
+        self.forward_at(window, plan.as_ref(), 0)
+    }
+
+    /// The forward of a rollout whose window ends `first` predicted steps after the history:
+    /// `plan` is the rollout's trajectory prior (`rollout_prior`, `None` for constant velocity), of
+    /// which this forward takes its own steps (`chunk_prior`).
+    pub(crate) fn forward_at(&self, window: &LatentState, plan: Option<&Tensor>, first: usize) -> Result<LatentState> {
         let prior = plan
-            .map(|p| chunk_prior(&p, 0, self.steps_per_forward()?))
+            .map(|p| chunk_prior(p, first, self.steps_per_forward()?))
             .transpose()?;
         self.forward_with_prior(window, prior.as_ref())
     }
 
     /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
     /// displacements from the window's last point, `chunk_prior`); `None` for constant velocity.
-    pub(crate) fn forward_with_prior(&self, window: &LatentState, prior: Option<&Tensor>) -> Result<LatentState> {
+    fn forward_with_prior(&self, window: &LatentState, prior: Option<&Tensor>) -> Result<LatentState> {
         let (b, k, n, _) = window.mid.dims4()?;
         if k != self.history {
             candle_core::bail!("predictor expects a window of {} steps, got {k}", self.history);
@@ -471,27 +478,10 @@ mod tests {
             .flat_map(|j| [j as f32 * 0.01, (j * j) as f32 * 0.001])
             .collect();
         let plan = Tensor::from_vec(plan, (1, 6, 2), &Device::Cpu).unwrap();
-        let first = chunk_prior(&plan, 0, 3)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
-        assert_eq!(
-            first,
-            plan.narrow(1, 0, 3)
-                .unwrap()
-                .flatten_all()
-                .unwrap()
-                .to_vec1::<f32>()
-                .unwrap()
-        );
-        let second = chunk_prior(&plan, 3, 3)
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap();
+        let flat = |t: Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let first = flat(chunk_prior(&plan, 0, 3).unwrap());
+        assert_eq!(first, flat(plan.narrow(1, 0, 3).unwrap()));
+        let second = flat(chunk_prior(&plan, 3, 3).unwrap());
         // Step 3 + i from step 3: (0.01 i, 0.001 ((3 + i)^2 - 9)).
         for i in 1..=3 {
             let (dx, dy) = (second[2 * (i - 1)], second[2 * (i - 1) + 1]);

@@ -3,7 +3,7 @@
 use candle_core::Result;
 
 use super::config::{RolloutConfig, RolloutMode};
-use super::predictor::{chunk_prior, Predictor};
+use super::predictor::Predictor;
 use super::state::{slide_window, LatentState};
 
 /// Forecasts `horizon` future states from a history window of `rollout.history` states.
@@ -15,7 +15,7 @@ use super::state::{slide_window, LatentState};
 /// One-shot: one forward predicts all `rollout.horizon` states; the first `horizon` are kept.
 ///
 /// With the `neighbour` trajectory prior, its forecast is made once from `history` and each chunk
-/// takes its own steps of it (`chunk_prior`).
+/// takes its own steps of it (`Predictor::forward_at`).
 pub fn rollout(
     predictor: &Predictor,
     rollout: &RolloutConfig,
@@ -48,8 +48,7 @@ pub fn rollout_each(
             let mut window = history.clone();
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {
-                let prior = plan.as_ref().map(|p| chunk_prior(p, j * chunk, chunk)).transpose()?;
-                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
+                let pred = predictor.forward_at(&window, plan.as_ref(), j * chunk)?;
                 on_predicted(&pred)?;
                 window = slide_window(&window, &pred)?;
                 chunks.push(pred);
@@ -129,8 +128,7 @@ pub fn rollout_with_feedback(
             let mut window = history;
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {
-                let prior = plan.as_ref().map(|p| chunk_prior(p, j * chunk, chunk)).transpose()?;
-                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
+                let pred = predictor.forward_at(&window, plan.as_ref(), j * chunk)?;
                 let fed = if feed.uses_truth() {
                     let t = truth.narrow_steps(k + j * chunk, chunk)?;
                     let (mid, last) = if feed.true_latents {

@@ -331,6 +331,9 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 c.predictor.traj_head_features
             );
         }
+        if widen_traj_head {
+            c.predictor.traj_head_features = super::config::PointFeatures::History;
+        }
         if let Some(bank) = prior {
             anyhow::ensure!(
                 bank.steps() >= c.rollout.horizon,
@@ -409,10 +412,6 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
         } else if name == super::bundle::CONFIG {
             match &cfg {
                 Some(c) => {
-                    let mut c = c.clone();
-                    if widen_traj_head {
-                        c.predictor.traj_head_features = super::config::PointFeatures::History;
-                    }
                     std::fs::write(&to, c.to_toml_string()?)
                         .with_context(|| format!("cannot write {}", to.display()))?;
                 }

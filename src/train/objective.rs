@@ -7,7 +7,6 @@ use serde::Serialize;
 use super::config::{LossConfig, TrainConfig};
 use super::losses;
 use crate::model::kernels::autograd::{broadcast_add, broadcast_mul};
-use crate::model::predictor::chunk_prior;
 use crate::model::state::{slide_window, LatentState};
 use crate::model::{Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
@@ -149,23 +148,15 @@ pub(crate) fn training_rollout(
     let window = truth.narrow_steps(0, history)?;
     // The clips trained on are in the neighbour prior's bank: leave each one's own entry out.
     let plan = predictor.rollout_prior(&window.points, true)?;
-    let steps = predictor.steps_per_forward()?;
     match predictor.mode() {
-        RolloutMode::Oneshot => {
-            let prior = plan.map(|p| chunk_prior(&p, 0, steps)).transpose()?;
-            predictor.forward_with_prior(&window, prior.as_ref())
-        }
+        RolloutMode::Oneshot => predictor.forward_at(&window, plan.as_ref(), 0),
         RolloutMode::Chunked => {
-            let chunk = steps;
+            let chunk = predictor.steps_per_forward()?;
             let mut window = window;
             let mut preds = Vec::new();
             let mut next = history;
             while next < total {
-                let prior = plan
-                    .as_ref()
-                    .map(|p| chunk_prior(p, next - history, chunk))
-                    .transpose()?;
-                let pred = predictor.forward_with_prior(&window, prior.as_ref())?;
+                let pred = predictor.forward_at(&window, plan.as_ref(), next - history)?;
                 let gt = truth.narrow_steps(next, chunk)?;
                 window = slide_window(&window, &mix_states(&pred, &gt, feed, rng)?)?;
                 preds.push(pred);
