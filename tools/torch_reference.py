@@ -106,7 +106,7 @@ def blend_matrix(grid, patch, overlap):
 
 
 class Model:
-    def __init__(self, bundle: Path, sdpa: bool = True):
+    def __init__(self, bundle: Path, sdpa: bool = True, device: str = "cpu"):
         self.cfg = tomllib.loads((bundle / "config.toml").read_text())
         self.e, self.p, self.d, self.r = (self.cfg[k] for k in ("encoder", "predictor", "decoder", "rollout"))
         if self.p.get("traj_prior", "constant_velocity") != "constant_velocity":
@@ -116,13 +116,13 @@ class Model:
             raise SystemExit(f"{bundle}: visual_head_action {self.p['visual_head_action']!r} is not implemented in the PyTorch peer")
         self.sdpa = sdpa
         enc = bundle / "encoder.safetensors"  # absent in a training step's directory (predictor stage)
-        self.enc = load_file(enc) if enc.exists() else None
-        self.dec = load_file(bundle / "decoder.safetensors")
+        self.enc = load_file(enc, device=device) if enc.exists() else None
+        self.dec = load_file(bundle / "decoder.safetensors", device=device)
         self.pred = {}
         for mode in ("chunked", "oneshot"):
             path = bundle / f"predictor_{mode}.safetensors"
             if path.exists():
-                self.pred[mode] = load_file(path)
+                self.pred[mode] = load_file(path, device=device)
         self.mean = torch.tensor(self.e["image_mean"], dtype=torch.float32)
         self.std = torch.tensor(self.e["image_std"], dtype=torch.float32)
         e = self.e
@@ -253,7 +253,7 @@ class Model:
 
 def check(model, inputs, expected_path):
     expected = load_file(expected_path)
-    got = model.outputs(inputs["frames"], inputs["points"])
+    got = {k: v.cpu() for k, v in model.outputs(inputs["frames"], inputs["points"]).items()}
     errors = {}
     for name, want in sorted(expected.items()):
         if name not in got or got[name].shape != want.shape:
@@ -272,7 +272,7 @@ def sha256(path):
 
 def write_fixture(model, inputs, input_path, bundle, out: Path, seed, preset):
     """The committed fixture: subsampled PyTorch outputs, per-step means, and the hashes of what was read."""
-    got = model.outputs(inputs["frames"], inputs["points"])
+    got = {k: v.cpu() for k, v in model.outputs(inputs["frames"], inputs["points"]).items()}
     tensors, strides = {}, {}
     for name, t in got.items():
         stride = STRIDES[name.split(".")[1]]
@@ -295,12 +295,20 @@ def write_fixture(model, inputs, input_path, bundle, out: Path, seed, preset):
     print(f"wrote {out / 'expected.safetensors'} and {out / 'manifest.json'}", file=sys.stderr)
 
 
+def sync():
+    """Waits for the GPU's queued work (CUDA runs asynchronously); nothing on the CPU."""
+    if torch.cuda.is_available() and torch.get_default_device().type == "cuda":
+        torch.cuda.synchronize()
+
+
 def timed(runs, fn):
     fn()  # warm-up
+    sync()
     times = []
     for _ in range(max(runs, 1)):
         t = time.perf_counter()
         fn()
+        sync()
         times.append(time.perf_counter() - t)
     return sorted(times)
 
@@ -321,7 +329,7 @@ def encoder_flops_per_step(e):
 def bench(model, inputs, runs):
     frames, points = inputs["frames"], inputs["points"]
     k, horizon = model.r["history"], model.r["horizon"]
-    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)
+    a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)  # on the default device
     mm = timed(max(runs, 5), lambda: a @ b)
     enc = timed(runs, lambda: model.encode_steps(frames))
     mid, last = model.encode_steps(frames)
@@ -333,6 +341,7 @@ def bench(model, inputs, runs):
     return {
         "torch_version": torch.__version__,
         "threads": torch.get_num_threads(),
+        "device": str(torch.get_default_device()),
         "attention": "sdpa" if model.sdpa else "math",
         "matmul_gflops": 2 * 1024**3 / mm[0] / 1e9,
         "encoder_per_step_s": per_step,
@@ -357,13 +366,16 @@ def main():
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--attention", choices=["sdpa", "math"], default="sdpa")
     ap.add_argument("--json", type=Path, help="also write the JSON report here")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]: where the weights, inputs and every new tensor live")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
+    # Every tensor the model makes without naming a device (rope tables, aranges, zeros) lands here.
+    torch.set_default_device(a.device)
     input_path = a.input or (a.check[0] if a.check else None)
     if input_path is None:
         ap.error("give --input or --check")
-    model = Model(a.bundle, sdpa=a.attention == "sdpa")
-    inputs = load_file(input_path)
+    model = Model(a.bundle, sdpa=a.attention == "sdpa", device=a.device)
+    inputs = load_file(input_path, device=a.device)
     report = {}
     with torch.inference_mode():
         if a.check:

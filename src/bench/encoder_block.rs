@@ -37,7 +37,9 @@ pub fn time_encoder_block(cfg: &ModelConfig, runs: usize, dev: &Device) -> anyho
         let n = grid.0 * grid.1 * grid.2;
         let x = Tensor::randn(0f32, 1f32, (1, n, e.hidden_size), &dev)?;
         let rope = crate::model::encoder::rope_3d_tables(e.head_dim(), grid, e.rope_theta, &dev)?;
-        let t = median(&time_runs(runs, || Ok(block.forward(&x, Some(&rope)).map(|_| ())?))?);
+        let t = median(&time_runs(x.device(), runs, || {
+            Ok(block.forward(&x, Some(&rope)).map(|_| ())?)
+        })?);
         lines.push(format!("  {n:>4} tokens: {t:.4} s"));
     }
     Ok(lines.join("\n"))

@@ -10,13 +10,21 @@ use crate::model::config::EncoderConfig;
 use crate::model::{LatentState, RolloutMode, WorldModel};
 use crate::rng::Rng;
 
-/// Seconds of each of `runs` calls, after one untimed warm-up call.
-pub(crate) fn time_runs(runs: usize, mut f: impl FnMut() -> anyhow::Result<()>) -> anyhow::Result<Vec<f64>> {
+/// Seconds of each of `runs` calls, after one untimed warm-up call. Each call is timed until `dev`
+/// has finished its work: a GPU runs candle's ops asynchronously, so the clock stops only after
+/// `synchronize` (a no-op on the CPU).
+pub(crate) fn time_runs(
+    dev: &Device,
+    runs: usize,
+    mut f: impl FnMut() -> anyhow::Result<()>,
+) -> anyhow::Result<Vec<f64>> {
     f()?;
+    dev.synchronize()?;
     let mut times = Vec::with_capacity(runs);
     for _ in 0..runs.max(1) {
         let t = Instant::now();
         f()?;
+        dev.synchronize()?;
         times.push(t.elapsed().as_secs_f64());
     }
     Ok(times)
@@ -51,7 +59,7 @@ pub(crate) fn matmul_peak(runs: usize, dev: &Device) -> anyhow::Result<Value> {
     let n = 1024;
     let a = Tensor::randn(0f32, 1f32, (n, n), dev)?;
     let b = Tensor::randn(0f32, 1f32, (n, n), dev)?;
-    let times = time_runs(runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?;
+    let times = time_runs(dev, runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?;
     let best = percentile(&times, 0.0);
     let flops = 2.0 * (n as f64).powi(3);
     Ok(json!({"n": n, "best_s": best, "median_s": median(&times), "gflops": flops / best / 1e9}))
@@ -76,7 +84,7 @@ pub(crate) fn inputs(model: &WorldModel, frames: Tensor, points: Tensor) -> anyh
 /// and the time divided by K. `peak_gflops` is the matmul peak of the same run.
 pub(crate) fn encoder(model: &WorldModel, x: &Inputs, runs: usize, peak_gflops: Option<f64>) -> anyhow::Result<Value> {
     let k = model.cfg.rollout.history;
-    let times = time_runs(runs, || {
+    let times = time_runs(model.device(), runs, || {
         Ok(model
             .encoder
             .encode_steps(&x.frames, model.cfg.causal_rule)
@@ -97,7 +105,7 @@ pub(crate) fn encoder(model: &WorldModel, x: &Inputs, runs: usize, peak_gflops: 
 
 pub(crate) fn predictor(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
     let p = model.predictor(RolloutMode::Chunked)?;
-    let times = time_runs(runs, || Ok(p.forward(&x.history).map(|_| ())?))?;
+    let times = time_runs(model.device(), runs, || Ok(p.forward(&x.history).map(|_| ())?))?;
     Ok(json!({"per_chunk_s": median(&times), "chunk": model.cfg.rollout.chunk}))
 }
 
@@ -105,14 +113,14 @@ pub(crate) fn predictor(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::
 pub(crate) fn decoder(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
     let k = model.cfg.rollout.history;
     let last = x.history.narrow_steps(k - 1, 1)?;
-    let times = time_runs(runs, || Ok(model.decode(&last).map(|_| ())?))?;
+    let times = time_runs(model.device(), runs, || Ok(model.decode(&last).map(|_| ())?))?;
     Ok(json!({"per_frame_s": median(&times)}))
 }
 
 /// Frames to decoded forecast, chunked, full horizon: what one service request computes.
 pub(crate) fn forecast(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
     let h = model.cfg.rollout.horizon;
-    let times = time_runs(runs, || {
+    let times = time_runs(model.device(), runs, || {
         model.forecast(&x.frames, &x.points, RolloutMode::Chunked, h, true)?;
         Ok(())
     })?;
@@ -155,6 +163,7 @@ pub(crate) fn stream(model: &WorldModel, seed: u64, runs: usize) -> anyhow::Resu
         let (history, counts) = model.encode_history_cached(&frames, &points, &mut cache)?;
         let last_frame = frames.narrow(1, k - 1, 1)?.squeeze(1)?;
         let out = model.forecast_from(&history, RolloutMode::Chunked, h, Some(&last_frame))?;
+        dev.synchronize()?;
         if r > 0 {
             times.push(t.elapsed().as_secs_f64());
             encoded += counts.encoded;

@@ -47,6 +47,8 @@ pub(crate) fn run(
         .arg(&expected)
         .arg("--bench")
         .args(["--runs", &runs.to_string(), "--threads", &threads.to_string()])
+        // The peer computes where candle does: the same GPU, or the CPU.
+        .args(["--device", &crate::device::describe(model.device())])
         .arg("--json")
         .arg(&report)
         .stdout(std::process::Stdio::null())

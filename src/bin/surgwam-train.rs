@@ -42,8 +42,8 @@ struct Cli {
     /// One line per epoch instead of a progress bar.
     #[arg(long)]
     no_progress: bool,
-    /// Device to train on.
-    #[arg(long, value_enum, default_value_t = DeviceChoice::Cpu)]
+    /// Device to train on: cpu, cuda, cuda:N or auto (docs/GPU.md).
+    #[arg(long, env = "SURGWAM_DEVICE", default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     /// Stop after this many epochs of this invocation, exporting the best so far (continue with --resume).
     #[arg(long)]
@@ -88,7 +88,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         encoder_weights: cli.encoder_weights,
         resume: cli.resume,
         progress: !cli.no_progress,
-        device: cli.device.device(),
+        device: cli.device.device()?,
         stop_after_epochs: cli.stop_after,
         interrupt: Some(surgwam::train::interrupt::on_signal()?),
     };

@@ -22,8 +22,9 @@ struct Cli {
     /// Log format: text for people, json for log collectors.
     #[arg(long, global = true, env = "SURGWAM_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
     log_format: LogFormat,
-    /// Device to run the model on; chosen here once and passed to every command.
-    #[arg(long, global = true, value_enum, default_value_t = DeviceChoice::Cpu)]
+    /// Device to run the model on: cpu, cuda, cuda:N or auto (cuda needs a build with the `cuda`
+    /// feature, docs/GPU.md); chosen here once and passed to every command.
+    #[arg(long, global = true, env = "SURGWAM_DEVICE", default_value_t = DeviceChoice::Cpu)]
     device: DeviceChoice,
     #[command(subcommand)]
     command: Command,
@@ -42,8 +43,8 @@ struct EvalCommand {
 
 impl EvalCommand {
     /// Takes the global option `--NAME` (`--NAME V` or `--NAME=V`) out of the arguments, where clap
-    /// left it among them, parsed as `T`; the last one wins.
-    fn take_global<T: clap::ValueEnum>(&mut self, name: &str) -> Option<T> {
+    /// left it among them, parsed by `parse`; the last one wins.
+    fn take_global<T>(&mut self, name: &str, parse: impl Fn(&str) -> Result<T, String>) -> Option<T> {
         let flag = format!("--{name}");
         let mut found = None;
         let mut kept = Vec::with_capacity(self.args.len());
@@ -58,18 +59,13 @@ impl EvalCommand {
                 kept.push(a);
                 continue;
             };
-            match value.as_deref().map(|v| T::from_str(v, false)) {
+            match value.as_deref().map(&parse) {
                 Some(Ok(v)) => found = Some(v),
-                _ => {
-                    let allowed: Vec<String> = T::value_variants()
-                        .iter()
-                        .filter_map(|v| v.to_possible_value().map(|p| p.get_name().to_string()))
-                        .collect();
-                    clap::Error::raw(
-                        clap::error::ErrorKind::InvalidValue,
-                        format!("{flag} takes {}, got {value:?}\n", allowed.join(" or ")),
-                    )
-                    .exit()
+                Some(Err(why)) => {
+                    clap::Error::raw(clap::error::ErrorKind::InvalidValue, format!("{flag}: {why}\n")).exit()
+                }
+                None => {
+                    clap::Error::raw(clap::error::ErrorKind::InvalidValue, format!("{flag} takes a value\n")).exit()
                 }
             }
         }
@@ -162,10 +158,13 @@ fn main() {
     surgwam::alloc::tune_for_tensors();
     let mut cli = Cli::parse();
     if let Command::Eval(eval) = &mut cli.command {
-        if let Some(f) = eval.take_global("log-format") {
+        let log_format = |v: &str| {
+            <LogFormat as clap::ValueEnum>::from_str(v, false).map_err(|_| format!("takes text or json, got {v:?}"))
+        };
+        if let Some(f) = eval.take_global("log-format", log_format) {
             cli.log_format = f;
         }
-        if let Some(d) = eval.take_global("device") {
+        if let Some(d) = eval.take_global("device", str::parse::<DeviceChoice>) {
             cli.device = d;
         }
     }
@@ -184,7 +183,10 @@ fn main() {
 }
 
 fn run(cli: Cli) -> anyhow::Result<()> {
-    let device = cli.device.device();
+    let device = cli.device.device()?;
+    if !device.is_cpu() {
+        tracing::info!("computing on {}", surgwam::device::describe(&device));
+    }
     match cli.command {
         Command::Serve(args) => surgwam::server::run(args.into(), &device),
         Command::Forecast(args) => surgwam::server::offline::run(args.into(), &device),
