@@ -383,9 +383,11 @@ components:
         error_type: {type: string}
     ModelInfo:
       type: object
-      required: [model, input_size, history, chunk, horizon, modes, max_batch_size]
+      required: [model, input_size, history, chunk, horizon, modes, max_batch_size, device, precision]
       properties:
         model: {$ref: '#/components/schemas/ModelIdentity'}
+        device: {type: string, description: 'Where the model computes: cpu or cuda:N.'}
+        precision: {type: string, enum: [f32, bf16], description: 'Matmul precision (serve --dtype).'}
         input_size: {type: integer, description: Side of the square model input, in pixels.}
         history: {type: integer}
         chunk: {type: integer}

@@ -48,6 +48,39 @@ impl fmt::Display for DeviceChoice {
     }
 }
 
+/// The precision of the model's matrix products at inference (`--dtype`): `f32`, or `bf16`, where
+/// every linear layer's weights are held in bf16 and its product runs on bf16-rounded inputs with the
+/// result returned in f32; norms, softmax, the residual stream and the points stay f32. Training is
+/// always f32. On a CPU without bf16 matmul units candle widens bf16 back to f32 for the product,
+/// so there bf16 is slower than f32 and only shows its accuracy (docs/PERFORMANCE.md, "bf16").
+// No doc comments on the variants: clap would print them as per-value help.
+#[allow(missing_docs)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    /// The dtype the model's matmul weights are loaded in.
+    pub fn matmul_dtype(self) -> candle_core::DType {
+        match self {
+            Precision::F32 => candle_core::DType::F32,
+            Precision::Bf16 => candle_core::DType::BF16,
+        }
+    }
+
+    /// `f32` or `bf16`.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+}
+
 /// Whether this build has candle's CUDA backend (the `cuda` cargo feature).
 pub const CUDA_BUILT: bool = cfg!(feature = "cuda");
 

@@ -40,9 +40,14 @@ fn fixture_config() -> EncoderConfig {
 fn load_encoder(file: &str) -> anyhow::Result<Encoder> {
     let path = fixture(file);
     let cfg = fixture_config();
-    load_component("encoder", &path, read_encoder_tensors(&path)?, &Device::Cpu, |vb| {
-        Encoder::new(&cfg, vb)
-    })
+    load_component(
+        "encoder",
+        &path,
+        read_encoder_tensors(&path)?,
+        &Device::Cpu,
+        candle_core::DType::F32,
+        |vb| Encoder::new(&cfg, vb),
+    )
 }
 
 fn check_parity(file: &str) {
@@ -95,7 +100,9 @@ fn write_variant(name: &str, edit: impl FnOnce(&mut HashMap<String, Tensor>)) ->
 fn load_error(path: &Path) -> String {
     let cfg = fixture_config();
     let tensors = read_encoder_tensors(path).unwrap();
-    match load_component("encoder", path, tensors, &Device::Cpu, |vb| Encoder::new(&cfg, vb)) {
+    match load_component("encoder", path, tensors, &Device::Cpu, candle_core::DType::F32, |vb| {
+        Encoder::new(&cfg, vb)
+    }) {
         Ok(_) => panic!("loading {} should fail", path.display()),
         Err(e) => format!("{e:#}"),
     }
@@ -138,6 +145,7 @@ fn wrong_config_against_real_checkpoint_lists_the_keys() {
         &path,
         read_encoder_tensors(&path).unwrap(),
         &Device::Cpu,
+        candle_core::DType::F32,
         |vb| Encoder::new(&cfg, vb),
     )
     .expect_err("a 4-block config cannot load a 3-block checkpoint");

@@ -13,6 +13,7 @@ fn args() -> ServeSettings {
     ServeSettings {
         weights: "weights".into(),
         encoder_weights: None,
+        precision: Default::default(),
         host: "127.0.0.1".into(),
         port: 0,
         max_batch_size: 4,
@@ -726,6 +727,10 @@ async fn info_and_metrics_report_the_model_and_the_traffic() {
         (Some(128), Some(5), Some(3), Some(15))
     );
     assert_eq!(info["modes"], json!(["chunked", "oneshot"]));
+    assert_eq!(
+        (info["device"].as_str(), info["precision"].as_str()),
+        (Some("cpu"), Some("f32"))
+    );
     let (status, _) = post_json(&c, &url, &body()).await;
     assert_eq!(status, 200);
     let text = c

@@ -64,6 +64,8 @@ pub struct BenchSettings {
     pub examples: PathBuf,
     /// JSON report; default `runs/bench/bench-<preset>.json`.
     pub json: Option<PathBuf>,
+    /// Matmul precision of the model items (`--dtype`).
+    pub precision: crate::device::Precision,
 }
 
 /// `surgwam bench export-reference`: a seeded bundle, a fixed input and candle's outputs in `out`
@@ -110,11 +112,17 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
         );
     }
     let on = |item: &str| o.what.iter().any(|w| w == item);
+    anyhow::ensure!(
+        o.precision == crate::device::Precision::F32 || (o.torch.is_none() && !on("train") && !on("serve")),
+        "--dtype {}: the PyTorch peer, the train item and the serve item are f32 only; time them without --dtype",
+        o.precision.as_str()
+    );
     let threads = candle_core::utils::get_num_threads();
     let cfg = ModelConfig::preset(&o.preset)?;
     let (cpu, cpus) = peak::machine();
     let mut report = json!({
         "preset": cfg.preset, "runs": o.runs, "threads": threads, "seed": o.seed,
+        "device": crate::device::describe(device), "precision": o.precision.as_str(),
         "machine": {"cpu": cpu, "cpus": cpus},
         "candle": {}, "memory": {},
     });
@@ -131,6 +139,10 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     let built = if need_model {
         eprintln!("building a seeded {} model ...", cfg.preset);
         let (model, vars) = reference::seeded_model(&cfg, o.seed, &dev)?;
+        let model = match o.precision {
+            crate::device::Precision::F32 => model,
+            p => reference::reload_as(&cfg, &vars, p.matmul_dtype(), &dev)?,
+        };
         let (frames, points) = reference::reference_input(&cfg, o.seed, &dev)?;
         report["memory"]["rss_model_mb"] = json!(peak::rss_mb());
         let x = harness::inputs(&model, frames, points)?;

@@ -133,6 +133,21 @@ pub fn export(dir: &Path, cfg: &ModelConfig, seed: u64, dev: &Device) -> anyhow:
     Ok(bundle_dir)
 }
 
+/// The seeded model again, loaded through a bundle with its matmul weights in `matmul_dtype`
+/// (`WorldModel::load_as`): how `surgwam bench --dtype bf16` times the reduced-precision path.
+pub(crate) fn reload_as(
+    cfg: &ModelConfig,
+    vars: &ModelVars,
+    matmul_dtype: candle_core::DType,
+    dev: &Device,
+) -> anyhow::Result<WorldModel> {
+    let dir = std::env::temp_dir().join(format!("surgwam-bench-{}-{matmul_dtype:?}", std::process::id()));
+    write_bundle(&dir, cfg, vars)?;
+    let model = WorldModel::load_as(&dir, None, dev, matmul_dtype);
+    std::fs::remove_dir_all(&dir).ok();
+    model
+}
+
 /// Every `stride`-th element of the flattened tensor, from the first: how the committed fixture
 /// keeps a few hundred KB of the outputs (tools/torch_reference.py --write-fixture does the same).
 pub fn subsample(t: &Tensor, stride: usize) -> candle_core::Result<Vec<f32>> {

@@ -56,6 +56,18 @@ pub struct CacheKey {
     /// sha256 over every clip's id and annotation sha256, in manifest order.
     pub(crate) clips_sha256: String,
     pub(crate) num_clips: usize,
+    /// The encoder's matmul precision, `f32` or `bf16` (`--dtype`). Left out of f32 keys, so that
+    /// the entries made before there was a choice keep their names.
+    #[serde(default = "f32_name", skip_serializing_if = "is_f32_name")]
+    pub(crate) matmul_precision: String,
+}
+
+fn f32_name() -> String {
+    "f32".to_string()
+}
+
+fn is_f32_name(s: &str) -> bool {
+    s == "f32"
 }
 
 impl CacheKey {
@@ -70,6 +82,7 @@ impl CacheKey {
             manifest_sha256: sha256_file(&dataset.split.manifest_path(&dataset.root))?,
             clips_sha256: clips_sha256(dataset.clips())?,
             num_clips: dataset.len(),
+            matmul_precision: format!("{:?}", model.matmul_dtype()).to_lowercase(),
         })
     }
 

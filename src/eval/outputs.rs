@@ -131,7 +131,8 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "frame_composition": eval.composition.as_str(),
             "trajectory_prior": eval.trajectory_prior,
             "weights_sha256": eval.weights_sha256.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
-            "device": "cpu",
+            "device": eval.device,
+            "precision": a.precision.as_str(),
         },
         "dataset": {
             "root": a.data,

@@ -141,6 +141,10 @@ pub(crate) struct FigureClip {
     pub(crate) preds: Vec<(RowKind, Option<Vec<ImageF32>>)>,
 }
 
+fn cpu_name() -> String {
+    "cpu".to_string()
+}
+
 /// A finished evaluation: every row and clip, ready for the table, the files and the figures. It
 /// serialises whole but for the figures (`shard.json`, `super::shard`).
 #[derive(serde::Serialize, serde::Deserialize)]
@@ -158,6 +162,9 @@ pub struct Evaluation {
     /// What the model rows' trajectory residual is added to (`predictor.traj_prior`), in words.
     #[serde(default)]
     pub(crate) trajectory_prior: String,
+    /// Where the model computed (`cpu`, `cuda:N`).
+    #[serde(default = "cpu_name")]
+    pub(crate) device: String,
     pub(crate) weights_sha256: Vec<(String, String)>,
     pub(crate) dataset_clips: usize,
     /// Clips of the whole evaluation (the split, or `--max-clips` of it); more than `clips` holds in a

@@ -190,6 +190,7 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
         preset: cfg.preset.clone(),
         composition: cfg.decoder.composition,
         trajectory_prior: model.trajectory_prior_description(),
+        device: crate::device::describe(device),
         weights_sha256: model.weights_sha256.clone(),
         dataset_clips: ds.len(),
         clips_total: n,
@@ -203,7 +204,7 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
 
 /// The bundle with the evaluation's frame-composition overrides, checked against the protocol.
 fn load_for_eval(args: &EvalSettings, device: &Device) -> Result<WorldModel> {
-    let mut model = WorldModel::load(&args.weights, None, device)
+    let mut model = WorldModel::load_as(&args.weights, None, device, args.precision.matmul_dtype())
         .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
     if let Some(c) = args.composition {
         model.cfg.decoder.composition = c;

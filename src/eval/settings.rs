@@ -62,6 +62,9 @@ pub struct EvalSettings {
     pub composition: Option<crate::model::FrameComposition>,
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
     pub composition_deadband: Option<f32>,
+    /// Matmul precision of the model (`--dtype`): f32, or bf16 weights and products.
+    #[serde(default)]
+    pub precision: crate::device::Precision,
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     pub figure_clips: usize,
     /// Leave out clips whose annotations or frames are unusable, and report them, instead of failing.

@@ -356,6 +356,12 @@ pub(crate) fn notes(eval: &Evaluation) -> Result<Vec<String>> {
             n.push(s);
         }
     }
+    if eval.settings.precision != crate::device::Precision::F32 {
+        n.push(format!(
+            "Model rows computed with {} matmul weights and products (--dtype; norms, softmax, points in f32)",
+            eval.settings.precision.as_str()
+        ));
+    }
     if eval.trajectory_prior.starts_with("neighbour") {
         n.push(format!(
             "Model rows: the trajectory residual is added to the {} (predictor.traj_prior), not to constant velocity",

@@ -35,6 +35,11 @@ impl Encoder {
         self.patch_weight.device()
     }
 
+    /// The dtype the matmul weights are held in (the patch projection's, like every linear layer's).
+    pub(crate) fn matmul_dtype(&self) -> candle_core::DType {
+        self.patch_weight.dtype()
+    }
+
     /// Builds the encoder from the variables under `vb`.
     pub fn new(cfg: &EncoderConfig, vb: VarBuilder) -> Result<Self> {
         let d = cfg.hidden_size;
@@ -48,7 +53,7 @@ impl Encoder {
             },
         )?;
         let patch_weight = w.reshape((d, cfg.patch_dim()))?;
-        let patch_bias = pe.get_with_hints(d, "bias", candle_nn::Init::Const(0.0))?;
+        let patch_bias = pe.get_with_hints_dtype(d, "bias", candle_nn::Init::Const(0.0), candle_core::DType::F32)?;
         let blocks = (0..cfg.num_layers)
             .map(|i| {
                 Block::new(
@@ -90,8 +95,7 @@ impl Encoder {
             .permute(vec![0, 2, 4, 6, 1, 3, 5, 7])?
             .contiguous()?
             .reshape((b * nt * nh * nw, c * kt * p * p))?;
-        cubes
-            .matmul(&self.patch_weight.t()?)?
+        super::layers::reduced_precision_matmul(&cubes, &self.patch_weight.t()?)?
             .broadcast_add(&self.patch_bias)?
             .reshape((b, nt * nh * nw, self.cfg.hidden_size))
     }

@@ -5,7 +5,7 @@
 //! when nothing in its inputs is tracked for autograd, and the differentiable formulation otherwise.
 //! Inference stays fast and training stays correct without a mode flag.
 
-use candle_core::{Module, Result, Tensor, D};
+use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use super::kernels;
@@ -39,8 +39,9 @@ pub(crate) struct LayerNorm {
 
 impl LayerNorm {
     pub(crate) fn new(size: usize, eps: f64, vb: VarBuilder) -> Result<Self> {
-        let weight = vb.get_with_hints(size, "weight", Init::Const(1.0))?;
-        let bias = vb.get_with_hints(size, "bias", Init::Const(0.0))?;
+        // Norms stay f32 whatever the matmul precision (docs/PERFORMANCE.md, "bf16").
+        let weight = vb.get_with_hints_dtype(size, "weight", Init::Const(1.0), DType::F32)?;
+        let bias = vb.get_with_hints_dtype(size, "bias", Init::Const(0.0), DType::F32)?;
         Ok(Self { weight, bias, eps })
     }
 }
@@ -65,6 +66,10 @@ impl Module for LayerNorm {
 }
 
 /// A linear layer; weights are [out, in] like PyTorch's, so checkpoints load unchanged.
+///
+/// The weight comes in the VarBuilder's dtype, the matmul precision: f32, or bf16 for the reduced
+/// precision inference path, where the input is rounded to bf16 for the product and the result comes
+/// back as f32 (the bias, the activations and the residual stream stay f32).
 #[derive(Debug, Clone)]
 pub(crate) struct Linear {
     weight: Tensor,
@@ -80,7 +85,7 @@ impl Linear {
     pub(crate) fn with_std(in_dim: usize, out_dim: usize, bias: bool, std: f64, vb: VarBuilder) -> Result<Self> {
         let weight = vb.get_with_hints((out_dim, in_dim), "weight", Init::Randn { mean: 0.0, stdev: std })?;
         let bias = if bias {
-            Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?)
+            Some(vb.get_with_hints_dtype(out_dim, "bias", Init::Const(0.0), DType::F32)?)
         } else {
             None
         };
@@ -148,7 +153,7 @@ impl Linear {
             (true, true) => kernels::linear_gelu(&flat, &self.weight, bias)?,
             (true, false) => kernels::linear(&flat, &self.weight, bias, residual.as_ref())?,
             (false, _) => {
-                let mut out = flat.matmul(&self.weight.t()?)?;
+                let mut out = reduced_precision_matmul(&flat, &self.weight.t()?)?;
                 if let Some(b) = bias {
                     out = out.broadcast_add(b)?;
                 }
@@ -340,15 +345,25 @@ impl Block {
     }
 }
 
-/// A learned tensor parameter (positional or step embeddings).
+/// x @ w, where `w` may be held in a lower precision than `x` (bf16 weights): `x` is rounded to
+/// w's dtype for the product, whose result is returned in x's dtype.
+pub(crate) fn reduced_precision_matmul(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    if x.dtype() == w.dtype() {
+        return x.matmul(w);
+    }
+    x.to_dtype(w.dtype())?.matmul(w)?.to_dtype(x.dtype())
+}
+
+/// A learned tensor parameter (positional or step embeddings); f32 at every matmul precision.
 pub(crate) fn embedding_param(shape: &[usize], name: &str, vb: &VarBuilder) -> Result<Tensor> {
-    vb.get_with_hints(
+    vb.get_with_hints_dtype(
         shape,
         name,
         Init::Randn {
             mean: 0.0,
             stdev: INIT_STD,
         },
+        DType::F32,
     )
 }
 

@@ -259,7 +259,24 @@ impl WorldModel {
     /// (at least one must). `encoder_override` points at another encoder file (e.g. the SurgMotion
     /// `.pt` checkpoint).
     pub fn load(dir: &Path, encoder_override: Option<&Path>, device: &Device) -> anyhow::Result<Self> {
-        let mut model = Self::load_frozen(dir, encoder_override, device)?;
+        Self::load_as(dir, encoder_override, device, candle_core::DType::F32)
+    }
+
+    /// `load` with the matmul weights held in `matmul_dtype`: f32 (what `load` does), or bf16, the
+    /// reduced-precision inference path. There every linear layer's product runs on bf16-rounded
+    /// inputs and weights; norms, softmax, the residual stream, the points and the trajectory prior
+    /// stay f32 (docs/PERFORMANCE.md, "bf16"). Training always loads f32.
+    pub fn load_as(
+        dir: &Path,
+        encoder_override: Option<&Path>,
+        device: &Device,
+        matmul_dtype: candle_core::DType,
+    ) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            matches!(matmul_dtype, candle_core::DType::F32 | candle_core::DType::BF16),
+            "matmul precision {matmul_dtype:?}: f32 or bf16"
+        );
+        let mut model = Self::load_frozen_as(dir, encoder_override, device, matmul_dtype)?;
         for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
             let p = dir.join(bundle::predictor(mode));
             if !p.exists() {
@@ -271,6 +288,7 @@ impl WorldModel {
                 &p,
                 weights::read_tensors(&p, None)?,
                 device,
+                matmul_dtype,
                 |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
             )?
             .with_prior(model.trajectory_prior.clone())
@@ -296,6 +314,15 @@ impl WorldModel {
     /// Loads the frozen parts of a bundle (config, encoder, decoder) without predictors: what the
     /// predictor stage of training and the latent cache need.
     pub fn load_frozen(dir: &Path, encoder_override: Option<&Path>, device: &Device) -> anyhow::Result<Self> {
+        Self::load_frozen_as(dir, encoder_override, device, candle_core::DType::F32)
+    }
+
+    fn load_frozen_as(
+        dir: &Path,
+        encoder_override: Option<&Path>,
+        device: &Device,
+        matmul_dtype: candle_core::DType,
+    ) -> anyhow::Result<Self> {
         let verified = bundle::verify_checksums(dir)?;
         if verified.is_none() {
             tracing::warn!(
@@ -313,6 +340,7 @@ impl WorldModel {
             &enc_path,
             weights::read_encoder_tensors(&enc_path)?,
             device,
+            matmul_dtype,
             |vb| Encoder::new(&cfg.encoder, vb),
         )?;
         let dec_path = dir.join(bundle::DECODER);
@@ -321,6 +349,7 @@ impl WorldModel {
             &dec_path,
             weights::read_tensors(&dec_path, None)?,
             device,
+            matmul_dtype,
             |vb| Decoder::new(&cfg.decoder, &cfg.encoder, vb),
         )?;
         let mut weights_sha256 = vec![
@@ -386,6 +415,11 @@ impl WorldModel {
     /// The device the model runs on (its weights' device); inputs are built there.
     pub fn device(&self) -> &Device {
         self.encoder.device()
+    }
+
+    /// The dtype of the matmul weights (`load_as`): F32, or BF16 for the reduced-precision path.
+    pub fn matmul_dtype(&self) -> candle_core::DType {
+        self.encoder.matmul_dtype()
     }
 
     /// The predictor of `mode`; an error when the bundle has none.

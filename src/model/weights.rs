@@ -241,12 +241,14 @@ pub(crate) fn check_tensors(
 }
 
 /// Loads a component's tensors from `path`, checks them against what `build` requests, and builds it
-/// from plain (frozen) tensors. Keys that the module does not use are logged.
+/// from plain (frozen) tensors, its matmul weights in `matmul_dtype` (f32, or bf16 for reduced
+/// precision inference; everything else stays f32). Keys that the module does not use are logged.
 pub fn load_component<T>(
     component: &str,
     path: &Path,
     tensors: HashMap<String, Tensor>,
     device: &Device,
+    matmul_dtype: DType,
     build: impl Fn(VarBuilder) -> candle_core::Result<T>,
 ) -> anyhow::Result<T> {
     let expected = expected_shapes(&build)?;
@@ -266,7 +268,7 @@ pub fn load_component<T>(
         extra.sort();
         tracing::warn!(component, file = %path.display(), "ignoring {} keys the model does not use: {:?}", extra.len(), extra);
     }
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, device);
+    let vb = VarBuilder::from_tensors(tensors, matmul_dtype, device);
     build(vb).with_context(|| format!("building {component} from {}", path.display()))
 }
 

@@ -58,11 +58,19 @@ pub(crate) fn load_model(
     weights: &Path,
     encoder_weights: Option<&Path>,
     device: &Device,
+    precision: crate::device::Precision,
 ) -> anyhow::Result<(WorldModel, bool)> {
     let has_weights = weights.join(crate::model::bundle::ENCODER).exists() || encoder_weights.is_some();
     if has_weights {
-        return Ok((WorldModel::load(weights, encoder_weights, device)?, true));
+        let model = WorldModel::load_as(weights, encoder_weights, device, precision.matmul_dtype())?;
+        return Ok((model, true));
     }
+    anyhow::ensure!(
+        precision == crate::device::Precision::F32,
+        "--dtype {} needs trained weights in {}; the random fallback model is f32 only",
+        precision.as_str(),
+        weights.display()
+    );
     let cfg = crate::model::bundle::read_config(weights)?;
     tracing::warn!(
         dir = %weights.display(),
@@ -138,6 +146,8 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         horizon: cfg.rollout.horizon,
         modes,
         max_batch_size: args.max_batch_size,
+        device: crate::device::describe(model.device()),
+        precision: args.precision,
     };
     let (queue, batches) = queue::Queue::start(
         args.queue_capacity,
@@ -237,7 +247,7 @@ pub fn run(args: ServeSettings, device: &Device) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let (model, trained) = load_model(&args.weights, args.encoder_weights.as_deref(), device)?;
+        let (model, trained) = load_model(&args.weights, args.encoder_weights.as_deref(), device, args.precision)?;
         println!("{}", crate::model::summary::describe(&model.cfg)?);
         let RunningServer {
             addr,

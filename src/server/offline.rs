@@ -25,6 +25,8 @@ pub struct ForecastSettings {
     pub weights: PathBuf,
     /// Encoder weights to use instead of the bundle's.
     pub encoder_weights: Option<PathBuf>,
+    /// Matmul precision (`--dtype`).
+    pub precision: crate::device::Precision,
     /// Chunked or one-shot prediction.
     pub mode: RolloutMode,
     /// Future steps to predict; the config's maximum when `None`.
@@ -36,7 +38,7 @@ pub struct ForecastSettings {
 /// Runs `surgwam forecast`: loads the model onto `device`, forecasts from the files and writes the
 /// outputs.
 pub fn run(args: ForecastSettings, device: &candle_core::Device) -> anyhow::Result<()> {
-    let (model, trained) = super::load_model(&args.weights, args.encoder_weights.as_deref(), device)?;
+    let (model, trained) = super::load_model(&args.weights, args.encoder_weights.as_deref(), device, args.precision)?;
     let points_text = if Path::new(&args.points).is_file() {
         std::fs::read_to_string(&args.points)?
     } else {

@@ -10,6 +10,8 @@ pub struct ServeSettings {
     pub weights: PathBuf,
     /// Encoder weights to use instead of the bundle's (e.g. SurgMotion-vitl.pt).
     pub encoder_weights: Option<PathBuf>,
+    /// Matmul precision (`--dtype`): f32, or bf16 weights and products.
+    pub precision: crate::device::Precision,
     /// Address to listen on.
     pub host: String,
     /// 0 picks a free port (it is logged).
@@ -54,6 +56,7 @@ impl Default for ServeSettings {
         Self {
             weights: "weights".into(),
             encoder_weights: None,
+            precision: crate::device::Precision::F32,
             host: "127.0.0.1".into(),
             port: 8080,
             max_batch_size: 4,

@@ -6,6 +6,7 @@ use std::path::PathBuf;
 use candle_core::Device;
 use clap::{Args, Subcommand, ValueEnum};
 use surgwam::bench::{self, BenchSettings};
+use surgwam::device::Precision;
 use surgwam::model::RolloutMode;
 use surgwam::server::offline::ForecastSettings;
 use surgwam::server::ServeSettings;
@@ -29,6 +30,10 @@ pub struct ServeArgs {
     /// Encoder weights to use instead of the bundle's (e.g. SurgMotion-vitl.pt).
     #[arg(long, env = "SURGWAM_ENCODER_WEIGHTS")]
     encoder_weights: Option<PathBuf>,
+    /// Matmul precision: f32, or bf16 weights and products (norms, softmax and points stay f32;
+    /// docs/PERFORMANCE.md, "bf16").
+    #[arg(long, env = "SURGWAM_DTYPE", value_enum, default_value_t = Precision::F32)]
+    dtype: Precision,
     /// Address to listen on.
     #[arg(long, env = "SURGWAM_HOST", default_value_t = ServeSettings::default().host)]
     host: String,
@@ -89,6 +94,7 @@ impl From<ServeArgs> for ServeSettings {
         ServeSettings {
             weights: a.weights,
             encoder_weights: a.encoder_weights,
+            precision: a.dtype,
             host: a.host,
             port: a.port,
             max_batch_size: a.max_batch_size,
@@ -125,6 +131,9 @@ pub struct ForecastArgs {
     weights: PathBuf,
     #[arg(long, env = "SURGWAM_ENCODER_WEIGHTS")]
     encoder_weights: Option<PathBuf>,
+    /// Matmul precision: f32, or bf16 weights and products (docs/PERFORMANCE.md, "bf16").
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    dtype: Precision,
     #[arg(long, default_value = "chunked")]
     mode: RolloutMode,
     #[arg(long)]
@@ -142,6 +151,7 @@ impl From<ForecastArgs> for ForecastSettings {
             out: a.out,
             weights: a.weights,
             encoder_weights: a.encoder_weights,
+            precision: a.dtype,
             mode: a.mode,
             horizon: a.horizon,
             input_size: a.input_size,
@@ -240,6 +250,10 @@ struct BenchOptions {
     /// JSON report; default `runs/bench/bench-<preset>.json`.
     #[arg(long)]
     json: Option<PathBuf>,
+    /// Matmul precision of the model items: f32, or bf16 weights and products (the PyTorch peer and
+    /// the train item are f32 only; docs/PERFORMANCE.md, "bf16").
+    #[arg(long, value_enum, default_value_t = Precision::F32)]
+    dtype: Precision,
 }
 
 impl From<BenchOptions> for BenchSettings {
@@ -258,6 +272,7 @@ impl From<BenchOptions> for BenchSettings {
             serve_requests: o.serve_requests,
             examples: o.examples,
             json: o.json,
+            precision: o.dtype,
         }
     }
 }

@@ -63,6 +63,9 @@ pub(crate) struct EvalArgs {
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
     #[arg(long)]
     composition_deadband: Option<f32>,
+    /// Matmul precision: f32, or bf16 weights and products (docs/PERFORMANCE.md, "bf16").
+    #[arg(long, value_enum, default_value_t = surgwam::device::Precision::F32)]
+    dtype: surgwam::device::Precision,
     /// Clips in the qualitative figure (high-difficulty clips first, in split order).
     #[arg(long, default_value_t = 1)]
     figure_clips: usize,
@@ -93,6 +96,7 @@ impl From<EvalArgs> for EvalSettings {
             neighbours: a.neighbours,
             composition: a.composition,
             composition_deadband: a.composition_deadband,
+            precision: a.dtype,
             figure_clips: a.figure_clips,
             quiet: a.quiet,
             skip_bad_clips: a.skip_bad_clips,

@@ -51,6 +51,10 @@ pub(crate) struct ModelInfo {
     pub(crate) horizon: usize,
     pub(crate) modes: Vec<String>,
     pub(crate) max_batch_size: usize,
+    /// Where the model computes: `cpu` or `cuda:N`.
+    pub(crate) device: String,
+    /// Matmul precision, `f32` or `bf16` (`--dtype`).
+    pub(crate) precision: crate::device::Precision,
 }
 
 pub(crate) struct AppState {
