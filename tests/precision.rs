@@ -179,3 +179,58 @@ fn forecast_flag_selects_the_precision() {
     );
     assert!(worst <= 0.25, "--dtype bf16 trajectory {worst} px from f32");
 }
+
+/// The latent cache keeps bf16 and f32 encodings apart, and an f32 key is written as before there
+/// was a choice (so existing f32 entries keep their names).
+#[test]
+fn latent_cache_entries_are_keyed_by_precision() {
+    use surgwam::data::synth::{self, SynthConfig};
+    use surgwam::data::{Dataset, LatentCache, Split};
+    let base = std::env::temp_dir().join(format!("surgwam-precision-cache-{}", std::process::id()));
+    let data = base.join("data");
+    let cfg = SynthConfig {
+        clips: 3,
+        seed: 5,
+        width: 64,
+        height: 36,
+        frame_steps: vec![1],
+        threads: 2,
+    };
+    synth::generate(&cfg, &data).unwrap();
+    let mcfg = ModelConfig::preset("tiny").unwrap();
+    let bundle_dir = reference::export(&base.join("bundle"), &mcfg, 0, &Device::Cpu).unwrap();
+    let ds = Dataset::open(&data, Split::All, mcfg.encoder.image_size).unwrap();
+    let root = base.join("cache");
+    let open = |dtype| {
+        let model = WorldModel::load_as(&bundle_dir, None, &Device::Cpu, dtype).unwrap();
+        LatentCache::open_or_build(&root, &ds, &model, "hash-a", &Device::Cpu).unwrap()
+    };
+    let (full, reduced) = (open(DType::F32), open(DType::BF16));
+    assert_ne!(
+        full.dir(),
+        reduced.dir(),
+        "bf16 latents must not be served for f32 and back"
+    );
+    let key = |c: &LatentCache| std::fs::read_to_string(c.dir().join("key.json")).unwrap();
+    assert!(!key(&full).contains("matmul_precision"), "{}", key(&full));
+    assert!(
+        key(&reduced).contains("\"matmul_precision\":\"bf16\"")
+            || key(&reduced).contains("\"matmul_precision\": \"bf16\""),
+        "{}",
+        key(&reduced)
+    );
+    let a = full.get(0).unwrap().mid;
+    let b = reduced.get(0).unwrap().mid;
+    assert!(
+        a.sub(&b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap()
+            > 0.0
+    );
+    std::fs::remove_dir_all(&base).ok();
+}
