@@ -115,8 +115,38 @@ pub fn describe(device: &Device) -> String {
     }
 }
 
+/// Opens the CUDA driver and libraries (tools/build-cuda.sh's run-time loader, linked by build.rs):
+/// until then every CUDA entry point of the binary answers "not loaded".
+#[cfg(surgwam_cuda_lazy)]
+fn load_cuda_libraries() -> anyhow::Result<()> {
+    extern "C" {
+        fn surgwam_cuda_load(err: *mut std::ffi::c_char, len: std::ffi::c_ulong) -> std::ffi::c_int;
+    }
+    let mut err = vec![0u8; 1024];
+    // SAFETY: the loader writes at most `len` bytes, NUL-terminated, into `err`.
+    let failed = unsafe { surgwam_cuda_load(err.as_mut_ptr().cast(), err.len() as std::ffi::c_ulong) } != 0;
+    if !failed {
+        return Ok(());
+    }
+    let why = std::ffi::CStr::from_bytes_until_nul(&err)
+        .map(|c| c.to_string_lossy().into_owned())
+        .unwrap_or_default();
+    let hint = if why.starts_with("libcuda.so") {
+        "no NVIDIA driver is installed"
+    } else {
+        "put the CUDA 13 libraries on LD_LIBRARY_PATH (docs/GPU.md)"
+    };
+    anyhow::bail!("{why} ({hint})")
+}
+
+#[cfg(all(feature = "cuda", not(surgwam_cuda_lazy)))]
+fn load_cuda_libraries() -> anyhow::Result<()> {
+    Ok(()) // linked at build time: the loader ran before main
+}
+
 #[cfg(feature = "cuda")]
 fn cuda(ordinal: usize) -> anyhow::Result<Device> {
+    load_cuda_libraries().map_err(|e| anyhow::anyhow!("no usable GPU cuda:{ordinal}: {e:#}"))?;
     // cudarc panics, rather than returning an error, on some driver failures; the binaries must say
     // what happened instead.
     let opened = std::panic::catch_unwind(|| Device::new_cuda(ordinal));

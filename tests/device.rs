@@ -23,10 +23,15 @@ fn surgwam() -> PathBuf {
 
 /// `surgwam --device DEVICE forecast` of examples/ in `mode` into `out`: (exit ok, stderr).
 fn forecast(device: &str, mode: &str, out: &Path) -> (bool, String) {
+    forecast_with(device, mode, out, &[])
+}
+
+/// `forecast` with environment variables removed.
+fn forecast_with(device: &str, mode: &str, out: &Path, remove: &[&str]) -> (bool, String) {
     let root = root();
     let frames: Vec<PathBuf> = (1..=5).map(|i| root.join(format!("examples/frame_{i}.png"))).collect();
-    let output = Command::new(surgwam())
-        .arg("--device")
+    let mut cmd = Command::new(surgwam());
+    cmd.arg("--device")
         .arg(device)
         .arg("forecast")
         .arg("--weights")
@@ -40,9 +45,11 @@ fn forecast(device: &str, mode: &str, out: &Path) -> (bool, String) {
         .arg("--frames")
         .args(&frames)
         .env_remove("SURGWAM_DEVICE")
-        .env("RUST_BACKTRACE", "1")
-        .output()
-        .expect("surgwam runs");
+        .env("RUST_BACKTRACE", "1");
+    for name in remove {
+        cmd.env_remove(name);
+    }
+    let output = cmd.output().expect("surgwam runs");
     (
         output.status.success(),
         String::from_utf8_lossy(&output.stderr).into_owned(),
@@ -68,8 +75,8 @@ fn cuda_without_a_gpu_fails_clearly_and_auto_falls_back() {
     let (ok, stderr) = forecast("cuda", "chunked", &out);
     assert!(!ok, "--device cuda succeeded without a GPU:\n{stderr}");
     let why = if surgwam::device::CUDA_BUILT {
-        // A machine with no driver at all cannot start a cuda build; with tools/build-cuda.sh's
-        // stand-in it starts and says so.
+        // No driver: "libcuda.so.1 could not be loaded"; tools/build-cuda.sh's stand-in driver:
+        // CUDA_ERROR_STUB_LIBRARY. Both start with this.
         "no usable GPU cuda:0"
     } else {
         "built without the `cuda` feature"
@@ -81,6 +88,13 @@ fn cuda_without_a_gpu_fails_clearly_and_auto_falls_back() {
     let (ok, stderr) = forecast("auto", "chunked", &out);
     assert!(ok, "--device auto did not fall back to the CPU:\n{stderr}");
     assert!(out.join("trajectory.json").exists());
+
+    // With no library path at all (not even tools/build-cuda.sh's stand-in driver), a cuda build still
+    // starts: it opens the CUDA libraries only when a GPU is asked for.
+    let (ok, stderr) = forecast_with("cuda", "chunked", &out, &["LD_LIBRARY_PATH"]);
+    assert!(!ok);
+    assert!(!stderr.contains("error while loading shared libraries"), "{stderr}");
+    assert!(stderr.contains(why), "expected {why:?} in:\n{stderr}");
     let _ = std::fs::remove_dir_all(&out);
 }
 

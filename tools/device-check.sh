@@ -32,8 +32,7 @@ done
 [ -n "$libdir" ] || fail "no libcublasLt.so.13 found (the cuda build is linked against CUDA 13; torch here: $(python3 -c 'import torch; print(torch.__version__, torch.version.cuda)' 2>&1))"
 export LD_LIBRARY_PATH="$libdir:${LD_LIBRARY_PATH:-}"
 log "CUDA libraries from $libdir"
-missing=$(ldd "$BIN/surgwam" | grep "not found")
-[ -z "$missing" ] || fail "libraries missing: $missing"
+# The binaries open these at run time (docs/GPU.md); a missing one is reported by --device cuda itself.
 
 log "2. parity: the shipped forecast on the GPU against the CPU"
 test_bin=$BIN/device-test
