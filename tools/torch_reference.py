@@ -20,6 +20,7 @@ Output names: encoder.{mid,last} [1, K, n, d]; per mode: {mode}.{mid,last} [1, H
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import json
 import math
@@ -251,18 +252,29 @@ class Model:
         return {k: v.contiguous() for k, v in out.items()}
 
 
-def check(model, inputs, expected_path):
+# bf16 (autocast against candle's bf16 path): both sides round every product's operands to bf16, in
+# different places (autocast also runs attention in bf16), so the bound is relative to each output's
+# largest magnitude: 3 %, against the 2 % that tests/precision.rs allows one side against f32.
+BF16_REL_TOL = 0.03
+
+
+def check(model, inputs, expected_path, dtype="f32"):
     expected = load_file(expected_path)
-    got = {k: v.cpu() for k, v in model.outputs(inputs["frames"], inputs["points"]).items()}
-    errors = {}
+    got = {k: v.float().cpu() for k, v in model.outputs(inputs["frames"], inputs["points"]).items()}
+    errors, relative = {}, {}
     for name, want in sorted(expected.items()):
         if name not in got or got[name].shape != want.shape:
-            errors[name] = float("inf")
+            errors[name] = relative[name] = float("inf")
         else:
             errors[name] = (got[name] - want).abs().max().item()
+            relative[name] = errors[name] / max(want.abs().max().item(), 1e-12)
     worst = max(errors.values())
     for name, err in errors.items():
-        print(f"parity {name:<16} max abs {err:.3e}", file=sys.stderr)
+        print(f"parity {name:<16} max abs {err:.3e} relative {relative[name]:.3e}", file=sys.stderr)
+    if dtype == "bf16":
+        worst_rel = max(relative.values())
+        return {"max_abs": worst, "max_relative": worst_rel, "per_output": errors, "ok": worst_rel <= BF16_REL_TOL,
+                "tolerance": BF16_REL_TOL, "tolerance_kind": "relative to each output's largest magnitude"}
     return {"max_abs": worst, "per_output": errors, "ok": worst <= TOL, "tolerance": TOL}
 
 
@@ -326,10 +338,12 @@ def encoder_flops_per_step(e):
     return patch + e["num_layers"] * blk
 
 
-def bench(model, inputs, runs):
+def bench(model, inputs, runs, dtype="f32"):
     frames, points = inputs["frames"], inputs["points"]
     k, horizon = model.r["history"], model.r["horizon"]
     a, b = torch.randn(1024, 1024), torch.randn(1024, 1024)  # on the default device
+    if dtype == "bf16":  # the bf16 GEMM autocast runs (oneDNN: AMX or AVX-512 BF16 where the CPU has them)
+        a, b = a.bfloat16(), b.bfloat16()
     mm = timed(max(runs, 5), lambda: a @ b)
     enc = timed(runs, lambda: model.encode_steps(frames))
     mid, last = model.encode_steps(frames)
@@ -342,6 +356,7 @@ def bench(model, inputs, runs):
         "torch_version": torch.__version__,
         "threads": torch.get_num_threads(),
         "device": str(torch.get_default_device()),
+        "dtype": dtype,
         "attention": "sdpa" if model.sdpa else "math",
         "matmul_gflops": 2 * 1024**3 / mm[0] / 1e9,
         "encoder_per_step_s": per_step,
@@ -367,6 +382,8 @@ def main():
     ap.add_argument("--attention", choices=["sdpa", "math"], default="sdpa")
     ap.add_argument("--json", type=Path, help="also write the JSON report here")
     ap.add_argument("--device", default="cpu", help="cpu or cuda[:N]: where the weights, inputs and every new tensor live")
+    ap.add_argument("--dtype", choices=["f32", "bf16"], default="f32",
+                    help="bf16: check and time under torch.autocast(dtype=torch.bfloat16), the weights kept f32")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     # Every tensor the model makes without naming a device (rope tables, aranges, zeros) lands here.
@@ -377,15 +394,19 @@ def main():
     model = Model(a.bundle, sdpa=a.attention == "sdpa", device=a.device)
     inputs = load_file(input_path, device=a.device)
     report = {}
-    with torch.inference_mode():
+    if a.dtype == "bf16" and a.write_fixture:
+        ap.error("--write-fixture writes the f32 fixture; leave out --dtype bf16")
+    precision = (torch.autocast(torch.device(a.device).type, dtype=torch.bfloat16) if a.dtype == "bf16"
+                 else contextlib.nullcontext())
+    with torch.inference_mode(), precision:
         if a.check:
-            report["parity"] = check(model, inputs, a.check[1])
+            report["parity"] = check(model, inputs, a.check[1], a.dtype)
         if a.write_fixture:
             write_fixture(model, inputs, input_path, a.bundle, a.write_fixture, a.seed, model.cfg["preset"])
         if a.bench:
             if report.get("parity", {}).get("ok") is False:
                 print("parity failed: timing anyway, but the ratios compare different computations", file=sys.stderr)
-            report["bench"] = bench(model, inputs, a.runs)
+            report["bench"] = bench(model, inputs, a.runs, a.dtype)
     text = json.dumps(report, indent=1)
     print(text)
     if a.json:

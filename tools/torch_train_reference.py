@@ -124,6 +124,8 @@ class Step:
         self.dir = d
         self.model = Model(d)
         self.tc = tomllib.loads((d / "train_config.toml").read_text())
+        if self.tc["loss"].get("ssim", 0.0) != 0.0:
+            sys.exit("torch_train_reference: the SSIM term (loss.ssim) has no PyTorch peer here; bench a config without it")
         self.batch = load_file(d / "train_batch.safetensors")
         self.draws = json.loads((d / "train_draws.json").read_text())
         self.initial = load_file(d / "predictor_chunked.safetensors")

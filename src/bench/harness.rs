@@ -3,7 +3,7 @@
 
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use serde_json::{json, Value};
 
 use crate::model::config::EncoderConfig;
@@ -55,14 +55,41 @@ pub(crate) fn encoder_flops_per_step(e: &EncoderConfig) -> f64 {
 }
 
 /// Best time of a 1024^3 f32 matmul, as GFLOP/s: this machine's practical peak for candle.
-pub(crate) fn matmul_peak(runs: usize, dev: &Device) -> anyhow::Result<Value> {
+/// The 1024^3 matmul peak at the model items' precision: f32 through candle; bf16 through the
+/// matmul the bf16 linear layers use here (`kernels::bf16::path`: the AVX-512 BF16 kernel on a
+/// prepacked operand, or candle's bf16 matmul), so that the encoder's fraction of it compares like
+/// with like.
+pub(crate) fn matmul_peak(runs: usize, dev: &Device, precision: crate::device::Precision) -> anyhow::Result<Value> {
+    use crate::model::kernels::bf16::{path, Bf16Path, PackedBf16};
     let n = 1024;
     let a = Tensor::randn(0f32, 1f32, (n, n), dev)?;
     let b = Tensor::randn(0f32, 1f32, (n, n), dev)?;
-    let times = time_runs(dev, runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?;
+    let (times, how) = match precision {
+        crate::device::Precision::F32 => (time_runs(dev, runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?, "f32"),
+        crate::device::Precision::Bf16 if dev.is_cpu() && path() == Bf16Path::Avx512Bf16 => {
+            let packed = PackedBf16::new(&b.t()?.contiguous()?)?;
+            let t = time_runs(dev, runs.max(5), || Ok(packed.matmul_t(&a).map(|_| ())?))?;
+            (t, path().name())
+        }
+        crate::device::Precision::Bf16 => {
+            let (a, b) = (a.to_dtype(DType::BF16)?, b.to_dtype(DType::BF16)?);
+            let t = time_runs(dev, runs.max(5), || Ok(a.matmul(&b).map(|_| ())?))?;
+            (
+                t,
+                if dev.is_cpu() {
+                    Bf16Path::Candle.name()
+                } else {
+                    "candle bf16"
+                },
+            )
+        }
+    };
     let best = percentile(&times, 0.0);
     let flops = 2.0 * (n as f64).powi(3);
-    Ok(json!({"n": n, "best_s": best, "median_s": median(&times), "gflops": flops / best / 1e9}))
+    Ok(
+        json!({"n": n, "precision": precision.as_str(), "kernel": how, "best_s": best,
+        "median_s": median(&times), "gflops": flops / best / 1e9}),
+    )
 }
 
 pub(crate) struct Inputs {

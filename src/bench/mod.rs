@@ -113,8 +113,8 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     }
     let on = |item: &str| o.what.iter().any(|w| w == item);
     anyhow::ensure!(
-        o.precision == crate::device::Precision::F32 || (o.torch.is_none() && !on("train") && !on("serve")),
-        "--dtype {}: the PyTorch peer, the train item and the serve item are f32 only; time them without --dtype",
+        o.precision == crate::device::Precision::F32 || (!on("train") && !on("serve")),
+        "--dtype {}: the train item and the serve item are f32 only; time them without --dtype",
         o.precision.as_str()
     );
     let threads = candle_core::utils::get_num_threads();
@@ -123,6 +123,10 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     let mut report = json!({
         "preset": cfg.preset, "runs": o.runs, "threads": threads, "seed": o.seed,
         "device": crate::device::describe(device), "precision": o.precision.as_str(),
+        "bf16_matmul": match o.precision {
+            crate::device::Precision::Bf16 if device.is_cpu() => crate::model::kernels::bf16::path().name(),
+            _ => "-",
+        },
         "machine": {"cpu": cpu, "cpus": cpus},
         "candle": {}, "memory": {},
     });
@@ -152,7 +156,7 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     };
     let mut peak_gflops = None;
     if on("matmul") {
-        let m = harness::matmul_peak(o.runs, &dev)?;
+        let m = harness::matmul_peak(o.runs, &dev, o.precision)?;
         peak_gflops = m["gflops"].as_f64();
         put(&mut report, "matmul", m);
     }
@@ -203,7 +207,17 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     }
     report["memory"]["peak_rss_mb"] = json!(peak::peak_rss_mb());
     if let (true, Some(python), Some((model, vars, x))) = (inference_peer, &o.torch, &built) {
-        let t = torch::run(python, &o.torch_script, &cfg, vars, model, x, o.runs, threads)?;
+        let t = torch::run(
+            python,
+            &o.torch_script,
+            &cfg,
+            vars,
+            model,
+            x,
+            o.runs,
+            threads,
+            o.precision,
+        )?;
         let train_ratios = report["ratios"]["train"].take();
         report["ratios"] = torch::ratios(&report["candle"], &t["bench"]);
         if !train_ratios.is_null() {
@@ -238,7 +252,7 @@ fn f(v: &Value) -> String {
 /// "serve" stand for their groups of rows.
 const ROWS: [(&str, &str, &str, &str); 16] = [
     (
-        "matmul 1024^3 f32 peak, GFLOP/s",
+        "matmul 1024^3 peak at --dtype, GFLOP/s",
         "candle.matmul.gflops",
         "matmul_gflops",
         "",
@@ -399,13 +413,24 @@ pub(crate) fn table(r: &Value) -> String {
         ));
     }
     if let Some(ok) = r["torch"]["parity"]["ok"].as_bool() {
+        let p = &r["torch"]["parity"];
+        // bf16: the peer reports a bound relative to each output's largest magnitude.
+        let (measured, bound) = match p["max_relative"].is_null() {
+            true => (
+                format!("max abs {}", f(&p["max_abs"])),
+                format!("{}", f(&p["tolerance"])),
+            ),
+            false => (
+                format!("max relative {} (max abs {})", f(&p["max_relative"]), f(&p["max_abs"])),
+                format!("{} relative", f(&p["tolerance"])),
+            ),
+        };
         out.push_str(&format!(
-            "parity candle vs PyTorch: max abs {} ({})\n",
-            f(&r["torch"]["parity"]["max_abs"]),
+            "parity candle vs PyTorch: {measured} ({})\n",
             if ok {
-                "within 1e-4"
+                format!("within {bound}")
             } else {
-                "NOT within 1e-4: ratios compare different computations"
+                format!("NOT within {bound}: ratios compare different computations")
             }
         ));
     }

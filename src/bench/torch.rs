@@ -21,6 +21,7 @@ pub(crate) fn run(
     x: &Inputs,
     runs: usize,
     threads: usize,
+    precision: crate::device::Precision,
 ) -> anyhow::Result<Value> {
     let dir = std::env::temp_dir().join(format!("surgwam-bench-{}", std::process::id()));
     let bundle = dir.join(reference::BUNDLE_DIR);
@@ -49,6 +50,8 @@ pub(crate) fn run(
         .args(["--runs", &runs.to_string(), "--threads", &threads.to_string()])
         // The peer computes where candle does: the same GPU, or the CPU.
         .args(["--device", &crate::device::describe(model.device())])
+        // bf16: the peer runs under torch.autocast (oneDNN's bf16 kernels on the CPU).
+        .args(["--dtype", precision.as_str()])
         .arg("--json")
         .arg(&report)
         .stdout(std::process::Stdio::null())

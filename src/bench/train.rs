@@ -256,7 +256,7 @@ pub(crate) fn replay_draws(s: &TrainSetup, rng: &mut Rng) -> Draws {
         }
     }
     let l = &s.tc.loss;
-    let image = l.rgb != 0.0 || l.sobel != 0.0 || l.temporal_diff != 0.0;
+    let image = l.has_image_terms();
     let run = if l.rgb_steps_per_sample == 0 {
         h
     } else {

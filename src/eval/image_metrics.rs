@@ -229,7 +229,7 @@ impl FromStr for SsimVariant {
 }
 
 /// Normalised Gaussian taps as scipy.ndimage builds them: radius `int(truncate * sigma + 0.5)`.
-fn gaussian_kernel(sigma: f64, truncate: f64) -> Vec<f64> {
+pub(crate) fn gaussian_kernel(sigma: f64, truncate: f64) -> Vec<f64> {
     let radius = (truncate * sigma + 0.5) as i64;
     let taps: Vec<f64> = (-radius..=radius)
         .map(|x| (-0.5 * (x * x) as f64 / (sigma * sigma)).exp())

@@ -131,6 +131,14 @@ pub struct PredictorConfig {
     /// trajectory head puts it. The points are detached: image losses do not move the trajectory.
     #[serde(default)]
     pub(crate) visual_head_action: VisualAction,
+    /// What the visual head's residual is added to. `latest` (the paper's eq. (4), and what bundles
+    /// made before this field existed hold): the window's latest latent, which from a chunked
+    /// rollout's second chunk on is the model's own prediction, so any blur in it is the base of the
+    /// next chunk and compounds. `observed` (an option beyond the paper): every chunk's residual is on
+    /// the last observed latent z_K, while the fed-back predictions still fill the window the context
+    /// is read from. The first chunk, and one-shot prediction, are the same under both.
+    #[serde(default)]
+    pub(crate) visual_residual_base: VisualBase,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -168,6 +176,15 @@ pub(crate) enum VisualAction {
     #[default]
     None,
     Tip,
+}
+
+/// The visual head's residual base (see `PredictorConfig::visual_residual_base`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum VisualBase {
+    #[default]
+    Latest,
+    Observed,
 }
 
 /// The trajectory head's spatial pooling (see `PredictorConfig::traj_head_pool`).
@@ -358,6 +375,7 @@ impl ModelConfig {
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
                 visual_head_action: VisualAction::None,
+                visual_residual_base: VisualBase::Latest,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
@@ -413,6 +431,7 @@ impl ModelConfig {
                 traj_head_features: PointFeatures::Scaled,
                 traj_head_pool: TrajPool::Mean,
                 visual_head_action: VisualAction::None,
+                visual_residual_base: VisualBase::Latest,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,

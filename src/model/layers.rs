@@ -74,6 +74,9 @@ impl Module for LayerNorm {
 pub(crate) struct Linear {
     weight: Tensor,
     bias: Option<Tensor>,
+    /// A bf16 weight packed for the AVX-512 BF16 kernel, when that is the bf16 path here
+    /// (`kernels::bf16::path`) and the weight is frozen on the CPU.
+    packed_bf16: Option<std::sync::Arc<kernels::bf16::PackedBf16>>,
 }
 
 impl Linear {
@@ -104,7 +107,21 @@ impl Linear {
         } else {
             weight
         };
-        Ok(Self { weight, bias })
+        let packed_bf16 = match weight.dtype() == DType::BF16
+            && weight.rank() == 2
+            && weight.device().is_cpu()
+            && !weight.track_op()
+            && weight.is_contiguous()
+            && kernels::bf16::path() == kernels::bf16::Bf16Path::Avx512Bf16
+        {
+            true => Some(std::sync::Arc::new(kernels::bf16::PackedBf16::new(&weight)?)),
+            false => None,
+        };
+        Ok(Self {
+            weight,
+            bias,
+            packed_bf16,
+        })
     }
 }
 
@@ -153,7 +170,10 @@ impl Linear {
             (true, true) => kernels::linear_gelu(&flat, &self.weight, bias)?,
             (true, false) => kernels::linear(&flat, &self.weight, bias, residual.as_ref())?,
             (false, _) => {
-                let mut out = reduced_precision_matmul(&flat, &self.weight.t()?)?;
+                let mut out = match &self.packed_bf16 {
+                    Some(packed) if kernels::applies(&flat) => packed.matmul_t(&flat)?,
+                    _ => reduced_precision_matmul(&flat, &self.weight.t()?)?,
+                };
                 if let Some(b) = bias {
                     out = out.broadcast_add(b)?;
                 }

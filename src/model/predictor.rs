@@ -13,6 +13,7 @@ use std::sync::Arc;
 
 use super::config::{
     EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool, TrajPrior, VisualAction,
+    VisualBase,
 };
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
@@ -128,6 +129,17 @@ pub struct Predictor {
     prior_kind: TrajPrior,
     /// The bank of the `neighbour` prior (`with_prior`).
     prior: Option<Arc<NeighbourBaseline>>,
+    visual_base: VisualBase,
+}
+
+/// What a rollout fixes from its observed history before its first forward.
+#[derive(Debug, Clone, Default)]
+pub(crate) struct RolloutPlan {
+    /// The `neighbour` trajectory prior: per future step, its displacement from p_K, [b, steps of
+    /// the bank, 2]; `None` for constant velocity, which each forward computes from its own window.
+    prior: Option<Tensor>,
+    /// `visual_residual_base = "observed"`: the last observed latent grids, [b, 1, n, 2 de].
+    anchor: Option<Tensor>,
 }
 
 impl Predictor {
@@ -186,6 +198,7 @@ impl Predictor {
             head_features: cfg.traj_head_features,
             prior_kind: cfg.traj_prior,
             prior: None,
+            visual_base: cfg.visual_residual_base,
         })
     }
 
@@ -205,11 +218,22 @@ impl Predictor {
         Ok(self)
     }
 
-    /// The trajectory prior of a whole rollout, from its history window's points [b, k, 2]: per future
-    /// step, its displacement from p_K, [b, steps of the bank, 2]; `None` for the constant-velocity
-    /// prior, which each forward computes from its own window. With `leave_out_exact` (training on
-    /// clips that are in the bank) a bank entry with the query's own history is not its neighbour.
-    pub(crate) fn rollout_prior(&self, history_points: &Tensor, leave_out_exact: bool) -> Result<Option<Tensor>> {
+    /// The plan of a whole rollout from its observed history window: the trajectory prior (see
+    /// `RolloutPlan`) and, with `visual_residual_base = "observed"`, the latent every chunk's visual
+    /// residual is added to. With `leave_out_exact` (training on clips that are in the bank) a bank
+    /// entry with the query's own history is not its neighbour.
+    pub(crate) fn rollout_plan(&self, history: &LatentState, leave_out_exact: bool) -> Result<RolloutPlan> {
+        let anchor = match self.visual_base {
+            VisualBase::Latest => None,
+            VisualBase::Observed => Some(history.narrow_steps(history.steps()? - 1, 1)?.grids()?),
+        };
+        Ok(RolloutPlan {
+            prior: self.rollout_prior(&history.points, leave_out_exact)?,
+            anchor,
+        })
+    }
+
+    fn rollout_prior(&self, history_points: &Tensor, leave_out_exact: bool) -> Result<Option<Tensor>> {
         let Some(bank) = &self.prior else {
             return Ok(None);
         };
@@ -247,23 +271,33 @@ impl Predictor {
     /// Predicts the next `steps_per_forward` states from a window of `history` states, the window
     /// taken as the observed history (with the `neighbour` prior: the rollout's first forward).
     pub fn forward(&self, window: &LatentState) -> Result<LatentState> {
-        let plan = self.rollout_prior(&window.points, false)?;
-        self.forward_at(window, plan.as_ref(), 0)
+        let plan = self.rollout_plan(window, false)?;
+        self.forward_at(window, &plan, 0)
     }
 
     /// The forward of a rollout whose window ends `first` predicted steps after the history:
-    /// `plan` is the rollout's trajectory prior (`rollout_prior`, `None` for constant velocity), of
-    /// which this forward takes its own steps (`chunk_prior`).
-    pub(crate) fn forward_at(&self, window: &LatentState, plan: Option<&Tensor>, first: usize) -> Result<LatentState> {
+    /// `plan` is the rollout's (`rollout_plan`), of whose trajectory prior this forward takes its own
+    /// steps (`chunk_prior`).
+    pub(crate) fn forward_at(&self, window: &LatentState, plan: &RolloutPlan, first: usize) -> Result<LatentState> {
         let prior = plan
+            .prior
+            .as_ref()
             .map(|p| chunk_prior(p, first, self.steps_per_forward()?))
             .transpose()?;
-        self.forward_with_prior(window, prior.as_ref())
+        // Before the first prediction the window's latest latent is the observed one either way.
+        let anchor = plan.anchor.as_ref().filter(|_| first > 0);
+        self.forward_with_prior(window, prior.as_ref(), anchor)
     }
 
     /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
-    /// displacements from the window's last point, `chunk_prior`); `None` for constant velocity.
-    fn forward_with_prior(&self, window: &LatentState, prior: Option<&Tensor>) -> Result<LatentState> {
+    /// displacements from the window's last point, `chunk_prior`; `None` for constant velocity) and
+    /// the latent grids the visual residual is added to (`None`: the window's latest).
+    fn forward_with_prior(
+        &self,
+        window: &LatentState,
+        prior: Option<&Tensor>,
+        anchor: Option<&Tensor>,
+    ) -> Result<LatentState> {
         let (b, k, n, _) = window.mid.dims4()?;
         if k != self.history {
             candle_core::bail!("predictor expects a window of {} steps, got {k}", self.history);
@@ -335,8 +369,11 @@ impl Predictor {
         }
         let delta = self.visual_out.forward(&self.visual_norm.forward(&v)?)?;
         let delta = delta.reshape((b, steps, n, delta.dim(D::Minus1)?))?;
-        let latest = window.narrow_steps(k - 1, 1)?.grids()?; // [b, 1, n, 2de]
-        let grids = broadcast_add(&delta, &latest)?;
+        let base = match anchor {
+            Some(a) => a.clone(),
+            None => window.narrow_steps(k - 1, 1)?.grids()?, // [b, 1, n, 2de]
+        };
+        let grids = broadcast_add(&delta, &base)?;
 
         LatentState::from_grids(&grids, points)
     }
@@ -489,6 +526,66 @@ mod tests {
             assert!((dy - 0.001 * ((3 + i) * (3 + i) - 9) as f32).abs() < 1e-6, "{second:?}");
         }
         assert!(chunk_prior(&plan, 4, 3).is_err());
+    }
+
+    #[test]
+    fn an_observed_residual_base_changes_only_the_later_chunks_by_the_base() {
+        use crate::model::init::seeded_var_builder;
+        use crate::model::state::slide_window;
+        use crate::model::ModelConfig;
+        use candle_nn::VarMap;
+        let dev = Device::Cpu;
+        let mut cfg = ModelConfig::tiny();
+        let build = |cfg: &ModelConfig| {
+            let vars = VarMap::new();
+            Predictor::new(
+                &cfg.predictor,
+                &cfg.encoder,
+                &cfg.rollout,
+                RolloutMode::Chunked,
+                seeded_var_builder(&vars, 7, &dev),
+            )
+            .unwrap()
+        };
+        let latest = build(&cfg);
+        cfg.predictor.visual_residual_base = VisualBase::Observed;
+        let observed = build(&cfg);
+        let (n, d) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
+        let grid = || Tensor::randn(0f32, 1.0, (1, 5, n, d), &dev).unwrap();
+        let pts: Vec<f32> = (0..5).flat_map(|t| [0.3 + 0.02 * t as f32, 0.4]).collect();
+        let history = LatentState {
+            mid: grid(),
+            last: grid(),
+            points: Tensor::from_vec(pts, (1, 5, 2), &dev).unwrap(),
+        };
+        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+            a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+        };
+        let (plan_l, plan_o) = (
+            latest.rollout_plan(&history, false).unwrap(),
+            observed.rollout_plan(&history, false).unwrap(),
+        );
+        let first_l = latest.forward_at(&history, &plan_l, 0).unwrap();
+        let first_o = observed.forward_at(&history, &plan_o, 0).unwrap();
+        assert_eq!(max_diff(&first_l.grids().unwrap(), &first_o.grids().unwrap()), 0.0);
+        // The same window after the first chunk: the second chunks differ by exactly the bases.
+        let window = slide_window(&history, &first_l).unwrap();
+        let second_l = latest.forward_at(&window, &plan_l, 3).unwrap();
+        let second_o = observed.forward_at(&window, &plan_o, 3).unwrap();
+        let base_gap = history
+            .narrow_steps(4, 1)
+            .unwrap()
+            .grids()
+            .unwrap()
+            .sub(&window.narrow_steps(4, 1).unwrap().grids().unwrap())
+            .unwrap();
+        let got = second_o.grids().unwrap().sub(&second_l.grids().unwrap()).unwrap();
+        assert!(max_diff(&got, &base_gap.broadcast_as(got.shape()).unwrap()) < 1e-5);
+        assert!(
+            max_diff(&base_gap, &base_gap.zeros_like().unwrap()) > 0.1,
+            "the bases must differ"
+        );
+        assert_eq!(max_diff(&second_l.points, &second_o.points), 0.0);
     }
 
     #[test]

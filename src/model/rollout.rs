@@ -44,11 +44,11 @@ pub fn rollout_each(
         }
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
-            let plan = predictor.rollout_prior(&history.points, false)?;
+            let plan = predictor.rollout_plan(&history, false)?;
             let mut window = history.clone();
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {
-                let pred = predictor.forward_at(&window, plan.as_ref(), j * chunk)?;
+                let pred = predictor.forward_at(&window, &plan, j * chunk)?;
                 on_predicted(&pred)?;
                 window = slide_window(&window, &pred)?;
                 chunks.push(pred);
@@ -124,11 +124,11 @@ pub fn rollout_with_feedback(
         RolloutMode::Oneshot => rollout(predictor, rollout_cfg, &history, horizon),
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
-            let plan = predictor.rollout_prior(&history.points, false)?;
+            let plan = predictor.rollout_plan(&history, false)?;
             let mut window = history;
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {
-                let pred = predictor.forward_at(&window, plan.as_ref(), j * chunk)?;
+                let pred = predictor.forward_at(&window, &plan, j * chunk)?;
                 let fed = if feed.uses_truth() {
                     let t = truth.narrow_steps(k + j * chunk, chunk)?;
                     let (mid, last) = if feed.true_latents {

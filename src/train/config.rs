@@ -102,6 +102,10 @@ pub struct LossConfig {
     pub(crate) rgb: f64,
     pub(crate) sobel: f64,
     pub(crate) temporal_diff: f64,
+    /// Beyond the paper: weight of `1 - SSIM` (Wang et al., as the evaluation scores frames) of the
+    /// decoded steps against the truth, an image term that pays for structure where the MSE pays a
+    /// blur. 0 (the default, the paper's loss) leaves it out.
+    pub(crate) ssim: f64,
     pub(crate) traj_position: f64,
     pub(crate) velocity: f64,
     pub(crate) endpoint: f64,
@@ -113,6 +117,13 @@ pub struct LossConfig {
     pub rgb_steps_per_sample: usize,
 }
 
+impl LossConfig {
+    /// Whether any term needs decoded frames (and so the training frames in memory).
+    pub(crate) fn has_image_terms(&self) -> bool {
+        self.rgb != 0.0 || self.sobel != 0.0 || self.temporal_diff != 0.0 || self.ssim != 0.0
+    }
+}
+
 impl Default for LossConfig {
     fn default() -> Self {
         Self {
@@ -121,6 +132,7 @@ impl Default for LossConfig {
             rgb: 0.25,
             sobel: 0.10,
             temporal_diff: 0.10,
+            ssim: 0.0,
             traj_position: 5.0,
             velocity: 2.0,
             endpoint: 2.0,
@@ -259,6 +271,7 @@ mod tests {
             [1.0, 0.05, 0.25, 0.10, 0.10, 5.0, 2.0, 2.0]
         );
         assert_eq!((l.step_weight_first, l.step_weight_last), (1.0, 1.8));
+        assert_eq!(l.ssim, 0.0, "the SSIM term is beyond the paper and off by default");
     }
 
     #[test]

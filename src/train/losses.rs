@@ -124,6 +124,63 @@ pub(crate) fn temporal_difference(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Res
     weighted(&d(pred)?.sub(&d(gt)?)?.sqr()?, w)
 }
 
+/// `1 - SSIM` per pixel of the SSIM map, [batch, steps, 3, H - 10, W - 10]: Wang et al.'s SSIM as the
+/// evaluation computes it (`SsimVariant::Wang`: 11-tap Gaussian, sigma 1.5, population statistics,
+/// K1 0.01, K2 0.03, data range 1, per channel), differentiable. The evaluation filters with
+/// 'reflect' borders and then crops 5 px on every side, so the cropped map only ever reads real
+/// pixels: 'valid' filtering gives exactly that map, here as two matrix products per quantity (a
+/// banded [n - 10, n] matrix on each side), which candle differentiates.
+pub(crate) fn ssim_dissimilarity(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
+    use crate::eval::image_metrics::{gaussian_kernel, DATA_RANGE, SSIM_K1, SSIM_K2};
+    let (b, s, c, h, wd) = pred.dims5()?;
+    let taps = gaussian_kernel(1.5, 3.5);
+    let k = taps.len();
+    if h < k || wd < k {
+        candle_core::bail!("ssim loss: frames of {h}x{wd} are smaller than its {k}x{k} window");
+    }
+    let valid = |n: usize| -> Result<Tensor> {
+        // [n, n - k + 1]: column j holds the taps at rows j..j + k (right-multiplied, it filters rows).
+        let m = n - k + 1;
+        let mut v = vec![0f32; n * m];
+        for j in 0..m {
+            for (t, &tap) in taps.iter().enumerate() {
+                v[(j + t) * m + j] = tap as f32;
+            }
+        }
+        Tensor::from_vec(v, (n, m), pred.device())?.to_dtype(pred.dtype())
+    };
+    let (gw, gh) = (valid(wd)?, valid(h)?);
+    let (mh, mw) = (h - k + 1, wd - k + 1);
+    let n = b * s * c;
+    // Filters along W, then (transposed) along H: the map comes out transposed, [n, mw, mh], which
+    // the pointwise formula and the mean below do not mind.
+    let filter = |x: &Tensor| -> Result<Tensor> {
+        let along_w = x.reshape((n * h, wd))?.matmul(&gw)?.reshape((n, h, mw))?;
+        along_w
+            .transpose(1, 2)?
+            .contiguous()?
+            .reshape((n * mw, h))?
+            .matmul(&gh)?
+            .reshape((n, mw, mh))
+    };
+    let (x, y) = (pred.contiguous()?, gt.contiguous()?);
+    let (mx, my) = (filter(&x)?, filter(&y)?);
+    let (mxx, myy, mxy) = (mx.sqr()?, my.sqr()?, mx.mul(&my)?);
+    let vx = filter(&x.sqr()?)?.sub(&mxx)?;
+    let vy = filter(&y.sqr()?)?.sub(&myy)?;
+    let vxy = filter(&x.mul(&y)?)?.sub(&mxy)?;
+    let (c1, c2) = ((SSIM_K1 * DATA_RANGE).powi(2), (SSIM_K2 * DATA_RANGE).powi(2));
+    let num = mxy.affine(2.0, c1)?.mul(&vxy.affine(2.0, c2)?)?;
+    let den = (mxx + myy)?.affine(1.0, c1)?.mul(&(vx + vy)?.affine(1.0, c2)?)?;
+    num.div(&den)?.affine(-1.0, 1.0)?.reshape((b, s, c, mw, mh))
+}
+
+/// Beyond the paper: `1 - SSIM` of decoded frames against the truth, per step, weighted like the
+/// other image terms. Frames [batch, steps, 3, H, W] in [0, 1].
+pub(crate) fn ssim_loss(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
+    weighted(&ssim_dissimilarity(pred, gt)?, w)
+}
+
 /// L1 on normalised positions.
 pub(crate) fn trajectory_position(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Result<Tensor> {
     weighted(&pred.sub(gt)?.abs()?, w)
@@ -221,6 +278,59 @@ mod tests {
             let (f, c) = (scalar(&fused).unwrap(), scalar(&composed).unwrap());
             assert!((f - c).abs() < 1e-6 * c.abs().max(1.0), "{f} against {c}");
         }
+    }
+
+    #[test]
+    fn ssim_loss_is_one_minus_the_evaluations_ssim_and_has_a_gradient() {
+        use crate::eval::image_metrics::{ssim, ImageView, SsimVariant};
+        let mut rng = crate::rng::Rng::new(9);
+        let (h, wd) = (16, 19);
+        let n = 2 * 3 * h * wd;
+        let gt: Vec<f32> = (0..n).map(|_| rng.f64() as f32).collect();
+        // A noisy, blurred-ish copy so SSIM is neither 0 nor 1.
+        let pred: Vec<f32> = gt
+            .iter()
+            .map(|&v| (0.6 * v + 0.4 * rng.f64() as f32).clamp(0.0, 1.0))
+            .collect();
+        let w = t(&[0.3, 0.7], &[2]);
+        let pv = candle_core::Var::from_vec(pred.clone(), (1, 2, 3, h, wd), &dev()).unwrap();
+        let loss = ssim_loss(pv.as_tensor(), &t(&gt, &[1, 2, 3, h, wd]), &w).unwrap();
+        let plane = 3 * h * wd;
+        let want: f64 = (0..2)
+            .map(|st| {
+                let a = ImageView::new(&pred[st * plane..(st + 1) * plane], 3, h, wd).unwrap();
+                let b = ImageView::new(&gt[st * plane..(st + 1) * plane], 3, h, wd).unwrap();
+                [0.3, 0.7][st] * (1.0 - ssim(a, b, SsimVariant::Wang).unwrap())
+            })
+            .sum();
+        let got = scalar(&loss).unwrap();
+        assert!((got - want).abs() < 1e-5, "{got} against {want}");
+        assert!(want > 0.05 && want < 0.95, "{want}");
+        // The identical image costs nothing, and the gradient is finite and not all zero.
+        let same = ssim_loss(&t(&gt, &[1, 2, 3, h, wd]), &t(&gt, &[1, 2, 3, h, wd]), &w).unwrap();
+        assert!(scalar(&same).unwrap().abs() < 1e-6);
+        let grads = loss.backward().unwrap();
+        let g: Vec<f32> = grads
+            .get(pv.as_tensor())
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1()
+            .unwrap();
+        assert!(g.iter().all(|v| v.is_finite()) && g.iter().any(|v| v.abs() > 1e-6));
+        // One central-difference check of that gradient.
+        let i = 3 * wd + 7;
+        let at = |delta: f32| {
+            let mut p = pred.clone();
+            p[i] += delta;
+            scalar(&ssim_loss(&t(&p, &[1, 2, 3, h, wd]), &t(&gt, &[1, 2, 3, h, wd]), &w).unwrap()).unwrap()
+        };
+        let numeric = (at(1e-2) - at(-1e-2)) / 2e-2;
+        assert!(
+            (numeric - g[i] as f64).abs() < 2e-2 * numeric.abs() + 2e-5,
+            "{numeric} against {}",
+            g[i]
+        );
     }
 
     #[test]

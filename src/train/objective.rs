@@ -20,6 +20,8 @@ pub struct LossTerms {
     pub(crate) rgb: f64,
     pub(crate) sobel: f64,
     pub(crate) temporal_diff: f64,
+    /// `1 - SSIM` of the decoded steps; 0 unless `loss.ssim` has weight.
+    pub(crate) ssim: f64,
     pub(crate) traj_position: f64,
     pub(crate) velocity: f64,
     pub(crate) endpoint: f64,
@@ -36,7 +38,7 @@ impl LossTerms {
             *a *= k;
         }
     }
-    fn fields(&self) -> [f64; 9] {
+    fn fields(&self) -> [f64; 10] {
         [
             self.total,
             self.token_mse,
@@ -44,12 +46,13 @@ impl LossTerms {
             self.rgb,
             self.sobel,
             self.temporal_diff,
+            self.ssim,
             self.traj_position,
             self.velocity,
             self.endpoint,
         ]
     }
-    fn fields_mut(&mut self) -> [&mut f64; 9] {
+    fn fields_mut(&mut self) -> [&mut f64; 10] {
         [
             &mut self.total,
             &mut self.token_mse,
@@ -57,6 +60,7 @@ impl LossTerms {
             &mut self.rgb,
             &mut self.sobel,
             &mut self.temporal_diff,
+            &mut self.ssim,
             &mut self.traj_position,
             &mut self.velocity,
             &mut self.endpoint,
@@ -147,16 +151,16 @@ pub(crate) fn training_rollout(
     let total = truth.steps()?;
     let window = truth.narrow_steps(0, history)?;
     // The clips trained on are in the neighbour prior's bank: leave each one's own entry out.
-    let plan = predictor.rollout_prior(&window.points, true)?;
+    let plan = predictor.rollout_plan(&window, true)?;
     match predictor.mode() {
-        RolloutMode::Oneshot => predictor.forward_at(&window, plan.as_ref(), 0),
+        RolloutMode::Oneshot => predictor.forward_at(&window, &plan, 0),
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
             let mut window = window;
             let mut preds = Vec::new();
             let mut next = history;
             while next < total {
-                let pred = predictor.forward_at(&window, plan.as_ref(), next - history)?;
+                let pred = predictor.forward_at(&window, &plan, next - history)?;
                 let gt = truth.narrow_steps(next, chunk)?;
                 window = slide_window(&window, &mix_states(&pred, &gt, feed, rng)?)?;
                 preds.push(pred);
@@ -222,7 +226,7 @@ pub(crate) fn predictor_loss(
     )?;
 
     let mut decoded_run = None;
-    let image_terms = loss.rgb != 0.0 || loss.sobel != 0.0 || loss.temporal_diff != 0.0;
+    let image_terms = loss.has_image_terms();
     if let (true, Some(frames)) = (image_terms, &truth.frames) {
         // A random contiguous run of decoded steps (all of them by default, as the paper).
         let n = if loss.rgb_steps_per_sample == 0 {
@@ -251,6 +255,9 @@ pub(crate) fn predictor_loss(
         add(sobel, loss.sobel, &mut terms.sobel)?;
         if let Some(temporal) = temporal {
             add(temporal, loss.temporal_diff, &mut terms.temporal_diff)?;
+        }
+        if loss.ssim != 0.0 {
+            add(losses::ssim_loss(&decoded, &target, &wr)?, loss.ssim, &mut terms.ssim)?;
         }
         decoded_run = Some((start, decoded));
     }
@@ -291,7 +298,8 @@ pub(crate) fn reconstruct(model: &WorldModel, frames: &Tensor, steps: &[usize]) 
     Ok((recon, cur))
 }
 
-/// Autoencoder / decoder stages: RGB MSE plus the Sobel-edge term (weight `loss.sobel`).
+/// Autoencoder / decoder stages: RGB MSE plus the Sobel-edge term (weight `loss.sobel`) and, beyond the
+/// paper, the `1 - SSIM` term (weight `loss.ssim`, 0 by default).
 pub(crate) fn reconstruction_loss(
     model: &WorldModel,
     frames: &Tensor,
@@ -312,11 +320,18 @@ pub(crate) fn reconstruction_terms(
     let w = Tensor::from_vec(vec![1f32 / k as f32; k], k, recon.device())?;
     let rgb = losses::rgb_mse(recon, target, &w)?;
     let sobel = losses::sobel_l1(recon, target, &w)?;
-    let total = (rgb.clone() + (sobel.clone() * cfg.loss.sobel)?)?;
+    let mut total = (rgb.clone() + (sobel.clone() * cfg.loss.sobel)?)?;
+    let mut ssim = 0.0;
+    if cfg.loss.ssim != 0.0 {
+        let term = losses::ssim_loss(recon, target, &w)?;
+        ssim = losses::scalar(&term)?;
+        total = (total + (term * cfg.loss.ssim)?)?;
+    }
     let terms = LossTerms {
         total: losses::scalar(&total)?,
         rgb: losses::scalar(&rgb)?,
         sobel: losses::scalar(&sobel)?,
+        ssim,
         ..Default::default()
     };
     Ok((total, terms))

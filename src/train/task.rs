@@ -53,7 +53,7 @@ pub(crate) struct PredictorTask<'a> {
     predictor: Predictor,
     train_cache: LatentCache,
     val_cache: LatentCache,
-    /// Present when an image loss is on (`loss.rgb`, `sobel`, `temporal_diff`).
+    /// Present when an image loss is on (`loss.rgb`, `sobel`, `temporal_diff`, `ssim`).
     train_frames: Option<FrameCache>,
     val_frames: FrameCache,
     n_val: usize,
@@ -74,7 +74,7 @@ impl<'a> PredictorTask<'a> {
         n_val: usize,
         device: &Device,
     ) -> anyhow::Result<Self> {
-        let image_losses = cfg.loss.rgb != 0.0 || cfg.loss.sobel != 0.0 || cfg.loss.temporal_diff != 0.0;
+        let image_losses = cfg.loss.has_image_terms();
         let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, image_losses)?;
         let hash = model
             .encoder_sha256()

@@ -13,6 +13,7 @@
 
 mod attention;
 pub(crate) mod autograd;
+pub(crate) mod bf16;
 mod linear;
 pub(crate) mod simd;
 
@@ -37,16 +38,19 @@ pub(crate) enum Kernel {
     SpinPool,
     /// The differentiable forms (`autograd`) for tracked tensors; off: candle's composed ops.
     Backward,
+    /// The AVX-512 BF16 matmul of the bf16 path (`bf16`); off: candle's bf16 matmul.
+    Bf16Gemm,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 6] = [
+    const ALL: [Kernel; 7] = [
         Kernel::Attention,
         Kernel::Linear,
         Kernel::LayerNorm,
         Kernel::WeightLayout,
         Kernel::SpinPool,
         Kernel::Backward,
+        Kernel::Bf16Gemm,
     ];
 
     /// Whether `all` switches it off: every kernel but the thread pool, which is not a kernel of its
@@ -63,6 +67,7 @@ impl Kernel {
             Kernel::WeightLayout => "weight_layout",
             Kernel::SpinPool => "spin_pool",
             Kernel::Backward => "backward",
+            Kernel::Bf16Gemm => "bf16_gemm",
         }
     }
 }
