@@ -416,10 +416,7 @@ pub(crate) fn table(r: &Value) -> String {
         let p = &r["torch"]["parity"];
         // bf16: the peer reports a bound relative to each output's largest magnitude.
         let (measured, bound) = match p["max_relative"].is_null() {
-            true => (
-                format!("max abs {}", f(&p["max_abs"])),
-                format!("{}", f(&p["tolerance"])),
-            ),
+            true => (format!("max abs {}", f(&p["max_abs"])), f(&p["tolerance"]).to_string()),
             false => (
                 format!("max relative {} (max abs {})", f(&p["max_relative"]), f(&p["max_abs"])),
                 format!("{} relative", f(&p["tolerance"])),

@@ -169,11 +169,12 @@ impl Linear {
         let out = match (fused, gelu) {
             (true, true) => kernels::linear_gelu(&flat, &self.weight, bias)?,
             (true, false) => kernels::linear(&flat, &self.weight, bias, residual.as_ref())?,
+            (false, _) if self.bf16_kernel_applies(&flat, bias, residual.as_ref()) => {
+                let packed = self.packed_bf16.as_ref().expect("checked by bf16_kernel_applies");
+                packed.linear(&flat, bias, gelu, residual.as_ref())?
+            }
             (false, _) => {
-                let mut out = match &self.packed_bf16 {
-                    Some(packed) if kernels::applies(&flat) => packed.matmul_t(&flat)?,
-                    _ => reduced_precision_matmul(&flat, &self.weight.t()?)?,
-                };
+                let mut out = reduced_precision_matmul(&flat, &self.weight.t()?)?;
                 if let Some(b) = bias {
                     out = out.broadcast_add(b)?;
                 }
@@ -187,6 +188,17 @@ impl Linear {
             }
         };
         out.reshape(out_dims)
+    }
+}
+
+impl Linear {
+    /// Whether this layer's product and epilogue go through the AVX-512 BF16 kernel: a packed bf16
+    /// weight and untracked f32 CPU operands.
+    fn bf16_kernel_applies(&self, x: &Tensor, bias: Option<&Tensor>, residual: Option<&Tensor>) -> bool {
+        self.packed_bf16.is_some()
+            && kernels::applies(x)
+            && bias.is_none_or(kernels::applies)
+            && residual.is_none_or(kernels::applies)
     }
 }
 

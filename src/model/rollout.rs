@@ -44,7 +44,7 @@ pub fn rollout_each(
         }
         RolloutMode::Chunked => {
             let chunk = predictor.steps_per_forward()?;
-            let plan = predictor.rollout_plan(&history, false)?;
+            let plan = predictor.rollout_plan(history, false)?;
             let mut window = history.clone();
             let mut chunks = Vec::with_capacity(horizon / chunk);
             for j in 0..horizon / chunk {

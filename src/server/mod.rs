@@ -63,6 +63,10 @@ pub(crate) fn load_model(
     let has_weights = weights.join(crate::model::bundle::ENCODER).exists() || encoder_weights.is_some();
     if has_weights {
         let model = WorldModel::load_as(weights, encoder_weights, device, precision.matmul_dtype())?;
+        if precision == crate::device::Precision::Bf16 && device.is_cpu() {
+            // Which bf16 matmul runs depends on the CPU (docs/PERFORMANCE.md, "bf16").
+            tracing::info!(matmul = crate::model::kernels::bf16::path().name(), "bf16 products");
+        }
         return Ok((model, true));
     }
     anyhow::ensure!(

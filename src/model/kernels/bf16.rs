@@ -120,6 +120,73 @@ impl PackedBf16 {
         Tensor::from_vec(out, (rows, self.n), &candle_core::Device::Cpu)
     }
 
+    /// `gelu_erf(x W^T + bias)`, or `x W^T + bias + residual`: the linear layer with its epilogue
+    /// applied in place on the product while it is the most recently written memory (as the f32
+    /// kernels of `linear.rs` do). bias `[n]`, residual `[rows, n]`, both f32.
+    pub(crate) fn linear(
+        &self,
+        x: &Tensor,
+        bias: Option<&Tensor>,
+        gelu: bool,
+        residual: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let (rows, k) = x.dims2()?;
+        if k != self.k {
+            candle_core::bail!("bf16 linear: input width {k}, weight width {}", self.k);
+        }
+        if path() != Bf16Path::Avx512Bf16 {
+            candle_core::bail!(
+                "bf16 linear: the AVX-512 BF16 kernel is not available here ({})",
+                path().name()
+            );
+        }
+        let n = self.n;
+        let bias = match bias {
+            Some(b) => super::with_cpu_f32(b, "bf16 linear bias", |b| match b.len() == n {
+                true => Ok(Some(b.to_vec())),
+                false => candle_core::bail!("bf16 linear: bias of {} for {n} outputs", b.len()),
+            })?,
+            None => None,
+        };
+        let x = x.contiguous()?;
+        let mut out = super::with_cpu_f32(&x, "bf16 linear", |x| Ok(self.run(x, rows)))?;
+        let chunk = super::rows_per_task(n) * n;
+        if gelu {
+            let zeros = vec![0.0; if bias.is_none() { n } else { 0 }];
+            let b = bias.as_deref().unwrap_or(&zeros);
+            super::for_each_chunk_mut(&mut out, chunk, |_, o| super::simd::bias_gelu_in_place(o, b));
+        }
+        let residual = match residual {
+            Some(r) if r.dims() == [rows, n] => Some(r.contiguous()?),
+            Some(r) => candle_core::bail!("bf16 linear: residual {:?} is not [{rows}, {n}]", r.dims()),
+            None => None,
+        };
+        // GELU has taken the bias already.
+        let bias = bias.filter(|_| !gelu);
+        let add = |out: &mut [f32], r: Option<&[f32]>| {
+            super::for_each_chunk_mut(out, chunk, |i, o| {
+                for (row, o) in o.chunks_mut(n).enumerate() {
+                    if let Some(b) = &bias {
+                        o.iter_mut().zip(b).for_each(|(v, b)| *v += b);
+                    }
+                    if let Some(r) = r {
+                        let at = i * chunk + row * n;
+                        o.iter_mut().zip(&r[at..at + n]).for_each(|(v, r)| *v += r);
+                    }
+                }
+            })
+        };
+        match &residual {
+            Some(r) => super::with_cpu_f32(r, "bf16 linear residual", |r| {
+                add(&mut out, Some(r));
+                Ok(())
+            })?,
+            None if bias.is_some() => add(&mut out, None),
+            None => {}
+        }
+        Tensor::from_vec(out, (rows, n), &candle_core::Device::Cpu)
+    }
+
     fn run(&self, x: &[f32], rows: usize) -> Vec<f32> {
         let (n, k, pairs) = (self.n, self.k, self.k.div_ceil(2));
         // The input as bf16 pairs, rounded once.
@@ -210,14 +277,15 @@ mod avx512 {
         let panel_stride = pairs * PANEL;
         let mut acc = [[_mm512_setzero_ps(); P]; R];
         for i in 0..pairs {
-            let mut b = [_mm512_setzero_si512(); P];
+            let mut b = [std::mem::transmute::<__m512i, __m512bh>(_mm512_setzero_si512()); P];
             for (p, bp) in b.iter_mut().enumerate() {
-                *bp = _mm512_loadu_si512(panel0.add(p * panel_stride + i * PANEL).cast());
+                let v = _mm512_loadu_si512(panel0.add(p * panel_stride + i * PANEL).cast());
+                *bp = std::mem::transmute::<__m512i, __m512bh>(v);
             }
             for (row, acc_row) in acc.iter_mut().enumerate() {
-                let a = _mm512_set1_epi32(*xb.add(row * pairs + i) as i32);
+                let a = std::mem::transmute::<__m512i, __m512bh>(_mm512_set1_epi32(*xb.add(row * pairs + i) as i32));
                 for (p, acc_p) in acc_row.iter_mut().enumerate() {
-                    *acc_p = _mm512_dpbf16_ps(*acc_p, std::mem::transmute(a), std::mem::transmute(b[p]));
+                    *acc_p = _mm512_dpbf16_ps(*acc_p, a, b[p]);
                 }
             }
         }
@@ -295,6 +363,37 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_epilogues_are_those_of_candles_ops() {
+        if path() != Bf16Path::Avx512Bf16 {
+            eprintln!("skipped: this CPU has no AVX-512 BF16 ({})", path().name());
+            return;
+        }
+        let dev = Device::Cpu;
+        let (rows, k, n) = (37, 40, 70);
+        let x = Tensor::randn(0f32, 1.0, (rows, k), &dev).unwrap();
+        let w = Tensor::randn(0f32, 0.3, (n, k), &dev).unwrap();
+        let b = Tensor::randn(0f32, 1.0, n, &dev).unwrap();
+        let r = Tensor::randn(0f32, 1.0, (rows, n), &dev).unwrap();
+        let packed = PackedBf16::new(&w).unwrap();
+        let product = packed.matmul_t(&x).unwrap();
+        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+            a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+        };
+        let gelu = packed.linear(&x, Some(&b), true, None).unwrap();
+        assert!(max_diff(&gelu, &product.broadcast_add(&b).unwrap().gelu_erf().unwrap()) < 1e-5);
+        let res = packed.linear(&x, Some(&b), false, Some(&r)).unwrap();
+        assert!(max_diff(&res, &product.broadcast_add(&b).unwrap().add(&r).unwrap()) < 1e-5);
+        let plain = packed.linear(&x, None, false, None).unwrap();
+        assert_eq!(max_diff(&plain, &product), 0.0);
+        let biased = packed.linear(&x, Some(&b), false, None).unwrap();
+        assert!(max_diff(&biased, &product.broadcast_add(&b).unwrap()) < 1e-6);
+        assert!(
+            packed.linear(&x, Some(&r), false, None).is_err(),
+            "a bias of the wrong length"
+        );
     }
 
     #[test]
