@@ -569,7 +569,15 @@ mod tests {
         let first_o = observed.forward_at(&history, &plan_o, 0).unwrap();
         assert_eq!(max_diff(&first_l.grids().unwrap(), &first_o.grids().unwrap()), 0.0);
         // The same window after the first chunk: the second chunks differ by exactly the bases.
-        let window = slide_window(&history, &first_l).unwrap();
+        // Fed back: the first chunk's points, and latents unlike the history's (a trained head moves
+        // them; this seeded one barely does), so that the two bases differ by O(1).
+        let (fm, fl) = (grid().narrow(1, 0, 3).unwrap(), grid().narrow(1, 0, 3).unwrap());
+        let fed = LatentState {
+            mid: fm,
+            last: fl,
+            points: first_l.points.clone(),
+        };
+        let window = slide_window(&history, &fed).unwrap();
         let second_l = latest.forward_at(&window, &plan_l, 3).unwrap();
         let second_o = observed.forward_at(&window, &plan_o, 3).unwrap();
         let base_gap = history
@@ -580,9 +588,10 @@ mod tests {
             .sub(&window.narrow_steps(4, 1).unwrap().grids().unwrap())
             .unwrap();
         let got = second_o.grids().unwrap().sub(&second_l.grids().unwrap()).unwrap();
-        assert!(max_diff(&got, &base_gap.broadcast_as(got.shape()).unwrap()) < 1e-5);
+        let off = max_diff(&got, &base_gap.broadcast_as(got.shape()).unwrap());
+        assert!(off < 1e-5, "{off}");
         assert!(
-            max_diff(&base_gap, &base_gap.zeros_like().unwrap()) > 0.1,
+            max_diff(&base_gap, &base_gap.zeros_like().unwrap()) > 1.0,
             "the bases must differ"
         );
         assert_eq!(max_diff(&second_l.points, &second_o.points), 0.0);
