@@ -51,8 +51,8 @@ impl fmt::Display for DeviceChoice {
 /// The precision of the model's matrix products at inference (`--dtype`): `f32`, or `bf16`, where
 /// every linear layer's weights are held in bf16 and its product runs on bf16-rounded inputs with the
 /// result returned in f32; norms, softmax, the residual stream and the points stay f32. Training is
-/// always f32. On a CPU without bf16 matmul units candle widens bf16 back to f32 for the product,
-/// so there bf16 is slower than f32 and only shows its accuracy (docs/PERFORMANCE.md, "bf16").
+/// always f32. On a CPU without bf16 matmul units a bf16 request runs in f32 ([`Precision::resolve`];
+/// docs/PERFORMANCE.md, "bf16").
 // No doc comments on the variants: clap would print them as per-value help.
 #[allow(missing_docs)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
@@ -69,6 +69,31 @@ impl Precision {
         match self {
             Precision::F32 => candle_core::DType::F32,
             Precision::Bf16 => candle_core::DType::BF16,
+        }
+    }
+
+    /// The precision that runs when `self` is asked for on `device`. bf16 on a CPU runs only where
+    /// the CPU has bf16 matmul units (AVX-512 BF16; `model::kernels::bf16`): elsewhere candle's bf16
+    /// product widens every element back to f32 and is slower than f32, so f32 runs, with a warning
+    /// that says so. `SURGWAM_BF16=emulate` keeps bf16 there anyway (its accuracy, at a cost in time).
+    /// On a GPU the request stands.
+    pub fn resolve(self, device: &Device) -> Precision {
+        use crate::model::kernels::bf16::{path, Bf16Path};
+        if self == Precision::Bf16 && device.is_cpu() && path() == Bf16Path::F32 {
+            tracing::warn!(
+                "--dtype bf16: this CPU has no bf16 matmul units (AMX or AVX-512 BF16), where bf16 is slower \
+                 than f32, so f32 runs (SURGWAM_BF16=emulate runs bf16 anyway)"
+            );
+            return Precision::F32;
+        }
+        self
+    }
+
+    /// The precision of a model loaded with `dtype` matmul weights (`WorldModel::matmul_dtype`).
+    pub fn of_matmul_dtype(dtype: candle_core::DType) -> Precision {
+        match dtype {
+            candle_core::DType::BF16 => Precision::Bf16,
+            _ => Precision::F32,
         }
     }
 
@@ -203,6 +228,24 @@ fn cuda(ordinal: usize) -> anyhow::Result<Device> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// A bf16 request on the CPU runs bf16 exactly where a bf16 matmul path exists, f32 stays f32,
+    /// and the precision read back from a model's dtype is the one it was loaded with.
+    #[test]
+    fn a_bf16_request_runs_bf16_only_where_the_cpu_has_a_bf16_path() {
+        use crate::model::kernels::bf16::{path, Bf16Path};
+        let cpu = Device::Cpu;
+        assert_eq!(Precision::F32.resolve(&cpu), Precision::F32);
+        let want = if path() == Bf16Path::F32 {
+            Precision::F32
+        } else {
+            Precision::Bf16
+        };
+        assert_eq!(Precision::Bf16.resolve(&cpu), want, "{}", path().name());
+        for p in [Precision::F32, Precision::Bf16] {
+            assert_eq!(Precision::of_matmul_dtype(p.matmul_dtype()), p);
+        }
+    }
 
     #[test]
     fn names_parse_and_print_back() {

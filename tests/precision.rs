@@ -138,13 +138,24 @@ fn bf16_forecast_of_the_shipped_model_stays_near_f32() {
     }
 }
 
-/// `surgwam forecast --dtype bf16` runs the bf16 path end to end and lands near `--dtype f32`.
+/// `surgwam forecast --dtype bf16` runs the bf16 path end to end and lands near `--dtype f32`; on a
+/// CPU without bf16 matmul units, where it says that f32 runs, it gives the f32 trajectory exactly,
+/// and `SURGWAM_BF16=emulate` runs bf16 there anyway.
 #[test]
 fn forecast_flag_selects_the_precision() {
     let root = Path::new(env!("CARGO_MANIFEST_DIR"));
-    let run = |dtype: &str| -> Vec<[f64; 2]> {
-        let out = std::env::temp_dir().join(format!("surgwam-precision-cli-{}-{dtype}", std::process::id()));
-        let status = std::process::Command::new(env!("CARGO_BIN_EXE_surgwam"))
+    let run = |dtype: &str, emulate: bool| -> (Vec<[f64; 2]>, String) {
+        let out = std::env::temp_dir().join(format!(
+            "surgwam-precision-cli-{}-{dtype}-{emulate}",
+            std::process::id()
+        ));
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_surgwam"));
+        if emulate {
+            cmd.env("SURGWAM_BF16", "emulate");
+        } else {
+            cmd.env_remove("SURGWAM_BF16");
+        }
+        let status = cmd
             .args(["forecast", "--dtype", dtype, "--weights"])
             .arg(root.join("weights"))
             .arg("--points")
@@ -155,29 +166,42 @@ fn forecast_flag_selects_the_precision() {
             .args((1..=5).map(|i| root.join(format!("examples/frame_{i}.png"))))
             .output()
             .unwrap();
-        assert!(status.status.success(), "{}", String::from_utf8_lossy(&status.stderr));
+        let stderr = String::from_utf8_lossy(&status.stderr).into_owned();
+        assert!(status.status.success(), "{stderr}");
         let json: serde_json::Value =
             serde_json::from_str(&std::fs::read_to_string(out.join("trajectory.json")).unwrap()).unwrap();
         std::fs::remove_dir_all(&out).ok();
-        json["trajectory"]
+        let points = json["trajectory"]
             .as_array()
             .unwrap()
             .iter()
             .map(|p| [p["x"].as_f64().unwrap(), p["y"].as_f64().unwrap()])
-            .collect()
+            .collect();
+        (points, stderr)
     };
-    let (full, reduced) = (run("f32"), run("bf16"));
+    let worst = |a: &[[f64; 2]], b: &[[f64; 2]]| {
+        a.iter()
+            .zip(b)
+            .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
+            .fold(0f64, f64::max)
+    };
+    let (full, _) = run("f32", false);
     assert_eq!(full.len(), 15);
-    let worst = full
-        .iter()
-        .zip(&reduced)
-        .map(|(a, b)| (a[0] - b[0]).abs().max((a[1] - b[1]).abs()))
-        .fold(0f64, f64::max);
+    // Emulated or on the kernel, bf16 really runs: near f32, not equal to it.
+    let (reduced, _) = run("bf16", true);
+    let off = worst(&full, &reduced);
     assert!(
-        worst > 0.0,
+        off > 0.0,
         "--dtype bf16 gave the f32 trajectory bit for bit: the flag did nothing"
     );
-    assert!(worst <= 0.25, "--dtype bf16 trajectory {worst} px from f32");
+    assert!(off <= 0.25, "--dtype bf16 trajectory {off} px from f32");
+    // Without emulation: f32 exactly where the binary says it fell back, bf16 where it did not.
+    let (plain, stderr) = run("bf16", false);
+    if stderr.contains("so f32 runs") {
+        assert_eq!(plain, full, "said f32 runs, but the trajectory is not f32's");
+    } else {
+        assert_eq!(plain, reduced, "no fallback announced, yet not the bf16 trajectory");
+    }
 }
 
 /// The latent cache keeps bf16 and f32 encodings apart, and an f32 key is written as before there

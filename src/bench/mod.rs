@@ -99,7 +99,7 @@ pub fn export_train(
 }
 
 /// `surgwam bench`: times the items of `o` and writes the JSON report.
-pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
+pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     if let Some(n) = o.threads {
         // Before the first candle op: rayon reads it when its pool starts.
         std::env::set_var("RAYON_NUM_THREADS", n.to_string());
@@ -117,16 +117,20 @@ pub fn bench(o: BenchSettings, device: &Device) -> anyhow::Result<()> {
         "--dtype {}: the train item and the serve item are f32 only; time them without --dtype",
         o.precision.as_str()
     );
+    let requested = o.precision;
+    o.precision = o.precision.resolve(device);
     let threads = candle_core::utils::get_num_threads();
     let cfg = ModelConfig::preset(&o.preset)?;
     let (cpu, cpus) = peak::machine();
     let mut report = json!({
         "preset": cfg.preset, "runs": o.runs, "threads": threads, "seed": o.seed,
         "device": crate::device::describe(device), "precision": o.precision.as_str(),
-        "bf16_matmul": match o.precision {
+        "precision_requested": requested.as_str(),
+        "bf16_matmul": match requested {
             crate::device::Precision::Bf16 if device.is_cpu() => crate::model::kernels::bf16::path().name(),
             _ => "-",
         },
+        "amx": if device.is_cpu() { crate::model::kernels::bf16::amx().name() } else { "-" },
         "machine": {"cpu": cpu, "cpus": cpus},
         "candle": {}, "memory": {},
     });
@@ -354,6 +358,13 @@ pub(crate) fn table(r: &Value) -> String {
         "pytorch",
         "candle/pytorch"
     );
+    let (ran, asked) = (r["precision"].as_str(), r["precision_requested"].as_str());
+    if let (Some(ran), Some(asked)) = (ran, asked) {
+        if ran != "f32" || asked != "f32" {
+            let how = r["bf16_matmul"].as_str().unwrap_or("-");
+            out.push_str(&format!("precision {ran} (--dtype {asked}; bf16 matmul: {how})\n"));
+        }
+    }
     let mut line = |name: &str, c: &Value, t: &Value, q: &Value| {
         if !c.is_null() || !t.is_null() {
             out.push_str(&format!("{name:<44} {:>12} {:>12} {:>14}\n", f(c), f(t), f(q)));

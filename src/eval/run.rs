@@ -30,6 +30,12 @@ const LPIPS_BATCH: usize = 5;
 /// (`Scorer::score_frames`).
 pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<Evaluation> {
     let start = Instant::now();
+    // What runs, which results.json and the table report: f32 where a bf16 request cannot run.
+    let resolved = EvalSettings {
+        precision: args.precision.resolve(device),
+        ..args.clone()
+    };
+    let args = &resolved;
     let model = load_for_eval(args, device)?;
     let cfg = &model.cfg;
     let (ds, mut skipped) = if args.skip_bad_clips {

@@ -139,6 +139,16 @@ pub struct PredictorConfig {
     /// is read from. The first chunk, and one-shot prediction, are the same under both.
     #[serde(default)]
     pub(crate) visual_residual_base: VisualBase,
+    /// What the trajectory head's residual is added to from a chunked rollout's second chunk on.
+    /// `chained` (what bundles made before this field existed hold): the prior of the chunk's own
+    /// window, re-anchored on its last point, which is the model's previous prediction, so every
+    /// earlier chunk's residual (and its error) carries into the later ones. `observed` (an option
+    /// beyond the paper): the rollout's prior from the observed history, at the chunk's steps, the
+    /// same base one-shot prediction has: p_K plus the `neighbour` prior's displacements, or p_K +
+    /// (K' - K) v_K for constant velocity. The fed-back points still fill the window the context and
+    /// the head's point features are read from. The first chunk, and one-shot, are the same under both.
+    #[serde(default)]
+    pub(crate) traj_residual_base: TrajBase,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -184,6 +194,15 @@ pub(crate) enum VisualAction {
 pub(crate) enum VisualBase {
     #[default]
     Latest,
+    Observed,
+}
+
+/// The trajectory head's residual base (see `PredictorConfig::traj_residual_base`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum TrajBase {
+    #[default]
+    Chained,
     Observed,
 }
 
@@ -376,6 +395,7 @@ impl ModelConfig {
                 traj_head_pool: TrajPool::Mean,
                 visual_head_action: VisualAction::None,
                 visual_residual_base: VisualBase::Latest,
+                traj_residual_base: TrajBase::Chained,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
@@ -432,6 +452,7 @@ impl ModelConfig {
                 traj_head_pool: TrajPool::Mean,
                 visual_head_action: VisualAction::None,
                 visual_residual_base: VisualBase::Latest,
+                traj_residual_base: TrajBase::Chained,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,

@@ -12,8 +12,8 @@ use candle_nn::{Module, VarBuilder};
 use std::sync::Arc;
 
 use super::config::{
-    EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajPool, TrajPrior, VisualAction,
-    VisualBase,
+    EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajBase, TrajPool, TrajPrior,
+    VisualAction, VisualBase,
 };
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
@@ -130,6 +130,9 @@ pub struct Predictor {
     /// The bank of the `neighbour` prior (`with_prior`).
     prior: Option<Arc<NeighbourBaseline>>,
     visual_base: VisualBase,
+    traj_base: TrajBase,
+    /// Steps a rollout predicts (`rollout.horizon`): the length of the `observed` trajectory base.
+    horizon: usize,
 }
 
 /// What a rollout fixes from its observed history before its first forward.
@@ -140,6 +143,9 @@ pub(crate) struct RolloutPlan {
     prior: Option<Tensor>,
     /// `visual_residual_base = "observed"`: the last observed latent grids, [b, 1, n, 2 de].
     anchor: Option<Tensor>,
+    /// `traj_residual_base = "observed"`: every future step's trajectory base from the observed
+    /// history, absolute, [b, horizon, 2].
+    points_base: Option<Tensor>,
 }
 
 impl Predictor {
@@ -199,6 +205,8 @@ impl Predictor {
             prior_kind: cfg.traj_prior,
             prior: None,
             visual_base: cfg.visual_residual_base,
+            traj_base: cfg.traj_residual_base,
+            horizon: rollout.horizon,
         })
     }
 
@@ -227,9 +235,25 @@ impl Predictor {
             VisualBase::Latest => None,
             VisualBase::Observed => Some(history.narrow_steps(history.steps()? - 1, 1)?.grids()?),
         };
+        let prior = self.rollout_prior(&history.points, leave_out_exact)?;
+        let points_base = match self.traj_base {
+            TrajBase::Chained => None,
+            TrajBase::Observed => {
+                let k = history.points.dim(1)?;
+                let p_last = history.points.narrow(1, k - 1, 1)?;
+                Some(match &prior {
+                    Some(d) => p_last.broadcast_add(d)?,
+                    None => {
+                        let velocity = p_last.sub(&history.points.narrow(1, k - 2, 1)?)?;
+                        constant_velocity(&p_last, &velocity, self.horizon)?
+                    }
+                })
+            }
+        };
         Ok(RolloutPlan {
-            prior: self.rollout_prior(&history.points, leave_out_exact)?,
+            prior,
             anchor,
+            points_base,
         })
     }
 
@@ -284,18 +308,37 @@ impl Predictor {
             .as_ref()
             .map(|p| chunk_prior(p, first, self.steps_per_forward()?))
             .transpose()?;
-        // Before the first prediction the window's latest latent is the observed one either way.
+        // Before the first prediction the window's latest latent and point are the observed ones
+        // either way.
         let anchor = plan.anchor.as_ref().filter(|_| first > 0);
-        self.forward_with_prior(window, prior.as_ref(), anchor)
+        let points_base = match plan.points_base.as_ref().filter(|_| first > 0) {
+            Some(base) => {
+                let steps = self.steps_per_forward()?;
+                let have = base.dim(1)?;
+                if first + steps > have {
+                    candle_core::bail!(
+                        "the observed trajectory base covers {have} steps; steps {} to {} were asked",
+                        first + 1,
+                        first + steps
+                    );
+                }
+                Some(base.narrow(1, first, steps)?)
+            }
+            None => None,
+        };
+        self.forward_with_prior(window, prior.as_ref(), points_base.as_ref(), anchor)
     }
 
     /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
-    /// displacements from the window's last point, `chunk_prior`; `None` for constant velocity) and
-    /// the latent grids the visual residual is added to (`None`: the window's latest).
+    /// displacements from the window's last point, `chunk_prior`; `None` for constant velocity), the
+    /// points the trajectory residual is added to when they are fixed by the observed history
+    /// ([b, steps, 2]; `None`: the prior on the window's last point), and the latent grids the
+    /// visual residual is added to (`None`: the window's latest).
     fn forward_with_prior(
         &self,
         window: &LatentState,
         prior: Option<&Tensor>,
+        points_base: Option<&Tensor>,
         anchor: Option<&Tensor>,
     ) -> Result<LatentState> {
         let (b, k, n, _) = window.mid.dims4()?;
@@ -343,15 +386,16 @@ impl Predictor {
         )?; // [b, 1, f]
         let feats = Tensor::cat(&[&pooled, &head.broadcast_as((b, steps, head.dim(2)?))?], 2)?;
         let residual = self.traj_mlp.forward(&feats)?;
-        let base = match (self.prior_kind, prior) {
-            (TrajPrior::ConstantVelocity, None) => constant_velocity(&p_last, &velocity, steps)?,
-            (TrajPrior::Neighbour, Some(d)) => {
+        let base = match (points_base, self.prior_kind, prior) {
+            (Some(fixed), _, _) => fixed.clone(),
+            (None, TrajPrior::ConstantVelocity, None) => constant_velocity(&p_last, &velocity, steps)?,
+            (None, TrajPrior::Neighbour, Some(d)) => {
                 if d.dims() != [b, steps, 2] {
                     candle_core::bail!("the trajectory prior is {:?}, expected [{b}, {steps}, 2]", d.dims());
                 }
                 p_last.broadcast_add(d)?
             }
-            (kind, _) => candle_core::bail!("a {kind:?} predictor was given the wrong trajectory prior"),
+            (None, kind, _) => candle_core::bail!("a {kind:?} predictor was given the wrong trajectory prior"),
         };
         let points = base.add(&residual)?;
 
@@ -595,6 +639,84 @@ mod tests {
             "the bases must differ"
         );
         assert_eq!(max_diff(&second_l.points, &second_o.points), 0.0);
+    }
+
+    /// `traj_residual_base = "observed"`: the first chunk is the chained one's; a later chunk's points
+    /// differ from the chained ones by exactly the difference of the two bases (constant velocity
+    /// from the fed-back window, against p_K + (first + j) v_K from the observed one), and its latents
+    /// not at all.
+    #[test]
+    fn an_observed_trajectory_base_moves_the_later_chunks_by_the_base_alone() {
+        use crate::model::init::seeded_var_builder;
+        use crate::model::state::slide_window;
+        use crate::model::ModelConfig;
+        use candle_nn::VarMap;
+        let dev = Device::Cpu;
+        let mut cfg = ModelConfig::tiny();
+        let build = |cfg: &ModelConfig| {
+            let vars = VarMap::new();
+            Predictor::new(
+                &cfg.predictor,
+                &cfg.encoder,
+                &cfg.rollout,
+                RolloutMode::Chunked,
+                seeded_var_builder(&vars, 7, &dev),
+            )
+            .unwrap()
+        };
+        let chained = build(&cfg);
+        cfg.predictor.traj_residual_base = TrajBase::Observed;
+        let observed = build(&cfg);
+        let (n, d) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
+        let grid = || Tensor::randn(0f32, 1.0, (1, 5, n, d), &dev).unwrap();
+        // p_K = (0.38, 0.40), v_K = (0.02, 0).
+        let pts: Vec<f32> = (0..5).flat_map(|t| [0.3 + 0.02 * t as f32, 0.4]).collect();
+        let history = LatentState {
+            mid: grid(),
+            last: grid(),
+            points: Tensor::from_vec(pts, (1, 5, 2), &dev).unwrap(),
+        };
+        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+            a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+        };
+        let (plan_c, plan_o) = (
+            chained.rollout_plan(&history, false).unwrap(),
+            observed.rollout_plan(&history, false).unwrap(),
+        );
+        let first_c = chained.forward_at(&history, &plan_c, 0).unwrap();
+        let first_o = observed.forward_at(&history, &plan_o, 0).unwrap();
+        assert_eq!(max_diff(&first_c.points, &first_o.points), 0.0);
+        assert_eq!(max_diff(&first_c.grids().unwrap(), &first_o.grids().unwrap()), 0.0);
+        // Fed back: three points that turn away from the observed motion, so the bases differ.
+        let turned: Vec<f32> = [[0.40, 0.43], [0.41, 0.47], [0.41, 0.52]].concat();
+        let fed = LatentState {
+            mid: first_c.mid.clone(),
+            last: first_c.last.clone(),
+            points: Tensor::from_vec(turned, (1, 3, 2), &dev).unwrap(),
+        };
+        let window = slide_window(&history, &fed).unwrap();
+        let second_c = chained.forward_at(&window, &plan_c, 3).unwrap();
+        let second_o = observed.forward_at(&window, &plan_o, 3).unwrap();
+        let j = Tensor::new(&[[[1f32], [2.], [3.]]], &dev).unwrap();
+        // Chained: (0.41, 0.52) + j (0, 0.05); observed: (0.38, 0.40) + (3 + j) (0.02, 0).
+        let chained_base = Tensor::new(&[[[0.41f32, 0.52]]], &dev)
+            .unwrap()
+            .broadcast_add(&j.broadcast_mul(&Tensor::new(&[[[0f32, 0.05]]], &dev).unwrap()).unwrap())
+            .unwrap();
+        let observed_base = Tensor::new(&[[[0.38f32, 0.40]]], &dev)
+            .unwrap()
+            .broadcast_add(
+                &j.affine(1.0, 3.0)
+                    .unwrap()
+                    .broadcast_mul(&Tensor::new(&[[[0.02f32, 0.0]]], &dev).unwrap())
+                    .unwrap(),
+            )
+            .unwrap();
+        let want = second_c.points.sub(&chained_base).unwrap().add(&observed_base).unwrap();
+        let off = max_diff(&second_o.points, &want);
+        assert!(off < 1e-5, "{off}");
+        assert!(max_diff(&chained_base, &observed_base) > 0.1, "the bases must differ");
+        assert_eq!(max_diff(&second_c.grids().unwrap(), &second_o.grids().unwrap()), 0.0);
     }
 
     #[test]

@@ -61,6 +61,7 @@ pub(crate) fn load_model(
     precision: crate::device::Precision,
 ) -> anyhow::Result<(WorldModel, bool)> {
     let has_weights = weights.join(crate::model::bundle::ENCODER).exists() || encoder_weights.is_some();
+    let precision = precision.resolve(device);
     if has_weights {
         let model = WorldModel::load_as(weights, encoder_weights, device, precision.matmul_dtype())?;
         if precision == crate::device::Precision::Bf16 && device.is_cpu() {
@@ -151,7 +152,7 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         modes,
         max_batch_size: args.max_batch_size,
         device: crate::device::describe(model.device()),
-        precision: args.precision,
+        precision: crate::device::Precision::of_matmul_dtype(model.matmul_dtype()),
     };
     let (queue, batches) = queue::Queue::start(
         args.queue_capacity,

@@ -9,8 +9,11 @@
 //! never rounded to bf16 (candle's bf16 product is), so this path is a little closer to f32 than
 //! candle's.
 //!
-//! Which path runs is `path()`; AMX tiles (`amx_bf16`) would be the next one, and no kernel for them
-//! exists yet: docs/PERFORMANCE.md says so.
+//! Which path runs is `path()`. A CPU without bf16 matmul units gets f32: candle's bf16 product there
+//! widens every element back to f32 and is slower than f32 itself, so `--dtype bf16` would only cost
+//! time (`crate::device::Precision::resolve`; `SURGWAM_BF16=emulate` runs candle's product anyway, for
+//! accuracy studies). AMX tiles (`amx_bf16`) would be the next path: `amx()` detects them and asks the
+//! kernel for their state, but no kernel for them exists yet, and docs/PERFORMANCE.md says so.
 
 use candle_core::{Result, Tensor};
 
@@ -29,8 +32,11 @@ const TASK_ROWS: usize = 64;
 pub(crate) enum Bf16Path {
     /// This module's kernel.
     Avx512Bf16,
-    /// candle's bf16 matmul (no AVX-512 BF16 here, not x86-64, or switched off).
+    /// candle's bf16 matmul, which widens to f32: only when `SURGWAM_BF16=emulate` asks for it on a
+    /// CPU without AVX-512 BF16 (or with the kernel switched off).
     Candle,
+    /// No bf16 matmul units here: a bf16 request runs in f32 (`Precision::resolve`).
+    F32,
 }
 
 impl Bf16Path {
@@ -38,23 +44,41 @@ impl Bf16Path {
         match self {
             Bf16Path::Avx512Bf16 => "avx512_bf16",
             Bf16Path::Candle => "candle (bf16 widened to f32)",
+            Bf16Path::F32 => "f32 (no AMX or AVX-512 BF16 here)",
         }
     }
 }
 
 /// Detected once: AVX-512 BF16 when the CPU has it and `SURGWAM_DISABLE_KERNELS` leaves `bf16_gemm`
-/// on.
+/// on; otherwise candle's widened product if `SURGWAM_BF16=emulate`, and f32 if not.
 pub(crate) fn path() -> Bf16Path {
     static PATH: std::sync::OnceLock<Bf16Path> = std::sync::OnceLock::new();
     *PATH.get_or_init(|| {
-        let path = if cpu_has_avx512_bf16() && super::enabled(super::Kernel::Bf16Gemm) {
-            Bf16Path::Avx512Bf16
-        } else {
-            Bf16Path::Candle
-        };
-        tracing::debug!(path = path.name(), "bf16 matmul");
+        let emulate = std::env::var("SURGWAM_BF16").is_ok_and(|v| v.trim() == "emulate");
+        let path = choose_path(
+            cpu_has_avx512_bf16() && super::enabled(super::Kernel::Bf16Gemm),
+            emulate,
+        );
+        let amx = amx();
+        tracing::debug!(path = path.name(), amx = amx.name(), "bf16 matmul");
+        if amx == Amx::Granted {
+            tracing::warn!(
+                path = path.name(),
+                "this CPU has AMX tiles (tile state granted), but surgwam has no AMX kernel yet"
+            );
+        }
         path
     })
+}
+
+/// The rule of `path`, apart from the machine: the kernel where it can run, else candle's widened
+/// product only when asked for, else f32.
+fn choose_path(kernel_runs: bool, emulate: bool) -> Bf16Path {
+    match (kernel_runs, emulate) {
+        (true, _) => Bf16Path::Avx512Bf16,
+        (false, true) => Bf16Path::Candle,
+        (false, false) => Bf16Path::F32,
+    }
 }
 
 fn cpu_has_avx512_bf16() -> bool {
@@ -65,6 +89,66 @@ fn cpu_has_avx512_bf16() -> bool {
     #[cfg(not(target_arch = "x86_64"))]
     {
         false
+    }
+}
+
+/// AMX on this CPU: absent (CPUID has no AMX-TILE and AMX-BF16), present but its tile state refused
+/// by the kernel, or usable.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Amx {
+    Absent,
+    Denied,
+    Granted,
+}
+
+impl Amx {
+    pub(crate) fn name(self) -> &'static str {
+        match self {
+            Amx::Absent => "absent",
+            Amx::Denied => "present, tile state refused by the kernel",
+            Amx::Granted => "present, tile state granted (no AMX kernel yet)",
+        }
+    }
+}
+
+/// Detected once. On Linux a process must ask for the AMX tile state (`XTILEDATA`, 8 KiB a thread)
+/// before its first tile instruction: `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)`, then
+/// `ARCH_GET_XCOMP_PERM` confirms it.
+pub(crate) fn amx() -> Amx {
+    static AMX: std::sync::OnceLock<Amx> = std::sync::OnceLock::new();
+    *AMX.get_or_init(detect_amx)
+}
+
+#[allow(unused_unsafe)] // __cpuid is an unsafe fn in older std and a safe one in newer
+fn detect_amx() -> Amx {
+    #[cfg(all(target_arch = "x86_64", target_os = "linux"))]
+    {
+        use std::arch::x86_64::{__cpuid, __cpuid_count};
+        // CPUID.(EAX=7, ECX=0):EDX bit 22 is AMX-BF16, bit 24 AMX-TILE.
+        let max_leaf = unsafe { __cpuid(0) }.eax;
+        if max_leaf < 7 {
+            return Amx::Absent;
+        }
+        let edx = unsafe { __cpuid_count(7, 0) }.edx;
+        if edx & (1 << 22) == 0 || edx & (1 << 24) == 0 {
+            return Amx::Absent;
+        }
+        const ARCH_GET_XCOMP_PERM: libc::c_long = 0x1022;
+        const ARCH_REQ_XCOMP_PERM: libc::c_long = 0x1023;
+        const XFEATURE_XTILEDATA: libc::c_long = 18;
+        // SAFETY: both calls only read or set this process's permission mask; `mask` outlives them.
+        let requested = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+        let mut mask: u64 = 0;
+        let got = unsafe { libc::syscall(libc::SYS_arch_prctl, ARCH_GET_XCOMP_PERM, &mut mask as *mut u64) };
+        if requested == 0 && got == 0 && mask & (1 << XFEATURE_XTILEDATA) != 0 {
+            Amx::Granted
+        } else {
+            Amx::Denied
+        }
+    }
+    #[cfg(not(all(target_arch = "x86_64", target_os = "linux")))]
+    {
+        Amx::Absent
     }
 }
 
@@ -324,6 +408,35 @@ mod avx512 {
 mod tests {
     use super::*;
     use candle_core::{DType, Device};
+
+    /// The fallback order the bf16 path promises: the kernel wherever it runs, candle's widened
+    /// product only when asked for, f32 otherwise.
+    #[test]
+    fn a_cpu_without_bf16_units_runs_f32_unless_emulation_is_asked_for() {
+        assert_eq!(choose_path(true, false), Bf16Path::Avx512Bf16);
+        assert_eq!(choose_path(true, true), Bf16Path::Avx512Bf16);
+        assert_eq!(choose_path(false, true), Bf16Path::Candle);
+        assert_eq!(choose_path(false, false), Bf16Path::F32);
+    }
+
+    /// AMX detection agrees with what the kernel tells /proc/cpuinfo: no AMX flags, no AMX; flags and
+    /// a granted tile state go together with `amx_tile` being listed.
+    #[test]
+    fn amx_detection_agrees_with_proc_cpuinfo() {
+        let Ok(info) = std::fs::read_to_string("/proc/cpuinfo") else {
+            eprintln!("skipped: no /proc/cpuinfo");
+            return;
+        };
+        let flags = info.lines().find(|l| l.starts_with("flags")).unwrap_or_default();
+        let listed = |f: &str| flags.split_whitespace().any(|w| w == f);
+        let has = listed("amx_tile") && listed("amx_bf16");
+        match amx() {
+            Amx::Absent => assert!(!has, "cpuinfo lists AMX, CPUID did not: {flags}"),
+            Amx::Denied | Amx::Granted => assert!(has, "CPUID has AMX, cpuinfo does not list it"),
+        }
+        // Asking again is answered from the first detection.
+        assert_eq!(amx(), amx());
+    }
 
     /// The kernel against the product of the bf16-rounded operands in f64, at shapes with partial
     /// panels, partial tiles, odd k and several tasks.
