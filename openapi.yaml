@@ -387,7 +387,7 @@ components:
       properties:
         model: {$ref: '#/components/schemas/ModelIdentity'}
         device: {type: string, description: 'Where the model computes: cpu or cuda:N.'}
-        precision: {type: string, enum: [f32, bf16], description: 'Matmul precision (serve --dtype).'}
+        precision: {type: string, enum: [f32, bf16], description: 'Matmul precision that runs: serve --dtype, except that a bf16 request on a CPU without bf16 matmul units (AMX or AVX-512 BF16) runs f32.'}
         input_size: {type: integer, description: Side of the square model input, in pixels.}
         history: {type: integer}
         chunk: {type: integer}
