@@ -572,10 +572,13 @@ mod tests {
         assert!(chunk_prior(&plan, 4, 3).is_err());
     }
 
-    #[test]
-    fn an_observed_residual_base_changes_only_the_later_chunks_by_the_base() {
+    /// A seeded chunked tiny predictor as the preset has it and one with `option` applied to its
+    /// config (the same weights: the seed is the same), with a history window of random latents whose
+    /// points move by (0.02, 0) a step, from (0.30, 0.40) to p_K = (0.38, 0.40).
+    fn predictor_pair(
+        option: impl Fn(&mut crate::model::ModelConfig),
+    ) -> (Predictor, Predictor, LatentState, impl Fn() -> Tensor) {
         use crate::model::init::seeded_var_builder;
-        use crate::model::state::slide_window;
         use crate::model::ModelConfig;
         use candle_nn::VarMap;
         let dev = Device::Cpu;
@@ -591,20 +594,29 @@ mod tests {
             )
             .unwrap()
         };
-        let latest = build(&cfg);
-        cfg.predictor.visual_residual_base = VisualBase::Observed;
-        let observed = build(&cfg);
+        let plain = build(&cfg);
+        option(&mut cfg);
+        let changed = build(&cfg);
         let (n, d) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
-        let grid = || Tensor::randn(0f32, 1.0, (1, 5, n, d), &dev).unwrap();
+        let grid = move || Tensor::randn(0f32, 1.0, (1, 5, n, d), &Device::Cpu).unwrap();
         let pts: Vec<f32> = (0..5).flat_map(|t| [0.3 + 0.02 * t as f32, 0.4]).collect();
         let history = LatentState {
             mid: grid(),
             last: grid(),
             points: Tensor::from_vec(pts, (1, 5, 2), &dev).unwrap(),
         };
-        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
-            a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
-        };
+        (plain, changed, history, grid)
+    }
+
+    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+        a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    }
+
+    #[test]
+    fn an_observed_residual_base_changes_only_the_later_chunks_by_the_base() {
+        use crate::model::state::slide_window;
+        let (latest, observed, history, grid) =
+            predictor_pair(|cfg| cfg.predictor.visual_residual_base = VisualBase::Observed);
         let (plan_l, plan_o) = (
             latest.rollout_plan(&history, false).unwrap(),
             observed.rollout_plan(&history, false).unwrap(),
@@ -647,38 +659,10 @@ mod tests {
     /// not at all.
     #[test]
     fn an_observed_trajectory_base_moves_the_later_chunks_by_the_base_alone() {
-        use crate::model::init::seeded_var_builder;
         use crate::model::state::slide_window;
-        use crate::model::ModelConfig;
-        use candle_nn::VarMap;
         let dev = Device::Cpu;
-        let mut cfg = ModelConfig::tiny();
-        let build = |cfg: &ModelConfig| {
-            let vars = VarMap::new();
-            Predictor::new(
-                &cfg.predictor,
-                &cfg.encoder,
-                &cfg.rollout,
-                RolloutMode::Chunked,
-                seeded_var_builder(&vars, 7, &dev),
-            )
-            .unwrap()
-        };
-        let chained = build(&cfg);
-        cfg.predictor.traj_residual_base = TrajBase::Observed;
-        let observed = build(&cfg);
-        let (n, d) = (cfg.encoder.tokens_per_grid(), cfg.encoder.hidden_size);
-        let grid = || Tensor::randn(0f32, 1.0, (1, 5, n, d), &dev).unwrap();
-        // p_K = (0.38, 0.40), v_K = (0.02, 0).
-        let pts: Vec<f32> = (0..5).flat_map(|t| [0.3 + 0.02 * t as f32, 0.4]).collect();
-        let history = LatentState {
-            mid: grid(),
-            last: grid(),
-            points: Tensor::from_vec(pts, (1, 5, 2), &dev).unwrap(),
-        };
-        let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
-            a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
-        };
+        let (chained, observed, history, _) =
+            predictor_pair(|cfg| cfg.predictor.traj_residual_base = TrajBase::Observed);
         let (plan_c, plan_o) = (
             chained.rollout_plan(&history, false).unwrap(),
             observed.rollout_plan(&history, false).unwrap(),
