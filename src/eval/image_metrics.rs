@@ -15,6 +15,12 @@ pub(crate) const SSIM_K2: f64 = 0.03;
 /// Data range assumed by every metric here: images are in [0, 1].
 pub(crate) const DATA_RANGE: f64 = 1.0;
 
+/// The 11-tap Gaussian window of Wang et al. 2004 (sigma 1.5, truncated at 3.5 sigma), shared by
+/// the evaluation's SSIM and the training loss that differentiates it.
+pub(crate) fn wang_window() -> Vec<f64> {
+    gaussian_kernel(1.5, 3.5)
+}
+
 /// A borrowed planar (CHW) image, `data.len() == channels * height * width`.
 #[derive(Debug, Clone, Copy)]
 pub struct ImageView<'a> {
@@ -229,7 +235,7 @@ impl FromStr for SsimVariant {
 }
 
 /// Normalised Gaussian taps as scipy.ndimage builds them: radius `int(truncate * sigma + 0.5)`.
-pub(crate) fn gaussian_kernel(sigma: f64, truncate: f64) -> Vec<f64> {
+fn gaussian_kernel(sigma: f64, truncate: f64) -> Vec<f64> {
     let radius = (truncate * sigma + 0.5) as i64;
     let taps: Vec<f64> = (-radius..=radius)
         .map(|x| (-0.5 * (x * x) as f64 / (sigma * sigma)).exp())
@@ -356,7 +362,7 @@ pub fn ssim(a: ImageView, b: ImageView, variant: SsimVariant) -> Result<f64> {
     };
     Ok(match variant {
         SsimVariant::Wang => {
-            let k = gaussian_kernel(1.5, 3.5);
+            let k = wang_window();
             per_channel(&|x, y| ssim_plane_windowed(x, y, h, w, &k, 1.0))
         }
         SsimVariant::SkimageDefault => {
@@ -408,7 +414,7 @@ mod tests {
 
     #[test]
     fn gaussian_kernel_has_eleven_normalised_taps() {
-        let k = gaussian_kernel(1.5, 3.5);
+        let k = wang_window();
         assert_eq!(k.len(), 11);
         assert!((k.iter().sum::<f64>() - 1.0).abs() < 1e-15);
         assert!(k[5] > k[4] && (k[4] - k[6]).abs() < 1e-18);

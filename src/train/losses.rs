@@ -131,9 +131,9 @@ pub(crate) fn temporal_difference(pred: &Tensor, gt: &Tensor, w: &Tensor) -> Res
 /// pixels: 'valid' filtering gives exactly that map, here as two matrix products per quantity (a
 /// banded [n - 10, n] matrix on each side), which candle differentiates.
 pub(crate) fn ssim_dissimilarity(pred: &Tensor, gt: &Tensor) -> Result<Tensor> {
-    use crate::eval::image_metrics::{gaussian_kernel, DATA_RANGE, SSIM_K1, SSIM_K2};
+    use crate::eval::image_metrics::{wang_window, DATA_RANGE, SSIM_K1, SSIM_K2};
     let (b, s, c, h, wd) = pred.dims5()?;
-    let taps = gaussian_kernel(1.5, 3.5);
+    let taps = wang_window();
     let k = taps.len();
     if h < k || wd < k {
         candle_core::bail!("ssim loss: frames of {h}x{wd} are smaller than its {k}x{k} window");

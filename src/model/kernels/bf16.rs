@@ -187,21 +187,10 @@ impl PackedBf16 {
         Ok(Self { n, k, data })
     }
 
-    /// x [rows, k] (f32, contiguous, on the CPU) times the weight's transpose: [rows, n] f32.
+    /// x [rows, k] (f32, on the CPU) times the weight's transpose: [rows, n] f32; `linear` without
+    /// an epilogue.
     pub(crate) fn matmul_t(&self, x: &Tensor) -> Result<Tensor> {
-        let (rows, k) = x.dims2()?;
-        if k != self.k {
-            candle_core::bail!("bf16 linear: input width {k}, weight width {}", self.k);
-        }
-        if path() != Bf16Path::Avx512Bf16 {
-            candle_core::bail!(
-                "bf16 linear: the AVX-512 BF16 kernel is not available here ({})",
-                path().name()
-            );
-        }
-        let x = x.contiguous()?;
-        let out = super::with_cpu_f32(&x, "bf16 linear", |x| Ok(self.run(x, rows)))?;
-        Tensor::from_vec(out, (rows, self.n), &candle_core::Device::Cpu)
+        self.linear(x, None, false, None)
     }
 
     /// `gelu_erf(x W^T + bias)`, or `x W^T + bias + residual`: the linear layer with its epilogue
