@@ -383,11 +383,12 @@ components:
         error_type: {type: string}
     ModelInfo:
       type: object
-      required: [model, input_size, history, chunk, horizon, modes, max_batch_size, device, precision]
+      required: [model, input_size, history, chunk, horizon, modes, max_batch_size, device, precision, frame_composition]
       properties:
         model: {$ref: '#/components/schemas/ModelIdentity'}
         device: {type: string, description: 'Where the model computes: cpu or cuda:N.'}
         precision: {type: string, enum: [f32, bf16], description: 'Matmul precision that runs: serve --dtype, except that a bf16 request on a CPU without bf16 matmul units (AMX or AVX-512 BF16) runs f32.'}
+        frame_composition: {type: string, enum: [direct, last_frame_residual, composer], description: 'How forecast latents become frames (the bundle''s decoder.composition): direct is the paper''s decoding; composer keeps the last observed frame where the forecast sees no change and moves its instrument with the forecast tip.'}
         input_size: {type: integer, description: Side of the square model input, in pixels.}
         history: {type: integer}
         chunk: {type: integer}

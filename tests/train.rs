@@ -620,3 +620,62 @@ fn a_real_sigterm_stops_the_training_binary_with_its_checkpoint_and_export() {
     assert!(state.epoch >= 1);
     assert_eq!(train_losses(&run).len(), state.epoch);
 }
+
+#[test]
+fn the_composer_stage_learns_on_the_predictors_forecasts_and_its_bundle_composes_frames() {
+    use surgwam::model::{bundle, RolloutMode, WorldModel};
+    let dir = tmp("composer");
+    let bundle_dir = autoencoder_bundle(&dir);
+    surgwam::train::run(
+        &config(Stage::Predictor, &dir, 1),
+        &args(&dir.join("pred"), &bundle_dir),
+    )
+    .unwrap();
+    // A bundle that asks for the composer but lacks its file is refused by name.
+    let cfg_path = bundle_dir.join(bundle::CONFIG);
+    let direct_toml = std::fs::read_to_string(&cfg_path).unwrap();
+    assert!(direct_toml.contains("composition = \"direct\""), "{direct_toml}");
+    let composer_toml = direct_toml.replace("composition = \"direct\"", "composition = \"composer\"");
+    std::fs::write(&cfg_path, &composer_toml).unwrap();
+    bundle::write_checksums(&bundle_dir).unwrap();
+    let err = WorldModel::load(&bundle_dir, None, &candle_core::Device::Cpu)
+        .err()
+        .expect("a composer bundle without composer.safetensors loaded");
+    assert!(format!("{err:#}").contains(bundle::COMPOSER), "{err:#}");
+    std::fs::write(&cfg_path, &direct_toml).unwrap();
+    bundle::write_checksums(&bundle_dir).unwrap();
+
+    let run = dir.join("composer");
+    let c = config(Stage::Composer, &dir, 4);
+    surgwam::train::run(&c, &args(&run, &bundle_dir)).unwrap();
+    let l = train_losses(&run);
+    assert!(l[3] < l[0], "composer loss did not fall: {l:?}");
+    assert!(bundle_dir.join(bundle::COMPOSER).exists(), "composer not exported");
+
+    // With the composer switched on, the bundle composes frames that differ from direct decoding.
+    let direct = WorldModel::load(&bundle_dir, None, &candle_core::Device::Cpu).unwrap();
+    std::fs::write(&cfg_path, &composer_toml).unwrap();
+    bundle::write_checksums(&bundle_dir).unwrap();
+    let composed = WorldModel::load(&bundle_dir, None, &candle_core::Device::Cpu).unwrap();
+    let dev = candle_core::Device::Cpu;
+    let side = composed.cfg.encoder.image_size;
+    let frames = candle_core::Tensor::rand(0f32, 1.0, (1, 5, 3, side, side), &dev).unwrap();
+    let points = candle_core::Tensor::rand(0.3f32, 0.7, (1, 5, 2), &dev).unwrap();
+    let a = composed
+        .forecast(&frames, &points, RolloutMode::Chunked, 15, true)
+        .unwrap()
+        .frames
+        .unwrap();
+    let b = direct
+        .forecast(&frames, &points, RolloutMode::Chunked, 15, true)
+        .unwrap()
+        .frames
+        .unwrap();
+    assert_eq!(a.dims(), &[1, 15, 3, side, side]);
+    assert!(max_abs_diff(&a, &b) > 1e-3, "the composer changed nothing");
+    let (lo, hi) = (
+        a.min_all().unwrap().to_scalar::<f32>().unwrap(),
+        a.max_all().unwrap().to_scalar::<f32>().unwrap(),
+    );
+    assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{lo} {hi}");
+}

@@ -23,6 +23,7 @@ pub(crate) fn share(m: &WorldModel) -> WorldModel {
         chunked: m.chunked.clone(),
         oneshot: m.oneshot.clone(),
         trajectory_prior: m.trajectory_prior.clone(),
+        composer: m.composer.clone(),
         weights_sha256: m.weights_sha256.clone(),
         verified: m.verified.clone(),
     }

@@ -120,6 +120,7 @@ impl TrainSetup {
             chunked: None,
             oneshot: None,
             trajectory_prior: None,
+            composer: None,
             weights_sha256: Vec::new(),
             verified: None,
         };

@@ -213,6 +213,12 @@ fn load_for_eval(args: &EvalSettings, device: &Device) -> Result<WorldModel> {
     let mut model = WorldModel::load_as(&args.weights, None, device, args.precision.matmul_dtype())
         .with_context(|| format!("cannot load the model bundle {}", args.weights.display()))?;
     if let Some(c) = args.composition {
+        ensure!(
+            c != crate::model::FrameComposition::Composer || model.composer.is_some(),
+            "--composition composer needs a trained composer: {} has no {}",
+            args.weights.display(),
+            crate::model::bundle::COMPOSER
+        );
         model.cfg.decoder.composition = c;
     }
     if let Some(b) = args.composition_deadband {
@@ -349,7 +355,7 @@ fn predict(
         Some((norm, px))
     };
     let model_frames = |pred: &LatentState| -> Result<Frames> {
-        let rendered = model.render(pred, &clip.history, &clip.last_model_frame)?;
+        let rendered = model.render(pred, &clip.history, &clip.last_model_frame, 0)?;
         Ok(Frames::Steps(tensor_to_images(&rendered.get(0)?)?))
     };
     let history_px = &info.points_px[..HISTORY];

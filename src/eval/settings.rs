@@ -58,7 +58,7 @@ pub struct EvalSettings {
     /// k of the nearest-neighbour trajectory baseline (fitted on the train split of --data).
     pub neighbours: usize,
     /// How forecast latents become frames, overriding the bundle's `decoder.composition`:
-    /// direct (the paper) or last_frame_residual (docs/EVALUATION.md).
+    /// direct (the paper), last_frame_residual or composer (docs/EVALUATION.md).
     pub composition: Option<crate::model::FrameComposition>,
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
     pub composition_deadband: Option<f32>,

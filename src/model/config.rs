@@ -253,6 +253,49 @@ pub struct DecoderConfig {
     /// the predicted and the observed latent do not blur a still frame. 0 keeps the whole change.
     #[serde(default)]
     pub(crate) composition_deadband: f32,
+    /// The learned composer's size, read with `composition = "composer"` (`composer.safetensors`).
+    #[serde(default)]
+    pub(crate) composer: ComposerConfig,
+}
+
+/// The learned frame composer (`model::composer`, beyond the paper): a small ViT that paints a keep
+/// map and a tool map over the last observed frame.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ComposerConfig {
+    /// Token width.
+    pub hidden_size: usize,
+    /// Transformer blocks.
+    pub num_layers: usize,
+    /// Attention heads per block.
+    pub num_heads: usize,
+    /// Hidden width of each block's MLP.
+    pub mlp_hidden_size: usize,
+    /// Whether the instrument pixels of the last frame are moved by the forecast tip displacement
+    /// (the tool map); without it the composer only blends the last frame with the decoded one.
+    pub moves_tool: bool,
+    /// Hidden width of a per-pixel MLP over the last frame, the decoded frame and the moved last
+    /// frame whose output is added to the maps' logits, so the maps can follow pixel edges the
+    /// 16 px tokens cannot; 0 turns it off.
+    pub pixel_hidden: usize,
+    /// Whether the tokens also read a learned embedding of the step being composed (how far ahead of
+    /// the last observed frame it lies), so the maps can stay with the last frame early on and
+    /// change more later.
+    pub step_embedding: bool,
+}
+
+impl Default for ComposerConfig {
+    fn default() -> Self {
+        Self {
+            hidden_size: 96,
+            num_layers: 1,
+            num_heads: 2,
+            mlp_hidden_size: 384,
+            moves_tool: true,
+            pixel_hidden: 0,
+            step_embedding: true,
+        }
+    }
 }
 
 /// How a forecast's latents become frames (`DecoderConfig::composition`).
@@ -266,6 +309,10 @@ pub enum FrameComposition {
     /// frame, added to that frame. Where the forecast keeps the latent, the frame stays the sharp
     /// observed one, so the decoder's reconstruction error no longer caps still regions.
     LastFrameResidual,
+    /// Beyond the paper: the learned composer (`model::composer`) keeps the last observed frame
+    /// where the forecast says nothing changes, moves its instrument with the forecast tip, and
+    /// takes the decoded frame elsewhere. Needs `composer.safetensors` in the bundle.
+    Composer,
 }
 
 impl FrameComposition {
@@ -273,6 +320,7 @@ impl FrameComposition {
         match self {
             FrameComposition::Direct => "direct",
             FrameComposition::LastFrameResidual => "last_frame_residual",
+            FrameComposition::Composer => "composer",
         }
     }
 }
@@ -283,7 +331,8 @@ impl std::str::FromStr for FrameComposition {
         match s {
             "direct" => Ok(FrameComposition::Direct),
             "last_frame_residual" => Ok(FrameComposition::LastFrameResidual),
-            other => anyhow::bail!("unknown frame composition {other:?} (direct or last_frame_residual)"),
+            "composer" => Ok(FrameComposition::Composer),
+            other => anyhow::bail!("unknown frame composition {other:?} (direct, last_frame_residual or composer)"),
         }
     }
 }
@@ -412,6 +461,7 @@ impl ModelConfig {
                 patch_overlap: 4,
                 composition: FrameComposition::Direct,
                 composition_deadband: 0.0,
+                composer: ComposerConfig::default(),
             },
             rollout: RolloutConfig::default(),
         }
@@ -467,6 +517,7 @@ impl ModelConfig {
                 patch_overlap: 4,
                 composition: FrameComposition::Direct,
                 composition_deadband: 0.0,
+                composer: ComposerConfig::default(),
             },
             rollout: RolloutConfig::default(),
         }
@@ -502,6 +553,7 @@ impl ModelConfig {
             ("encoder", e.hidden_size, e.num_heads),
             ("predictor", p.hidden_size, p.num_heads),
             ("decoder", d.hidden_size, d.num_heads),
+            ("decoder.composer", d.composer.hidden_size, d.composer.num_heads),
         ] {
             if heads == 0 || width % heads != 0 {
                 problems.push(format!(

@@ -1,5 +1,6 @@
 //! The surgical world-action model: frozen encoder, joint predictor, frozen decoder, rollout.
 
+pub(crate) mod composer;
 pub mod config;
 pub(crate) mod decoder;
 pub mod encoder;
@@ -41,6 +42,8 @@ pub mod bundle {
     pub const DECODER: &str = "decoder.safetensors";
     /// sha256 of every file of the bundle, in `sha256sum` format (`sha256sum -c SHA256SUMS` checks it).
     pub const CHECKSUMS: &str = "SHA256SUMS";
+    /// The learned frame composer (`decoder.composition = "composer"`), when the bundle has one.
+    pub const COMPOSER: &str = "composer.safetensors";
     /// The bank of the `neighbour` trajectory prior (`predictor.traj_prior`), kept in f32.
     pub const TRAJECTORY_PRIOR: &str = "trajectory_prior.safetensors";
     /// The predictor weights of `mode`.
@@ -170,6 +173,8 @@ pub struct WorldModel {
     pub oneshot: Option<Predictor>,
     /// The bank of the `neighbour` trajectory prior, when the config asks for it.
     pub(crate) trajectory_prior: Option<std::sync::Arc<neighbours::NeighbourBaseline>>,
+    /// The learned frame composer, when the bundle has `composer.safetensors`.
+    pub(crate) composer: Option<composer::Composer>,
     /// sha256 of each weights file the model was loaded from, by file name.
     pub weights_sha256: Vec<(String, String)>,
     /// The bundle's files as verified against its `SHA256SUMS` at load; `None`: not verified (no
@@ -207,6 +212,7 @@ impl WorldModel {
             chunked: chunked.map(|vb| predictor(vb, RolloutMode::Chunked)).transpose()?,
             oneshot: oneshot.map(|vb| predictor(vb, RolloutMode::Oneshot)).transpose()?,
             trajectory_prior: None,
+            composer: None,
             weights_sha256: Vec::new(),
             verified: None,
         })
@@ -382,6 +388,38 @@ impl WorldModel {
                 Some(std::sync::Arc::new(bank))
             }
         };
+        let composer_path = dir.join(bundle::COMPOSER);
+        let composer = if composer_path.exists() {
+            let c = weights::load_component(
+                "composer",
+                &composer_path,
+                weights::read_tensors(&composer_path, None)?,
+                device,
+                matmul_dtype,
+                |vb| {
+                    composer::Composer::new(
+                        &cfg.decoder.composer,
+                        &cfg.decoder,
+                        &cfg.encoder,
+                        cfg.rollout.horizon,
+                        vb,
+                    )
+                },
+            )?;
+            weights_sha256.push((
+                bundle::COMPOSER.to_string(),
+                loaded_sha256(dir, &composer_path, verified.as_ref())?,
+            ));
+            Some(c)
+        } else {
+            anyhow::ensure!(
+                cfg.decoder.composition != FrameComposition::Composer,
+                "{} says decoder.composition = \"composer\", but the bundle has no {}",
+                dir.join(bundle::CONFIG).display(),
+                bundle::COMPOSER
+            );
+            None
+        };
         Ok(Self {
             cfg,
             encoder,
@@ -389,6 +427,7 @@ impl WorldModel {
             chunked: None,
             oneshot: None,
             trajectory_prior,
+            composer,
             weights_sha256,
             verified,
         })
@@ -506,7 +545,7 @@ impl WorldModel {
     ) -> anyhow::Result<Forecast> {
         let latents = self.rollout(history, mode, horizon)?;
         let frames = match last_frame {
-            Some(last) => Some(self.render(&latents, history, last)?),
+            Some(last) => Some(self.render(&latents, history, last, 0)?),
             None => None,
         };
         Ok(Forecast { latents, frames })
@@ -519,12 +558,14 @@ impl WorldModel {
 
     /// The frames of a forecast `future` made from the window `history`, whose latest observed frame
     /// is `last_frame` [batch, 3, size, size]: [batch, steps, 3, size, size] in [0, 1], composed as
-    /// `DecoderConfig::composition` says.
+    /// `DecoderConfig::composition` says. `first_step` is the 0-based future step of `future`'s first
+    /// step (the composer reads how far ahead a frame lies).
     pub(crate) fn render(
         &self,
         future: &LatentState,
         history: &LatentState,
         last_frame: &Tensor,
+        first_step: usize,
     ) -> candle_core::Result<Tensor> {
         match self.cfg.decoder.composition {
             FrameComposition::Direct => self.decode(future),
@@ -540,6 +581,30 @@ impl WorldModel {
                     change = change.sign()?.mul(&shrunk)?;
                 }
                 change.broadcast_add(&last_frame.unsqueeze(1)?)?.clamp(0f32, 1f32)
+            }
+            FrameComposition::Composer => {
+                let composer = self.composer.as_ref().ok_or_else(|| {
+                    candle_core::Error::Msg(format!(
+                        "decoder.composition = \"composer\" needs the bundle's {}",
+                        bundle::COMPOSER
+                    ))
+                })?;
+                let k = history.steps()?;
+                let grids = future.grids()?;
+                let decoded = self.decoder.decode_steps(&grids)?;
+                let last = history.narrow_steps(k - 1, 1)?;
+                let (last_grid, last_point) = (last.grids()?.squeeze(1)?, last.points.squeeze(1)?);
+                composer
+                    .forward(&composer::Frames {
+                        future: &grids,
+                        last: &last_grid,
+                        last_frame,
+                        decoded: &decoded,
+                        future_points: &future.points,
+                        last_point: &last_point,
+                        first_step,
+                    })?
+                    .clamp(0f32, 1f32)
             }
         }
     }

@@ -153,6 +153,7 @@ pub async fn start(args: &ServeSettings, model: WorldModel, trained: bool) -> an
         max_batch_size: args.max_batch_size,
         device: crate::device::describe(model.device()),
         precision: crate::device::Precision::of_matmul_dtype(model.matmul_dtype()),
+        frame_composition: cfg.decoder.composition.as_str(),
     };
     let (queue, batches) = queue::Queue::start(
         args.queue_capacity,

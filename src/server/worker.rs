@@ -236,11 +236,13 @@ pub(crate) fn run_batch_each(
             let len = chunk.min(n - start);
             let part = pred.narrow_steps(start, len)?;
             let decode_started = Instant::now();
+            // The forecast step of this part's first frame (the composer reads how far ahead it is).
+            let first_step = so_far.points[0].len();
             for (i, p) in part.points.to_vec3::<f32>()?.into_iter().enumerate() {
                 so_far.points[i].extend(p.into_iter().map(|p| [p[0], p[1]]));
             }
             if let Some(frames) = &mut so_far.frames {
-                let rgb = (model.render(&part, &history, &last_frame)? * 255.0)?
+                let rgb = (model.render(&part, &history, &last_frame, first_step)? * 255.0)?
                     .round()?
                     .clamp(0f32, 255f32)?
                     .to_dtype(candle_core::DType::U8)?

@@ -16,6 +16,9 @@ pub enum Stage {
     Decoder,
     /// The paper's stage: the predictor, with encoder and decoder frozen; latents from the cache.
     Predictor,
+    /// Beyond the paper: the learned frame composer (`decoder.composition = "composer"`) on the
+    /// frozen `mode` predictor's closed-loop forecasts; everything else frozen.
+    Composer,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

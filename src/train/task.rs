@@ -13,6 +13,7 @@ use super::config::TrainConfig;
 use super::objective::{self, LossTerms, Truth};
 use super::validate::{self, Validation};
 use crate::data::{Dataset, FrameCache, LatentCache};
+use crate::model::composer::Composer;
 use crate::model::state::LatentState;
 use crate::model::{Predictor, WorldModel};
 use crate::rng::Rng;
@@ -177,5 +178,117 @@ impl StageTask for ReconstructionTask<'_> {
 
     fn validate(&self) -> anyhow::Result<Validation> {
         validate::validate_reconstruction(&self.model, &self.val_frames, self.cfg)
+    }
+}
+
+/// The composer stage: the frozen predictor's closed-loop forecast of every train clip, decoded by
+/// the frozen decoder, composed onto the clip's last observed frame and scored against the true
+/// future frames with the reconstruction loss (`loss.sobel`, `loss.ssim` as in the decoder stages).
+pub(crate) struct ComposerTask<'a> {
+    model: WorldModel,
+    composer: Composer,
+    train_cache: LatentCache,
+    val_cache: LatentCache,
+    train_frames: FrameCache,
+    val_frames: FrameCache,
+    n_val: usize,
+    cfg: &'a TrainConfig,
+    device: Device,
+}
+
+impl<'a> ComposerTask<'a> {
+    /// Opens (or builds) the latent and frame caches of both splits.
+    #[allow(clippy::too_many_arguments)]
+    pub(crate) fn open(
+        model: WorldModel,
+        composer: Composer,
+        cfg: &'a TrainConfig,
+        train: &Dataset,
+        n_train: usize,
+        val: &Dataset,
+        n_val: usize,
+        device: &Device,
+    ) -> anyhow::Result<Self> {
+        let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, true)?;
+        let hash = model
+            .encoder_sha256()
+            .context("the encoder's weights hash is unknown")?
+            .to_string();
+        let train_cache = LatentCache::open_or_build(&cfg.data.cache, train, &model, &hash, device)?;
+        let val_cache = LatentCache::open_or_build(&cfg.data.cache, val, &model, &hash, device)?;
+        Ok(Self {
+            model,
+            composer,
+            train_cache,
+            val_cache,
+            train_frames: train_frames.context("the composer stage reads frames")?,
+            val_frames,
+            n_val,
+            cfg,
+            device: device.clone(),
+        })
+    }
+
+    /// The composed forecast of `clips` and its target, each [b, horizon, 3, s, s].
+    fn compose(&self, cache: &LatentCache, frames: &FrameCache, clips: &[usize]) -> anyhow::Result<(Tensor, Tensor)> {
+        let r = &self.model.cfg.rollout;
+        let (mid, last) = batch::latents(cache, clips)?;
+        let truth = LatentState {
+            mid,
+            last,
+            points: frames.points(clips, &self.device)?,
+        };
+        let video = frames.frames(clips, &self.device)?;
+        let history = truth.narrow_steps(0, r.history)?;
+        // The forecast is frozen: only the composer learns, so nothing of the rollout is tracked.
+        let pred = self.model.rollout(&history, self.cfg.mode, r.horizon)?.detach();
+        let grids = pred.grids()?;
+        let decoded = self.model.decoder.decode_steps(&grids)?.detach();
+        let observed = history.narrow_steps(r.history - 1, 1)?;
+        let last_frame = video.narrow(1, r.history - 1, 1)?.squeeze(1)?;
+        let (last_grid, last_point) = (observed.grids()?.squeeze(1)?, observed.points.squeeze(1)?);
+        let composed = self.composer.forward(&crate::model::composer::Frames {
+            future: &grids,
+            last: &last_grid,
+            last_frame: &last_frame,
+            decoded: &decoded,
+            future_points: &pred.points,
+            last_point: &last_point,
+            first_step: 0,
+        })?;
+        Ok((composed, video.narrow(1, r.history, r.horizon)?))
+    }
+}
+
+impl StageTask for ComposerTask<'_> {
+    fn loss(&self, clips: &[usize], _rho: f64, _rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
+        let (composed, target) = self.compose(&self.train_cache, &self.train_frames, clips)?;
+        objective::reconstruction_terms(&composed, &target, self.cfg)
+    }
+
+    fn validate(&self) -> anyhow::Result<Validation> {
+        let mut terms = LossTerms::default();
+        let mut psnrs = Vec::new();
+        let idx: Vec<usize> = (0..self.n_val).collect();
+        for clips in idx.chunks(8) {
+            let (composed, target) = self.compose(&self.val_cache, &self.val_frames, clips)?;
+            let (composed, target) = (composed.detach(), target);
+            let (_, mut t) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
+            t.scale(clips.len() as f64);
+            terms.add(&t);
+            let (b, s, c, h, w) = composed.dims5()?;
+            psnrs.extend(crate::eval::psnr_tensor(
+                &composed.clamp(0f32, 1f32)?.reshape((b * s, c, h, w))?,
+                &target.reshape((b * s, c, h, w))?,
+            )?);
+        }
+        terms.scale(1.0 / self.n_val as f64);
+        Ok(Validation {
+            score: terms.total,
+            terms,
+            ade_px: None,
+            fde_px: None,
+            psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+        })
     }
 }

@@ -14,10 +14,11 @@ use super::checkpoint::{self, TrainState};
 use super::config::{Stage, TrainConfig};
 use super::objective::LossTerms;
 use super::schedule;
-use super::task::{PredictorTask, ReconstructionTask, StageTask};
+use super::task::{ComposerTask, PredictorTask, ReconstructionTask, StageTask};
 use super::validate::Validation;
 use crate::data::{Dataset, Split};
 use crate::files::write_atomic;
+use crate::model::composer::Composer;
 use crate::model::init::seeded_var_builder;
 use crate::model::weights::first_non_finite;
 use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
@@ -84,6 +85,7 @@ pub struct Outcome {
 struct Setup {
     model: WorldModel,
     predictor: Option<Predictor>,
+    composer: Option<Composer>,
     vars: VarMap,
 }
 
@@ -102,6 +104,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: None,
+                composer: None,
                 vars,
             })
         }
@@ -120,6 +123,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: None,
+                composer: None,
                 vars,
             })
         }
@@ -140,6 +144,27 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: Some(predictor),
+                composer: None,
+                vars,
+            })
+        }
+        Stage::Composer => {
+            let model = WorldModel::load(&args.bundle, args.encoder_weights.as_deref(), device)?;
+            model.predictor(cfg.mode).with_context(|| {
+                format!(
+                    "the composer stage learns on the {} predictor's forecasts",
+                    cfg.mode.as_str()
+                )
+            })?;
+            let c = &model.cfg.decoder;
+            let composer = Composer::new(&c.composer, c, &model.cfg.encoder, model.cfg.rollout.horizon, vb)?;
+            if cfg.init_from_bundle {
+                init_from_bundle(&vars, &args.bundle.join(bundle::COMPOSER), "", &cfg.init_fresh, device)?;
+            }
+            Ok(Setup {
+                model,
+                predictor: None,
+                composer: Some(composer),
                 vars,
             })
         }
@@ -183,6 +208,7 @@ pub(crate) fn export(
         }
         Stage::Decoder => write(bundle::DECODER.into(), "decoder.")?,
         Stage::Predictor => write(bundle::predictor(cfg.mode), "")?,
+        Stage::Composer => write(bundle::COMPOSER.into(), "")?,
     }
     written.push(bundle::write_checksums(bundle_dir)?);
     Ok(written)
@@ -229,6 +255,15 @@ fn frozen_sha256(cfg: &TrainConfig, model: &WorldModel) -> Vec<(String, String)>
         Stage::Autoencoder => 0,
         Stage::Decoder => 1,
         Stage::Predictor => 2,
+        // Everything it was loaded with but its own file.
+        Stage::Composer => {
+            return model
+                .weights_sha256
+                .iter()
+                .filter(|(f, _)| f != bundle::COMPOSER)
+                .cloned()
+                .collect()
+        }
     };
     model.weights_sha256.iter().take(frozen).cloned().collect()
 }
@@ -329,7 +364,12 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     let metrics_path = args.out.join("metrics.jsonl");
 
     // Model and what this stage trains.
-    let Setup { model, predictor, vars } = setup(cfg, args, &device)?;
+    let Setup {
+        model,
+        predictor,
+        composer,
+        vars,
+    } = setup(cfg, args, &device)?;
     let mcfg = model.cfg.clone();
     let mut opt = AdamW::new(&vars, cfg.optim.clone())?;
     let mut state = TrainState {
@@ -429,6 +469,12 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         Stage::Autoencoder | Stage::Decoder => Box::new(ReconstructionTask::open(
             model, cfg, &train_ds, n_train, &val_ds, n_val, &device,
         )?),
+        Stage::Composer => {
+            let composer = composer.context("the composer stage builds a composer")?;
+            Box::new(ComposerTask::open(
+                model, composer, cfg, &train_ds, n_train, &val_ds, n_val, &device,
+            )?)
+        }
     };
 
     let steps_per_epoch = n_train.div_ceil(cfg.batch_size);

@@ -57,7 +57,7 @@ pub(crate) struct EvalArgs {
           value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
     neighbours: usize,
     /// How forecast latents become frames, overriding the bundle's `decoder.composition`:
-    /// direct (the paper) or last_frame_residual (docs/EVALUATION.md).
+    /// direct (the paper), last_frame_residual, or composer (a trained composer.safetensors; docs/EVALUATION.md).
     #[arg(long)]
     composition: Option<FrameComposition>,
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).

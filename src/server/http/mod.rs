@@ -55,6 +55,8 @@ pub(crate) struct ModelInfo {
     pub(crate) device: String,
     /// Matmul precision, `f32` or `bf16` (`--dtype`).
     pub(crate) precision: crate::device::Precision,
+    /// How forecast latents become frames: `direct`, `last_frame_residual` or `composer`.
+    pub(crate) frame_composition: &'static str,
 }
 
 pub(crate) struct AppState {
