@@ -19,9 +19,9 @@
 //! Both maps come from a small ViT over the predicted grid, the last observed grid, the token's
 //! offsets to the last and the forecast tip and (`step_embedding`) which future step the frame is,
 //! painted with the decoder's overlapping patches (and, with `pixel_hidden`, a per-pixel MLP's
-//! correction). The
-//! maps start near "keep the last frame, move nothing" (logit offsets of +3 and -3), so an untrained
-//! composer is close to the last-frame baseline and training has to earn every change. It is
+//! correction). The maps start near "keep the last frame, move nothing" (logit offsets of +3 and
+//! -3), so an untrained composer is close to the last-frame baseline and training has to earn every
+//! change. It is
 //! trained on the frozen predictor's closed-loop forecasts (`surgwam-train`, stage `composer`),
 //! so it learns what those forecasts get right, not what true latents would.
 
