@@ -29,7 +29,7 @@ use candle_core::{Result, Tensor, D};
 use candle_nn::{Module, VarBuilder};
 
 use super::config::{ComposerConfig, DecoderConfig, EncoderConfig};
-use super::decoder::blend_matrix;
+use super::decoder::{blend_matrix, blend_patches};
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, Block, LayerNorm, Linear};
 
@@ -73,7 +73,6 @@ pub struct Composer {
     pixel: Option<(Linear, Linear)>,
     grid: usize,
     patch: usize,
-    painted: usize,
     /// [side, grid * painted], as the decoder's (`blend_matrix`).
     blend: Tensor,
     moves_tool: bool,
@@ -124,7 +123,6 @@ impl Composer {
             },
             grid: g,
             patch: p,
-            painted,
             blend,
             moves_tool: cfg.moves_tool,
         })
@@ -193,15 +191,7 @@ impl Composer {
         }
         let maps = if self.moves_tool { 2 } else { 1 };
         let patches = self.to_maps.forward(&self.norm.forward(&x)?)?; // [bs, n, maps L L]
-        let (g, l) = (self.grid, self.painted);
-        let e = patches
-            .reshape(vec![b * s, g, g, maps, l, l])?
-            .permute(vec![0, 3, 1, 4, 2, 5])?
-            .reshape((b * s * maps, g * l, g * l))?;
-        let rows = self.blend.broadcast_left(b * s * maps)?.matmul(&e)?;
-        let mut logits = rows
-            .matmul(&self.blend.t()?.broadcast_left(b * s * maps)?)?
-            .reshape((b, s, maps, 1, side, side))?;
+        let mut logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
         let still = last_frame.unsqueeze(1)?;
         // The last frame moved by each step's tip displacement (what the tool map lays over).
         let moved = if self.moves_tool || self.pixel.is_some() {
@@ -299,6 +289,7 @@ pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::max_diff;
     use candle_core::Device;
 
     fn ramp(h: usize, w: usize) -> Tensor {
@@ -369,14 +360,7 @@ mod tests {
         let want0 = ((canvas.narrow(1, 0, 1).unwrap() * (1.0 - tool)).unwrap()
             + (last_frame.unsqueeze(1).unwrap() * tool).unwrap())
         .unwrap();
-        let err = (step0 - want0)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err = max_diff(&step0, &want0);
         assert!(err < 0.02, "step 0 is not the untrained blend: {err}");
         // Step 1 moves the tool layer 0.1 * side pixels to the right: its difference from the
         // canvas is tool * (moved frame - canvas).
@@ -384,14 +368,7 @@ mod tests {
         let want1 =
             ((canvas.get(0).unwrap().get(1).unwrap() * (1.0 - tool)).unwrap() + (moved * tool).unwrap()).unwrap();
         let got1 = out.get(0).unwrap().get(1).unwrap();
-        let err = (got1 - want1)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let err = max_diff(&got1, &want1);
         assert!(err < 0.02, "step 1 does not move the tool layer: {err}");
     }
 }

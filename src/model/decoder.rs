@@ -28,8 +28,6 @@ pub struct Decoder {
     to_pixels: Linear,
     grid: usize,
     patch: usize,
-    /// Side of each token's painted patch: patch + 2 overlap.
-    painted: usize,
     /// [side, grid * painted]: where each painted row or column lands, with its blend weight; None
     /// for disjoint patches.
     blend: Option<Tensor>,
@@ -69,7 +67,6 @@ impl Decoder {
             to_pixels: Linear::new(d, 3 * painted * painted, true, vb.pp("to_pixels"))?,
             grid: enc.grid_side(),
             patch: p,
-            painted,
             blend,
             mean: Tensor::new(&enc.image_mean, &dev)?.reshape((1, 3, 1, 1))?,
             std: Tensor::new(&enc.image_std, &dev)?.reshape((1, 3, 1, 1))?,
@@ -85,23 +82,13 @@ impl Decoder {
             x = block.forward(&x, None)?;
         }
         let patches = self.to_pixels.forward(&self.norm.forward(&x)?)?; // [f, n, 3 L L]
-        let (g, p, l) = (self.grid, self.patch, self.painted);
+        let (g, p) = (self.grid, self.patch);
         let img = match &self.blend {
             None => patches
                 .reshape(vec![f, g, g, 3, p, p])?
                 .permute(vec![0, 3, 1, 4, 2, 5])?
                 .reshape((f, 3, g * p, g * p))?,
-            Some(s) => {
-                // E[(i, u), (j, v)] = pixel (u, v) of token (i, j)'s painted patch; image = S E S^T.
-                let e = patches
-                    .reshape(vec![f, g, g, 3, l, l])?
-                    .permute(vec![0, 3, 1, 4, 2, 5])?
-                    .reshape((f * 3, g * l, g * l))?;
-                let side = g * p;
-                let rows = s.broadcast_left(f * 3)?.matmul(&e)?; // [f 3, side, g l]
-                rows.matmul(&s.t()?.broadcast_left(f * 3)?)?
-                    .reshape((f, 3, side, side))?
-            }
+            Some(s) => blend_patches(&patches, g, 3, s)?,
         };
         broadcast_add(&broadcast_mul(&img, &self.std)?, &self.mean)
     }
@@ -113,6 +100,23 @@ impl Decoder {
         let (_, ch, h, w) = img.dims4()?;
         img.reshape((b, s, ch, h, w))
     }
+}
+
+/// Paints per-token patches into images: `patches` [f, grid * grid tokens, channels * L * L] (token-major,
+/// each token's channels of L x L pixels) through the placement `blend` [side, g * L]
+/// (`blend_matrix`), as image = S E S^T per channel, where E[(i, u), (j, v)] is pixel (u, v) of
+/// token (i, j)'s patch. Returns [f, channels, side, side]; two batched matmuls, forward and backward.
+pub(crate) fn blend_patches(patches: &Tensor, grid: usize, channels: usize, blend: &Tensor) -> Result<Tensor> {
+    let f = patches.dim(0)?;
+    let (side, gl) = blend.dims2()?;
+    let (g, l) = (grid, gl / grid);
+    let e = patches
+        .reshape(vec![f, g, g, channels, l, l])?
+        .permute(vec![0, 3, 1, 4, 2, 5])?
+        .reshape((f * channels, g * l, g * l))?;
+    let rows = blend.broadcast_left(f * channels)?.matmul(&e)?; // [f c, side, g l]
+    rows.matmul(&blend.t()?.broadcast_left(f * channels)?)?
+        .reshape((f, channels, side, side))
 }
 
 /// The 1-D placement of overlapping painted patches, row-major [grid * patch, grid * painted]:

@@ -409,9 +409,7 @@ mod tests {
     use super::*;
     use candle_core::{DType, Device};
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
-    }
+    use crate::model::max_diff;
 
     /// The fused kernels (attention with and without RoPE, LayerNorm, bias + GELU) against the composition that
     /// training uses, at shapes with several batches and heads and rows that are not multiples of the

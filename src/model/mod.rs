@@ -589,25 +589,45 @@ impl WorldModel {
                         bundle::COMPOSER
                     ))
                 })?;
-                let k = history.steps()?;
-                let grids = future.grids()?;
-                let decoded = self.decoder.decode_steps(&grids)?;
-                let last = history.narrow_steps(k - 1, 1)?;
-                let (last_grid, last_point) = (last.grids()?.squeeze(1)?, last.points.squeeze(1)?);
-                composer
-                    .forward(&composer::Frames {
-                        future: &grids,
-                        last: &last_grid,
-                        last_frame,
-                        decoded: &decoded,
-                        future_points: &future.points,
-                        last_point: &last_point,
-                        first_step,
-                    })?
+                self.compose(composer, future, history, last_frame, first_step)?
                     .clamp(0f32, 1f32)
             }
         }
     }
+}
+
+impl WorldModel {
+    /// The frames `composer` makes of a forecast `future` from the window `history` whose latest
+    /// frame is `last_frame`: the decoder's frames composed onto it, unclamped (the composer stage's
+    /// losses read them raw; `render` clamps). `first_step` as in `render`.
+    pub(crate) fn compose(
+        &self,
+        composer: &composer::Composer,
+        future: &LatentState,
+        history: &LatentState,
+        last_frame: &Tensor,
+        first_step: usize,
+    ) -> candle_core::Result<Tensor> {
+        let grids = future.grids()?;
+        let decoded = self.decoder.decode_steps(&grids)?;
+        let last = history.narrow_steps(history.steps()? - 1, 1)?;
+        let (last_grid, last_point) = (last.grids()?.squeeze(1)?, last.points.squeeze(1)?);
+        composer.forward(&composer::Frames {
+            future: &grids,
+            last: &last_grid,
+            last_frame,
+            decoded: &decoded,
+            future_points: &future.points,
+            last_point: &last_point,
+            first_step,
+        })
+    }
+}
+
+/// Largest absolute difference of two tensors of one shape (the unit tests' comparison).
+#[cfg(test)]
+pub(crate) fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
 }
 
 fn file_name(p: &Path) -> String {

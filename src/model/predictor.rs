@@ -608,9 +608,7 @@ mod tests {
         (plain, changed, history, grid)
     }
 
-    fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
-        a.sub(b).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
-    }
+    use crate::model::max_diff;
 
     #[test]
     fn an_observed_residual_base_changes_only_the_later_chunks_by_the_base() {

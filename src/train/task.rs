@@ -48,6 +48,24 @@ fn frame_caches(
     Ok((train_frames, FrameCache::open_or_build(&cfg.data.cache, val, n_val)?))
 }
 
+/// The latent caches of both splits under `model`'s encoder (opened, or built once).
+fn latent_caches(
+    cfg: &TrainConfig,
+    model: &WorldModel,
+    train: &Dataset,
+    val: &Dataset,
+    device: &Device,
+) -> anyhow::Result<(LatentCache, LatentCache)> {
+    let hash = model
+        .encoder_sha256()
+        .context("the encoder's weights hash is unknown")?
+        .to_string();
+    Ok((
+        LatentCache::open_or_build(&cfg.data.cache, train, model, &hash, device)?,
+        LatentCache::open_or_build(&cfg.data.cache, val, model, &hash, device)?,
+    ))
+}
+
 /// The predictor stage: the chunked or one-shot rollout against the true future, from cached latents.
 pub(crate) struct PredictorTask<'a> {
     model: WorldModel,
@@ -77,12 +95,7 @@ impl<'a> PredictorTask<'a> {
     ) -> anyhow::Result<Self> {
         let image_losses = cfg.loss.has_image_terms();
         let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, image_losses)?;
-        let hash = model
-            .encoder_sha256()
-            .context("the encoder's weights hash is unknown")?
-            .to_string();
-        let train_cache = LatentCache::open_or_build(&cfg.data.cache, train, &model, &hash, device)?;
-        let val_cache = LatentCache::open_or_build(&cfg.data.cache, val, &model, &hash, device)?;
+        let (train_cache, val_cache) = latent_caches(cfg, &model, train, val, device)?;
         Ok(Self {
             model,
             predictor,
@@ -210,12 +223,7 @@ impl<'a> ComposerTask<'a> {
         device: &Device,
     ) -> anyhow::Result<Self> {
         let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, true)?;
-        let hash = model
-            .encoder_sha256()
-            .context("the encoder's weights hash is unknown")?
-            .to_string();
-        let train_cache = LatentCache::open_or_build(&cfg.data.cache, train, &model, &hash, device)?;
-        let val_cache = LatentCache::open_or_build(&cfg.data.cache, val, &model, &hash, device)?;
+        let (train_cache, val_cache) = latent_caches(cfg, &model, train, val, device)?;
         Ok(Self {
             model,
             composer,
@@ -242,20 +250,8 @@ impl<'a> ComposerTask<'a> {
         let history = truth.narrow_steps(0, r.history)?;
         // The forecast is frozen: only the composer learns, so nothing of the rollout is tracked.
         let pred = self.model.rollout(&history, self.cfg.mode, r.horizon)?.detach();
-        let grids = pred.grids()?;
-        let decoded = self.model.decoder.decode_steps(&grids)?.detach();
-        let observed = history.narrow_steps(r.history - 1, 1)?;
         let last_frame = video.narrow(1, r.history - 1, 1)?.squeeze(1)?;
-        let (last_grid, last_point) = (observed.grids()?.squeeze(1)?, observed.points.squeeze(1)?);
-        let composed = self.composer.forward(&crate::model::composer::Frames {
-            future: &grids,
-            last: &last_grid,
-            last_frame: &last_frame,
-            decoded: &decoded,
-            future_points: &pred.points,
-            last_point: &last_point,
-            first_step: 0,
-        })?;
+        let composed = self.model.compose(&self.composer, &pred, &history, &last_frame, 0)?;
         Ok((composed, video.narrow(1, r.history, r.horizon)?))
     }
 }
@@ -272,15 +268,11 @@ impl StageTask for ComposerTask<'_> {
         let idx: Vec<usize> = (0..self.n_val).collect();
         for clips in idx.chunks(8) {
             let (composed, target) = self.compose(&self.val_cache, &self.val_frames, clips)?;
-            let (composed, target) = (composed.detach(), target);
+            let composed = composed.detach();
             let (_, mut t) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
             t.scale(clips.len() as f64);
             terms.add(&t);
-            let (b, s, c, h, w) = composed.dims5()?;
-            psnrs.extend(crate::eval::psnr_tensor(
-                &composed.clamp(0f32, 1f32)?.reshape((b * s, c, h, w))?,
-                &target.reshape((b * s, c, h, w))?,
-            )?);
+            psnrs.extend(validate::psnr(&composed, &target)?);
         }
         terms.scale(1.0 / self.n_val as f64);
         Ok(Validation {

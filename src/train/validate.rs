@@ -27,7 +27,7 @@ pub(crate) struct Validation {
 }
 
 /// Mean PSNR (data range 1) of [b, s, 3, h, w] predictions against the truth, per frame.
-fn psnr(pred: &Tensor, truth: &Tensor) -> anyhow::Result<Vec<f64>> {
+pub(crate) fn psnr(pred: &Tensor, truth: &Tensor) -> anyhow::Result<Vec<f64>> {
     let (b, s, c, h, w) = pred.dims5()?;
     crate::eval::psnr_tensor(
         &pred.clamp(0f32, 1f32)?.reshape((b * s, c, h, w))?,
