@@ -678,4 +678,54 @@ fn the_composer_stage_learns_on_the_predictors_forecasts_and_its_bundle_composes
         a.max_all().unwrap().to_scalar::<f32>().unwrap(),
     );
     assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{lo} {hi}");
+
+    // Trained with the tool layer moved by the true tip instead: the same seed and draws give a
+    // different loss from the first step on (the option reaches the loss), it still falls, and
+    // validation scores the forecast motion, as served.
+    let truth_run = dir.join("composer-truth");
+    let mut t = config(Stage::Composer, &dir, 4);
+    t.composer.tool_motion = surgwam::train::ToolMotion::Truth;
+    surgwam::train::run(&t, &args(&truth_run, &bundle_dir)).unwrap();
+    let lt = train_losses(&truth_run);
+    assert!(
+        lt[3] < lt[0],
+        "composer loss with the true tool motion did not fall: {lt:?}"
+    );
+    assert!(
+        (lt[0] - l[0]).abs() > 1e-9,
+        "the true tool motion changed nothing: {lt:?} {l:?}"
+    );
+
+    // The shipped kind: motion layers (the bundle's [decoder.composer] says so), trained the same
+    // way, exported, loaded and composing frames in [0, 1] that differ from direct decoding.
+    // (Trained on the bundle decoding directly, its old composer file gone: that file has the two
+    // maps' shape, and a bundle whose composer file does not fit its config does not load.)
+    assert!(direct_toml.contains("motion_layers = 0"), "{direct_toml}");
+    let layered_toml = direct_toml.replace("motion_layers = 0", "motion_layers = 2");
+    std::fs::write(&cfg_path, &layered_toml).unwrap();
+    std::fs::remove_file(bundle_dir.join(bundle::COMPOSER)).unwrap();
+    bundle::write_checksums(&bundle_dir).unwrap();
+    let layered_run = dir.join("composer-layers");
+    surgwam::train::run(&t, &args(&layered_run, &bundle_dir)).unwrap();
+    let ll = train_losses(&layered_run);
+    assert!(ll[3] < ll[0], "motion-layer composer loss did not fall: {ll:?}");
+    let layered_toml = layered_toml.replace("composition = \"direct\"", "composition = \"composer\"");
+    std::fs::write(&cfg_path, &layered_toml).unwrap();
+    bundle::write_checksums(&bundle_dir).unwrap();
+    let layered = WorldModel::load(&bundle_dir, None, &dev).unwrap();
+    let c = layered
+        .forecast(&frames, &points, RolloutMode::Chunked, 15, true)
+        .unwrap()
+        .frames
+        .unwrap();
+    assert!(max_abs_diff(&c, &b) > 1e-3, "the motion layers changed nothing");
+    assert!(
+        max_abs_diff(&c, &a) > 1e-3,
+        "the motion layers composed what the two maps did"
+    );
+    let (lo, hi) = (
+        c.min_all().unwrap().to_scalar::<f32>().unwrap(),
+        c.max_all().unwrap().to_scalar::<f32>().unwrap(),
+    );
+    assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{lo} {hi}");
 }

@@ -16,16 +16,25 @@
 //!   frame_{K+j} = T'(x) x_K(x - d_j) + (1 - T'(x)) [K(x) x_K(x) + (1 - K(x)) D(Z_hat_{K+j})(x)],
 //!   with T'(x) = T(x - d_j).
 //!
-//! Both maps come from a small ViT over the predicted grid, the last observed grid, the token's
+//! With `motion_layers` = M > 0 the two maps give way to M + 2 layers mixed per pixel by a softmax
+//! W_l(x): the decoded forecast and the last frame moved by a_k d_j, a_k = 0, 1/M, ..., 1:
+//!
+//!   frame_{K+j}(x) = W_D(x) D(Z_hat_{K+j})(x) + sum_k W_k(x) x_K(x - a_k d_j),
+//!
+//! so a shaft pivoting about its port, whose pixels move by a growing fraction of the tip's
+//! displacement, can be drawn moved along its whole length (a_0 = 0 is the keep map's layer).
+//!
+//! The maps come from a small ViT over the predicted grid, the last observed grid, the token's
 //! offsets to the last and the forecast tip and (`step_embedding`) which future step the frame is,
 //! painted with the decoder's overlapping patches (and, with `pixel_hidden`, a per-pixel MLP's
 //! correction). The maps start near "keep the last frame, move nothing" (logit offsets of +3 and
-//! -3), so an untrained composer is close to the last-frame baseline and training has to earn every
-//! change. It is
-//! trained on the frozen predictor's closed-loop forecasts (`surgwam-train`, stage `composer`),
-//! so it learns what those forecasts get right, not what true latents would.
+//! -3; the unmoved layer at weight 0.95), so an untrained composer is close to the last-frame
+//! baseline and training has to earn every change. It is trained on the frozen predictor's
+//! closed-loop forecasts (`surgwam-train`, stage `composer`), so it learns what those forecasts get
+//! right, not what true latents would; with `composer.tool_motion = "truth"` its moved layers
+//! follow the true tip while it trains (`train::ToolMotion`).
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
 
 use super::config::{ComposerConfig, DecoderConfig, EncoderConfig};
@@ -76,6 +85,10 @@ pub struct Composer {
     /// [side, grid * painted], as the decoder's (`blend_matrix`).
     blend: Tensor,
     moves_tool: bool,
+    /// `ComposerConfig::motion_layers`: 0 for the keep and tool maps.
+    motion_layers: usize,
+    /// `ComposerConfig::hard_layers`.
+    hard_layers: bool,
 }
 
 impl Composer {
@@ -90,7 +103,16 @@ impl Composer {
         let (g, p) = (enc.grid_side(), enc.patch_size);
         let painted = p + 2 * dec.patch_overlap;
         let blend = Tensor::from_vec(blend_matrix(g, p, dec.patch_overlap), (g * p, g * painted), vb.device())?;
-        let maps = if cfg.moves_tool { 2 } else { 1 };
+        if cfg.hard_layers && cfg.motion_layers == 0 {
+            candle_core::bail!("decoder.composer: hard_layers chooses among motion_layers, which is 0");
+        }
+        if cfg.motion_layers > 0 && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
+            candle_core::bail!(
+                "decoder.composer: motion_layers needs moves_tool = true and pixel_hidden = 0 (the per-pixel \
+                 MLP corrects the two maps only)"
+            );
+        }
+        let maps = map_count(cfg);
         Ok(Self {
             embed: Linear::new(4 * enc.hidden_size + 4, d, true, vb.pp("embed"))?,
             pos_embed: embedding_param(&[enc.tokens_per_grid(), d], "pos_embed", &vb)?,
@@ -125,6 +147,8 @@ impl Composer {
             patch: p,
             blend,
             moves_tool: cfg.moves_tool,
+            motion_layers: cfg.motion_layers,
+            hard_layers: cfg.hard_layers,
         })
     }
 
@@ -189,6 +213,12 @@ impl Composer {
         for block in &self.blocks {
             x = block.forward(&x, None)?;
         }
+        if self.motion_layers > 0 {
+            let maps = self.motion_layers + 2;
+            let patches = self.to_maps.forward(&self.norm.forward(&x)?)?;
+            let logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
+            return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp);
+        }
         let maps = if self.moves_tool { 2 } else { 1 };
         let patches = self.to_maps.forward(&self.norm.forward(&x)?)?; // [bs, n, maps L L]
         let mut logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
@@ -242,6 +272,71 @@ impl Composer {
     }
 }
 
+impl Composer {
+    /// The motion-layer composition (`motion_layers` = M > 0): per pixel, softmax weights over
+    /// [decoded, x_K moved by 0, 1/M, ..., 1 of d_j] from `logits` [b, s, M + 2, 1, H, W]; the layer
+    /// of the unmoved last frame starts at weight 0.95, as the keep map does.
+    fn compose_layers(
+        &self,
+        logits: &Tensor,
+        last_frame: &Tensor,
+        decoded: &Tensor,
+        fut: &[Vec<Vec<f32>>],
+        lastp: &[Vec<f32>],
+    ) -> Result<Tensor> {
+        let &[b, s, maps, _, h, w] = logits.dims() else {
+            candle_core::bail!(
+                "composer: layer logits {:?} are not [b, s, layers, 1, H, W]",
+                logits.dims()
+            );
+        };
+        let m = self.motion_layers;
+        // ln(19 (M + 1)): the unmoved layer's weight is 0.95 when every other logit is 0.
+        let offset: Vec<f32> = (0..maps)
+            .map(|k| if k == 1 { (19.0 * (m + 1) as f32).ln() } else { 0.0 })
+            .collect();
+        let offset = Tensor::from_vec(offset, (1, 1, maps, 1, 1, 1), logits.device())?;
+        let logits = logits.broadcast_add(&offset)?;
+        // Softmax over the layers, from ops candle differentiates (the max is only a shift).
+        let shifted = logits.broadcast_sub(&logits.max_keepdim(2)?.detach())?.exp()?;
+        let mut weights = shifted.broadcast_div(&shifted.sum_keepdim(2)?)?;
+        if self.hard_layers {
+            // One-hot of the arg max forward; the soft weights' gradient backward (straight through).
+            let layer_ids = Tensor::arange(0u32, maps as u32, logits.device())?.reshape((1, 1, maps, 1, 1, 1))?;
+            let hard = logits
+                .argmax_keepdim(2)?
+                .broadcast_eq(&layer_ids)?
+                .to_dtype(weights.dtype())?;
+            weights = (hard + (&weights - weights.detach())?)?;
+        }
+        let ch = last_frame.dim(1)?;
+        let mut layers = Vec::with_capacity(b * s * maps);
+        for (i, steps) in fut.iter().enumerate() {
+            let frame = last_frame.get(i)?;
+            for (j, q) in steps.iter().enumerate() {
+                let (dx, dy) = displacement(q, &lastp[i], w, h);
+                layers.push(decoded.get(i)?.get(j)?);
+                layers.push(frame.clone());
+                for k in 1..=m {
+                    let a = k as f64 / m as f64;
+                    layers.push(translate(&frame, a * dx, a * dy)?);
+                }
+            }
+        }
+        let layers = Tensor::stack(&layers, 0)?.reshape((b, s, maps, ch, h, w))?;
+        weights.broadcast_mul(&layers)?.sum(2)
+    }
+}
+
+/// Maps (or layers) the composer paints per pixel.
+fn map_count(cfg: &ComposerConfig) -> usize {
+    match (cfg.motion_layers, cfg.moves_tool) {
+        (0, true) => 2,
+        (0, false) => 1,
+        (m, _) => m + 2,
+    }
+}
+
 /// The tip displacement from `last` to `q` (normalised points) in pixels of a w x h frame.
 fn displacement(q: &[f32], last: &[f32], w: usize, h: usize) -> (f64, f64) {
     ((q[0] - last[0]) as f64 * w as f64, (q[1] - last[1]) as f64 * h as f64)
@@ -253,30 +348,24 @@ fn sigmoid(x: &Tensor) -> Result<Tensor> {
 }
 
 /// `img` [c, h, w] moved by (dx, dy) pixels: out(y, x) = img(y - dy, x - dx), bilinear, with the
-/// border replicated. Differentiable with respect to `img` (index_select's backward), not the shift.
+/// border replicated. Differentiable with respect to `img` (narrow, cat and broadcast have a
+/// backward), not the shift.
 pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
-    let (_, h, w) = img.dims3()?;
-    let dev = img.device();
-    let index = |n: usize, shift: i64| -> Result<Tensor> {
-        let v: Vec<u32> = (0..n as i64)
-            .map(|i| (i - shift).clamp(0, n as i64 - 1) as u32)
-            .collect();
-        Tensor::from_vec(v, n, dev)
-    };
     let (ix, iy) = (dx.floor(), dy.floor());
     let (fx, fy) = (dx - ix, dy - iy);
     let (ix, iy) = (ix as i64, iy as i64);
     let mut out: Option<Tensor> = None;
     for (sy, wy) in [(iy, 1.0 - fy), (iy + 1, fy)] {
+        if wy == 0.0 {
+            continue;
+        }
+        let rows = shift(img, 1, sy)?;
         for (sx, wx) in [(ix, 1.0 - fx), (ix + 1, fx)] {
             let weight = wy * wx;
             if weight == 0.0 {
                 continue;
             }
-            let shifted = img
-                .index_select(&index(h, sy)?, D::Minus2)?
-                .index_select(&index(w, sx)?, D::Minus1)?
-                .affine(weight, 0.0)?;
+            let shifted = shift(&rows, 2, sx)?.affine(weight, 0.0)?;
             out = Some(match out {
                 None => shifted,
                 Some(o) => (o + shifted)?,
@@ -286,11 +375,38 @@ pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
     out.ok_or_else(|| candle_core::Error::Msg("translate: no weight".into()))
 }
 
+/// `img` moved by a whole `by` along `dim`: out[i] = img[clamp(i - by, 0, n - 1)], the border
+/// replicated (two contiguous pieces, cheaper on the CPU than a gather along the last dim).
+fn shift(img: &Tensor, dim: usize, by: i64) -> Result<Tensor> {
+    let n = img.dim(dim)?;
+    let k = by.unsigned_abs().min(n as u64) as usize;
+    if k == 0 {
+        return Ok(img.clone());
+    }
+    let mut edge_shape = img.dims().to_vec();
+    edge_shape[dim] = k;
+    let edge = |at: usize| img.narrow(dim, at, 1)?.broadcast_as(edge_shape.as_slice());
+    if k == n {
+        return edge(if by > 0 { 0 } else { n - 1 })?.contiguous();
+    }
+    if by > 0 {
+        Tensor::cat(&[&edge(0)?, &img.narrow(dim, 0, n - k)?], dim)
+    } else {
+        Tensor::cat(&[&img.narrow(dim, k, n - k)?, &edge(n - 1)?], dim)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
     use crate::model::max_diff;
     use candle_core::Device;
+
+    /// A composer of `cfg`'s size for a 15-step horizon, seeded (seed 5) into `vars`.
+    fn seeded_composer(cfg: &crate::model::ModelConfig, vars: &candle_nn::VarMap) -> Result<Composer> {
+        let vb = crate::model::init::seeded_var_builder(vars, 5, &Device::Cpu);
+        Composer::new(&cfg.decoder.composer, &cfg.decoder, &cfg.encoder, 15, vb)
+    }
 
     fn ramp(h: usize, w: usize) -> Tensor {
         let v: Vec<f32> = (0..h * w).map(|i| i as f32).collect();
@@ -315,16 +431,16 @@ mod tests {
         assert!((half[2][1] - (src[2][1] + src[2][2]) / 2.0).abs() < 1e-5);
         // No shift is the identity.
         assert_eq!(v(&translate(&img, 0.0, 0.0).unwrap()), src);
+        // A shift past the frame replicates the border it left from: up by 9 rows takes the last row.
+        let far = v(&translate(&img, 0.0, -9.0).unwrap());
+        assert!(far.iter().all(|row| row == &src[3]), "{far:?}");
     }
 
     #[test]
     fn untrained_composer_keeps_the_last_frame_and_moves_the_marked_tool() {
-        use crate::model::init::seeded_var_builder;
         use crate::model::ModelConfig;
         let cfg = ModelConfig::tiny();
-        let vars = candle_nn::VarMap::new();
-        let vb = seeded_var_builder(&vars, 5, &Device::Cpu);
-        let comp = Composer::new(&cfg.decoder.composer, &cfg.decoder, &cfg.encoder, 15, vb).unwrap();
+        let comp = seeded_composer(&cfg, &candle_nn::VarMap::new()).unwrap();
         let (n, c2, side) = (
             cfg.encoder.tokens_per_grid(),
             2 * cfg.encoder.hidden_size,
@@ -370,5 +486,87 @@ mod tests {
         let got1 = out.get(0).unwrap().get(1).unwrap();
         let err = max_diff(&got1, &want1);
         assert!(err < 0.02, "step 1 does not move the tool layer: {err}");
+    }
+
+    #[test]
+    fn untrained_motion_layers_keep_the_last_frame_and_move_its_layers_by_fractions_of_the_tip() {
+        use crate::model::ModelConfig;
+        let mut cfg = ModelConfig::tiny();
+        let m = 4;
+        cfg.decoder.composer.motion_layers = m;
+        let dev = Device::Cpu;
+        let vars = candle_nn::VarMap::new();
+        let comp = seeded_composer(&cfg, &vars).unwrap();
+        let (n, c2, side) = (
+            cfg.encoder.tokens_per_grid(),
+            2 * cfg.encoder.hidden_size,
+            cfg.encoder.image_size,
+        );
+        let future = Tensor::randn(0f32, 1.0, (1, 1, n, c2), &dev).unwrap();
+        let last = Tensor::randn(0f32, 1.0, (1, n, c2), &dev).unwrap();
+        let last_frame = Tensor::rand(0f32, 1.0, (1, 3, side, side), &dev).unwrap();
+        let decoded = Tensor::rand(0f32, 1.0, (1, 1, 3, side, side), &dev).unwrap();
+        let lp = Tensor::new(&[[0.5f32, 0.5]], &dev).unwrap();
+        let fp = Tensor::new(&[[[0.6f32, 0.45]]], &dev).unwrap();
+        let out = comp
+            .forward(&Frames {
+                future: &future,
+                last: &last,
+                last_frame: &last_frame,
+                decoded: &decoded,
+                future_points: &fp,
+                last_point: &lp,
+                first_step: 3,
+            })
+            .unwrap();
+        assert_eq!(out.dims(), &[1, 1, 3, side, side]);
+        // Near-zero logits: 0.95 of the unmoved last frame and 1 / (20 (M + 1)) of each other layer,
+        // the decoded frame and the last frame moved by k / M of (0.1, -0.05) * side.
+        let frame = last_frame.get(0).unwrap();
+        let rest = 1.0 / (20.0 * (m + 1) as f64);
+        let mut want = ((&frame * 0.95).unwrap() + (decoded.get(0).unwrap().get(0).unwrap() * rest).unwrap()).unwrap();
+        for k in 1..=m {
+            let a = k as f64 / m as f64;
+            let moved = translate(&frame, a * 0.1 * side as f64, -a * 0.05 * side as f64).unwrap();
+            want = (want + (moved * rest).unwrap()).unwrap();
+        }
+        let err = max_diff(&out.get(0).unwrap().get(0).unwrap(), &want);
+        assert!(
+            err < 0.01,
+            "untrained motion layers are not the documented blend: {err}"
+        );
+        // The hard choice: every pixel takes the unmoved layer (the largest logit), exactly, and the
+        // soft weights' gradient still reaches the map head (straight through).
+        cfg.decoder.composer.hard_layers = true;
+        let vars = candle_nn::VarMap::new();
+        let hard = seeded_composer(&cfg, &vars).unwrap();
+        let input = Frames {
+            future: &future,
+            last: &last,
+            last_frame: &last_frame,
+            decoded: &decoded,
+            future_points: &fp,
+            last_point: &lp,
+            first_step: 3,
+        };
+        let out = hard.forward(&input).unwrap();
+        assert_eq!(max_diff(&out.get(0).unwrap().get(0).unwrap(), &frame), 0.0);
+        let grads = out.sqr().unwrap().mean_all().unwrap().backward().unwrap();
+        let head = vars.data().lock().unwrap()["to_maps.weight"].clone();
+        let g = grads.get(&head).expect("no gradient reached the map head");
+        assert!(g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        cfg.decoder.composer.hard_layers = false;
+        // Motion layers replace the two maps, so the per-pixel MLP (which corrects those) is refused.
+        cfg.decoder.composer.pixel_hidden = 8;
+        let vars = candle_nn::VarMap::new();
+        let err = seeded_composer(&cfg, &vars).expect_err("motion layers with the pixel MLP were built");
+        assert!(err.to_string().contains("motion_layers"), "{err}");
+        // And a hard choice without layers to choose from.
+        cfg.decoder.composer.pixel_hidden = 0;
+        cfg.decoder.composer.motion_layers = 0;
+        cfg.decoder.composer.hard_layers = true;
+        let vars = candle_nn::VarMap::new();
+        let err = seeded_composer(&cfg, &vars).expect_err("hard layers without motion layers were built");
+        assert!(err.to_string().contains("hard_layers"), "{err}");
     }
 }

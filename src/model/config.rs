@@ -282,6 +282,17 @@ pub struct ComposerConfig {
     /// the last observed frame it lies), so the maps can stay with the last frame early on and
     /// change more later.
     pub step_embedding: bool,
+    /// Beyond the keep and tool maps: with M > 0 the composer paints, per pixel, a softmax over
+    /// M + 2 layers instead, the decoded forecast and the last frame moved by a_k d_j for
+    /// a_k = 0, 1/M, ..., 1 of the forecast tip displacement d_j. A rigid instrument that pivots
+    /// about its port moves by a fraction of the tip's displacement that grows along the shaft, which
+    /// one translation by d_j cannot draw; the fractions can. 0 (the default) keeps the two maps.
+    pub motion_layers: usize,
+    /// With `motion_layers`: each pixel takes its one most likely layer (the softmax's arg max)
+    /// instead of the softmax blend, and training passes the blend's gradient straight through.
+    /// A blend of shifted copies draws an uncertain instrument as a faded ghost spread over the
+    /// places it may be; the hard choice draws it once, opaque, where the forecast tip puts it.
+    pub hard_layers: bool,
 }
 
 impl Default for ComposerConfig {
@@ -294,6 +305,8 @@ impl Default for ComposerConfig {
             moves_tool: true,
             pixel_hidden: 0,
             step_embedding: true,
+            motion_layers: 0,
+            hard_layers: false,
         }
     }
 }

@@ -146,6 +146,28 @@ impl Default for LossConfig {
     }
 }
 
+/// Which tip displacement moves the composer's tool layer while it trains (stage `composer`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ToolMotion {
+    /// The frozen predictor's forecast tip, as in service: the composer learns what those forecasts
+    /// get right, and where the forecast tip is off it learns to move little (a faded tool).
+    #[default]
+    Forecast,
+    /// Beyond the default: the true future tip. Only where the true displacement moves the tool
+    /// layer does moving it pay exactly, so the tool map learns which pixels are the instrument; in
+    /// service it is still moved by the forecast tip, so the instrument is drawn where the action
+    /// forecast puts it. Validation scores the forecast motion either way.
+    Truth,
+}
+
+/// The composer stage's own settings.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ComposerTrainConfig {
+    pub tool_motion: ToolMotion,
+}
+
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct DataConfig {
@@ -204,6 +226,8 @@ pub struct TrainConfig {
     pub loss: LossConfig,
     /// Where the training data comes from.
     pub data: DataConfig,
+    /// The composer stage's settings.
+    pub composer: ComposerTrainConfig,
 }
 
 impl Default for TrainConfig {
@@ -222,6 +246,7 @@ impl Default for TrainConfig {
             sampling: SamplingConfig::default(),
             loss: LossConfig::default(),
             data: DataConfig::default(),
+            composer: ComposerTrainConfig::default(),
         }
     }
 }
@@ -239,6 +264,14 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_composers_tool_motion_parses_and_unknown_motions_are_refused() {
+        let c = TrainConfig::from_toml_str("stage = \"composer\"\n[composer]\ntool_motion = \"truth\"\n").unwrap();
+        assert_eq!(c.composer.tool_motion, ToolMotion::Truth);
+        let err = TrainConfig::from_toml_str("[composer]\ntool_motion = \"sideways\"\n").unwrap_err();
+        assert!(format!("{err:#}").contains("sideways"), "{err:#}");
+    }
 
     #[test]
     fn defaults_are_the_papers_recipe() {
@@ -259,6 +292,7 @@ mod tests {
         );
         assert!(!c.sampling.backprop_through_rollout);
         assert_eq!(c.sampling.point_noise, 0.0);
+        assert_eq!(c.composer.tool_motion, ToolMotion::Forecast);
         let l = &c.loss;
         assert_eq!(
             [

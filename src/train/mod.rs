@@ -13,5 +13,5 @@ pub(crate) mod task;
 pub(crate) mod trainer;
 pub(crate) mod validate;
 
-pub use config::{Stage, TrainConfig};
+pub use config::{Stage, ToolMotion, TrainConfig};
 pub use trainer::{run, Outcome, RunArgs};

@@ -9,7 +9,7 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 
 use super::batch;
-use super::config::TrainConfig;
+use super::config::{ToolMotion, TrainConfig};
 use super::objective::{self, LossTerms, Truth};
 use super::validate::{self, Validation};
 use crate::data::{Dataset, FrameCache, LatentCache};
@@ -237,8 +237,15 @@ impl<'a> ComposerTask<'a> {
         })
     }
 
-    /// The composed forecast of `clips` and its target, each [b, horizon, 3, s, s].
-    fn compose(&self, cache: &LatentCache, frames: &FrameCache, clips: &[usize]) -> anyhow::Result<(Tensor, Tensor)> {
+    /// The composed forecast of `clips` and its target, each [b, horizon, 3, s, s]; with
+    /// `true_motion` the tool layer follows the true future tip (`ToolMotion::Truth`).
+    fn compose(
+        &self,
+        cache: &LatentCache,
+        frames: &FrameCache,
+        clips: &[usize],
+        true_motion: bool,
+    ) -> anyhow::Result<(Tensor, Tensor)> {
         let r = &self.model.cfg.rollout;
         let (mid, last) = batch::latents(cache, clips)?;
         let truth = LatentState {
@@ -249,7 +256,10 @@ impl<'a> ComposerTask<'a> {
         let video = frames.frames(clips, &self.device)?;
         let history = truth.narrow_steps(0, r.history)?;
         // The forecast is frozen: only the composer learns, so nothing of the rollout is tracked.
-        let pred = self.model.rollout(&history, self.cfg.mode, r.horizon)?.detach();
+        let mut pred = self.model.rollout(&history, self.cfg.mode, r.horizon)?.detach();
+        if true_motion {
+            pred.points = truth.points.narrow(1, r.history, r.horizon)?;
+        }
         let last_frame = video.narrow(1, r.history - 1, 1)?.squeeze(1)?;
         let composed = self.model.compose(&self.composer, &pred, &history, &last_frame, 0)?;
         Ok((composed, video.narrow(1, r.history, r.horizon)?))
@@ -258,7 +268,8 @@ impl<'a> ComposerTask<'a> {
 
 impl StageTask for ComposerTask<'_> {
     fn loss(&self, clips: &[usize], _rho: f64, _rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
-        let (composed, target) = self.compose(&self.train_cache, &self.train_frames, clips)?;
+        let true_motion = self.cfg.composer.tool_motion == ToolMotion::Truth;
+        let (composed, target) = self.compose(&self.train_cache, &self.train_frames, clips, true_motion)?;
         objective::reconstruction_terms(&composed, &target, self.cfg)
     }
 
@@ -267,7 +278,7 @@ impl StageTask for ComposerTask<'_> {
         let mut psnrs = Vec::new();
         let idx: Vec<usize> = (0..self.n_val).collect();
         for clips in idx.chunks(8) {
-            let (composed, target) = self.compose(&self.val_cache, &self.val_frames, clips)?;
+            let (composed, target) = self.compose(&self.val_cache, &self.val_frames, clips, false)?;
             let composed = composed.detach();
             let (_, mut t) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
             t.scale(clips.len() as f64);
