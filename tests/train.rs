@@ -705,8 +705,11 @@ fn the_composer_stage_learns_on_the_predictors_forecasts_and_its_bundle_composes
     std::fs::write(&cfg_path, &layered_toml).unwrap();
     std::fs::remove_file(bundle_dir.join(bundle::COMPOSER)).unwrap();
     bundle::write_checksums(&bundle_dir).unwrap();
+    // (With the moving-pixel term on as well, so the stage runs it.)
     let layered_run = dir.join("composer-layers");
-    surgwam::train::run(&t, &args(&layered_run, &bundle_dir)).unwrap();
+    let mut tl = t.clone();
+    tl.composer.motion_weight = 1.0;
+    surgwam::train::run(&tl, &args(&layered_run, &bundle_dir)).unwrap();
     let ll = train_losses(&layered_run);
     assert!(ll[3] < ll[0], "motion-layer composer loss did not fall: {ll:?}");
     let layered_toml = layered_toml.replace("composition = \"direct\"", "composition = \"composer\"");

@@ -166,6 +166,11 @@ pub enum ToolMotion {
 #[serde(deny_unknown_fields, default)]
 pub struct ComposerTrainConfig {
     pub tool_motion: ToolMotion,
+    /// Beyond the default: weight of an extra RGB MSE over only the pixels that change, those where
+    /// the true future frame differs from the last observed frame by more than 0.1 in a channel
+    /// (mostly the moving instruments, a few percent of the frame, which the whole-frame terms
+    /// barely see). 0 leaves it out. Validation scores without it, so runs stay comparable.
+    pub motion_weight: f64,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -293,6 +298,7 @@ mod tests {
         assert!(!c.sampling.backprop_through_rollout);
         assert_eq!(c.sampling.point_noise, 0.0);
         assert_eq!(c.composer.tool_motion, ToolMotion::Forecast);
+        assert_eq!(c.composer.motion_weight, 0.0);
         let l = &c.loss;
         assert_eq!(
             [

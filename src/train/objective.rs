@@ -337,6 +337,25 @@ pub(crate) fn reconstruction_terms(
     Ok((total, terms))
 }
 
+/// A channel change above this, from the last observed frame to a true future one, marks a moving
+/// pixel (`composer.motion_weight`).
+const MOVING_PIXEL_CHANGE: f64 = 0.1;
+
+/// The RGB MSE of `recon` against `target` (each [b, s, 3, H, W]) over only the pixels where the
+/// target differs from `last_frame` ([b, 3, H, W]) by more than `MOVING_PIXEL_CHANGE` in a channel;
+/// zero when none does.
+pub(crate) fn moving_pixel_mse(recon: &Tensor, target: &Tensor, last_frame: &Tensor) -> anyhow::Result<Tensor> {
+    let moving = target
+        .broadcast_sub(&last_frame.unsqueeze(1)?)?
+        .abs()?
+        .max_keepdim(2)?
+        .ge(MOVING_PIXEL_CHANGE)?
+        .to_dtype(recon.dtype())?; // [b, s, 1, H, W]
+    let count = moving.sum_all()?.to_scalar::<f32>()? as f64 * recon.dim(2)? as f64;
+    let squared = (recon - target)?.sqr()?.broadcast_mul(&moving)?.sum_all()?;
+    Ok(squared.affine(1.0 / count.max(1.0), 0.0)?)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -391,6 +410,30 @@ mod tests {
             .get(points.as_tensor())
             .map(|g| g.sqr().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap())
             .unwrap_or(0.0)
+    }
+
+    #[test]
+    fn the_moving_pixel_mse_scores_only_the_pixels_that_change_from_the_last_frame() {
+        let dev = Device::Cpu;
+        let last = Tensor::full(0.5f32, (1, 3, 4, 4), &dev).unwrap();
+        // Step 0 is static; step 1 changes one pixel (row 1, column 2) in its red channel only.
+        let mut t = vec![0.5f32; 2 * 3 * 16];
+        t[48 + 6] = 0.9;
+        let target = Tensor::from_vec(t, (1, 2, 3, 4, 4), &dev).unwrap();
+        // Off by 0.2 everywhere: the MSE over the one moving pixel's three channels is 0.04.
+        let recon = (&target + 0.2).unwrap();
+        let mse = moving_pixel_mse(&recon, &target, &last)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert!((mse - 0.04).abs() < 1e-6, "{mse}");
+        // Nothing moves: zero, not a division by zero.
+        let still = Tensor::full(0.5f32, (1, 2, 3, 4, 4), &dev).unwrap();
+        let zero = moving_pixel_mse(&recon, &still, &last)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
+        assert_eq!(zero, 0.0);
     }
 
     #[test]

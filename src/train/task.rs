@@ -245,7 +245,7 @@ impl<'a> ComposerTask<'a> {
         frames: &FrameCache,
         clips: &[usize],
         true_motion: bool,
-    ) -> anyhow::Result<(Tensor, Tensor)> {
+    ) -> anyhow::Result<(Tensor, Tensor, Tensor)> {
         let r = &self.model.cfg.rollout;
         let (mid, last) = batch::latents(cache, clips)?;
         let truth = LatentState {
@@ -262,15 +262,22 @@ impl<'a> ComposerTask<'a> {
         }
         let last_frame = video.narrow(1, r.history - 1, 1)?.squeeze(1)?;
         let composed = self.model.compose(&self.composer, &pred, &history, &last_frame, 0)?;
-        Ok((composed, video.narrow(1, r.history, r.horizon)?))
+        Ok((composed, video.narrow(1, r.history, r.horizon)?, last_frame))
     }
 }
 
 impl StageTask for ComposerTask<'_> {
     fn loss(&self, clips: &[usize], _rho: f64, _rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
         let true_motion = self.cfg.composer.tool_motion == ToolMotion::Truth;
-        let (composed, target) = self.compose(&self.train_cache, &self.train_frames, clips, true_motion)?;
-        objective::reconstruction_terms(&composed, &target, self.cfg)
+        let (composed, target, last_frame) = self.compose(&self.train_cache, &self.train_frames, clips, true_motion)?;
+        let (mut total, mut terms) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
+        let weight = self.cfg.composer.motion_weight;
+        if weight != 0.0 {
+            let moving = objective::moving_pixel_mse(&composed, &target, &last_frame)?;
+            terms.total += weight * super::losses::scalar(&moving)?;
+            total = (total + (moving * weight)?)?;
+        }
+        Ok((total, terms))
     }
 
     fn validate(&self) -> anyhow::Result<Validation> {
@@ -278,7 +285,7 @@ impl StageTask for ComposerTask<'_> {
         let mut psnrs = Vec::new();
         let idx: Vec<usize> = (0..self.n_val).collect();
         for clips in idx.chunks(8) {
-            let (composed, target) = self.compose(&self.val_cache, &self.val_frames, clips, false)?;
+            let (composed, target, _) = self.compose(&self.val_cache, &self.val_frames, clips, false)?;
             let composed = composed.detach();
             let (_, mut t) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
             t.scale(clips.len() as f64);
