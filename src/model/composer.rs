@@ -87,6 +87,8 @@ pub struct Composer {
     moves_tool: bool,
     /// `ComposerConfig::motion_layers`: 0 for the keep and tool maps.
     motion_layers: usize,
+    /// Maps (or layers) painted per pixel (`map_count`).
+    maps: usize,
     /// `ComposerConfig::hard_layers`.
     hard_layers: bool,
 }
@@ -148,6 +150,7 @@ impl Composer {
             blend,
             moves_tool: cfg.moves_tool,
             motion_layers: cfg.motion_layers,
+            maps,
             hard_layers: cfg.hard_layers,
         })
     }
@@ -213,15 +216,12 @@ impl Composer {
         for block in &self.blocks {
             x = block.forward(&x, None)?;
         }
-        if self.motion_layers > 0 {
-            let maps = self.motion_layers + 2;
-            let patches = self.to_maps.forward(&self.norm.forward(&x)?)?;
-            let logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
-            return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp);
-        }
-        let maps = if self.moves_tool { 2 } else { 1 };
+        let maps = self.maps;
         let patches = self.to_maps.forward(&self.norm.forward(&x)?)?; // [bs, n, maps L L]
         let mut logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
+        if self.motion_layers > 0 {
+            return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp);
+        }
         let still = last_frame.unsqueeze(1)?;
         // The last frame moved by each step's tip displacement (what the tool map lays over).
         let moved = if self.moves_tool || self.pixel.is_some() {
@@ -270,9 +270,7 @@ impl Composer {
         // T' x' + (1 - T') canvas = canvas + T' (x' - canvas).
         &canvas + moved_tool.broadcast_mul(&(moved - &canvas)?)?
     }
-}
 
-impl Composer {
     /// The motion-layer composition (`motion_layers` = M > 0): per pixel, softmax weights over
     /// [decoded, x_K moved by 0, 1/M, ..., 1 of d_j] from `logits` [b, s, M + 2, 1, H, W]; the layer
     /// of the unmoved last frame starts at weight 0.95, as the keep map does.

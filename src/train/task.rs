@@ -237,8 +237,9 @@ impl<'a> ComposerTask<'a> {
         })
     }
 
-    /// The composed forecast of `clips` and its target, each [b, horizon, 3, s, s]; with
-    /// `true_motion` the tool layer follows the true future tip (`ToolMotion::Truth`).
+    /// The composed forecast of `clips` and its target, each [b, horizon, 3, s, s], and the last
+    /// observed frame [b, 3, s, s]; with `true_motion` the composer is given the true future tip in
+    /// place of the forecast one, so its moved layers follow the truth (`ToolMotion::Truth`).
     fn compose(
         &self,
         cache: &LatentCache,
