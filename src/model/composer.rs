@@ -506,17 +506,16 @@ mod tests {
         let decoded = Tensor::rand(0f32, 1.0, (1, 1, 3, side, side), &dev).unwrap();
         let lp = Tensor::new(&[[0.5f32, 0.5]], &dev).unwrap();
         let fp = Tensor::new(&[[[0.6f32, 0.45]]], &dev).unwrap();
-        let out = comp
-            .forward(&Frames {
-                future: &future,
-                last: &last,
-                last_frame: &last_frame,
-                decoded: &decoded,
-                future_points: &fp,
-                last_point: &lp,
-                first_step: 3,
-            })
-            .unwrap();
+        let input = Frames {
+            future: &future,
+            last: &last,
+            last_frame: &last_frame,
+            decoded: &decoded,
+            future_points: &fp,
+            last_point: &lp,
+            first_step: 3,
+        };
+        let out = comp.forward(&input).unwrap();
         assert_eq!(out.dims(), &[1, 1, 3, side, side]);
         // Near-zero logits: 0.95 of the unmoved last frame and 1 / (20 (M + 1)) of each other layer,
         // the decoded frame and the last frame moved by k / M of (0.1, -0.05) * side.
@@ -538,15 +537,6 @@ mod tests {
         cfg.decoder.composer.hard_layers = true;
         let vars = candle_nn::VarMap::new();
         let hard = seeded_composer(&cfg, &vars).unwrap();
-        let input = Frames {
-            future: &future,
-            last: &last,
-            last_frame: &last_frame,
-            decoded: &decoded,
-            future_points: &fp,
-            last_point: &lp,
-            first_step: 3,
-        };
         let out = hard.forward(&input).unwrap();
         assert_eq!(max_diff(&out.get(0).unwrap().get(0).unwrap(), &frame), 0.0);
         let grads = out.sqr().unwrap().mean_all().unwrap().backward().unwrap();

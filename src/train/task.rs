@@ -282,24 +282,9 @@ impl StageTask for ComposerTask<'_> {
     }
 
     fn validate(&self) -> anyhow::Result<Validation> {
-        let mut terms = LossTerms::default();
-        let mut psnrs = Vec::new();
-        let idx: Vec<usize> = (0..self.n_val).collect();
-        for clips in idx.chunks(8) {
+        validate::score_frames(self.n_val, self.cfg, |clips| {
             let (composed, target, _) = self.compose(&self.val_cache, &self.val_frames, clips, false)?;
-            let composed = composed.detach();
-            let (_, mut t) = objective::reconstruction_terms(&composed, &target, self.cfg)?;
-            t.scale(clips.len() as f64);
-            terms.add(&t);
-            psnrs.extend(validate::psnr(&composed, &target)?);
-        }
-        terms.scale(1.0 / self.n_val as f64);
-        Ok(Validation {
-            score: terms.total,
-            terms,
-            ade_px: None,
-            fde_px: None,
-            psnr: Some(psnrs.iter().sum::<f64>() / psnrs.len() as f64),
+            Ok((composed.detach(), target))
         })
     }
 }

@@ -107,22 +107,34 @@ pub(crate) fn validate_reconstruction(
     cfg: &TrainConfig,
 ) -> anyhow::Result<Validation> {
     let dev = model.device().clone();
-    let mut terms = LossTerms::default();
-    let mut psnrs = Vec::new();
-    let idx: Vec<usize> = (0..frames.len()).collect();
-    for clips in idx.chunks(8) {
+    score_frames(frames.len(), cfg, |clips| {
         let f = frames.frames(clips, &dev)?;
         let steps: Vec<usize> = [0usize, 4, 9, 14, 19]
             .into_iter()
             .filter(|&s| s < f.dim(1).unwrap_or(0))
             .collect();
-        let (recon, target) = objective::reconstruct(model, &f, &steps)?;
-        let (_, mut t) = objective::reconstruction_terms(&recon, &target, cfg)?;
+        Ok(objective::reconstruct(model, &f, &steps)?)
+    })
+}
+
+/// The reconstruction terms and mean PSNR of `n` validation clips, made eight at a time by `frames`
+/// (the clips' indices -> the frames made and their targets), each batch weighted by its clips.
+pub(crate) fn score_frames(
+    n: usize,
+    cfg: &TrainConfig,
+    mut frames: impl FnMut(&[usize]) -> anyhow::Result<(Tensor, Tensor)>,
+) -> anyhow::Result<Validation> {
+    let mut terms = LossTerms::default();
+    let mut psnrs = Vec::new();
+    let idx: Vec<usize> = (0..n).collect();
+    for clips in idx.chunks(8) {
+        let (made, target) = frames(clips)?;
+        let (_, mut t) = objective::reconstruction_terms(&made, &target, cfg)?;
         t.scale(clips.len() as f64);
         terms.add(&t);
-        psnrs.extend(psnr(&recon, &target)?);
+        psnrs.extend(psnr(&made, &target)?);
     }
-    terms.scale(1.0 / frames.len() as f64);
+    terms.scale(1.0 / n as f64);
     Ok(Validation {
         score: terms.total,
         terms,
