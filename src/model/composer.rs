@@ -23,6 +23,10 @@
 //!
 //! so a shaft pivoting about its port, whose pixels move by a growing fraction of the tip's
 //! displacement, can be drawn moved along its whole length (a_0 = 0 is the keep map's layer).
+//! With `warp_layers` the moved layers are drawn as one warp instead, each pixel moved by its
+//! weights' mean fraction (`warp`); `pivot_layers` = P adds P layers of x_K turned and scaled about
+//! candidate pivots so that the last tip lands on the forecast one (`pivot_turn`), which moves a
+//! shaft rigidly about its port.
 //!
 //! The maps come from a small ViT over the predicted grid, the last observed grid, the token's
 //! offsets to the last and the forecast tip and (`step_embedding`) which future step the frame is,
@@ -36,6 +40,7 @@
 
 use candle_core::{Result, Tensor};
 use candle_nn::{Module, VarBuilder};
+use rayon::prelude::*;
 
 use super::config::{ComposerConfig, DecoderConfig, EncoderConfig};
 use super::decoder::{blend_matrix, blend_patches};
@@ -91,6 +96,10 @@ pub struct Composer {
     maps: usize,
     /// `ComposerConfig::hard_layers`.
     hard_layers: bool,
+    /// `ComposerConfig::warp_layers`.
+    warp_layers: bool,
+    /// `ComposerConfig::pivot_layers`.
+    pivot_layers: usize,
 }
 
 impl Composer {
@@ -105,13 +114,22 @@ impl Composer {
         let (g, p) = (enc.grid_side(), enc.patch_size);
         let painted = p + 2 * dec.patch_overlap;
         let blend = Tensor::from_vec(blend_matrix(g, p, dec.patch_overlap), (g * p, g * painted), vb.device())?;
-        if cfg.hard_layers && cfg.motion_layers == 0 {
-            candle_core::bail!("decoder.composer: hard_layers chooses among motion_layers, which is 0");
-        }
-        if cfg.motion_layers > 0 && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
+        let layered = cfg.motion_layers + cfg.pivot_layers > 0;
+        if cfg.hard_layers && !layered {
             candle_core::bail!(
-                "decoder.composer: motion_layers needs moves_tool = true and pixel_hidden = 0 (the per-pixel \
-                 MLP corrects the two maps only)"
+                "decoder.composer: hard_layers chooses among motion_layers or pivot_layers, which are 0"
+            );
+        }
+        if cfg.warp_layers && (cfg.motion_layers == 0 || cfg.hard_layers || cfg.pivot_layers > 0) {
+            candle_core::bail!(
+                "decoder.composer: warp_layers warps by the motion_layers' weights, so it needs motion_layers > 0, \
+                 hard_layers = false and pivot_layers = 0"
+            );
+        }
+        if layered && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
+            candle_core::bail!(
+                "decoder.composer: motion_layers and pivot_layers need moves_tool = true and pixel_hidden = 0 (the \
+                 per-pixel MLP corrects the two maps only)"
             );
         }
         let maps = map_count(cfg);
@@ -152,6 +170,8 @@ impl Composer {
             motion_layers: cfg.motion_layers,
             maps,
             hard_layers: cfg.hard_layers,
+            warp_layers: cfg.warp_layers,
+            pivot_layers: cfg.pivot_layers,
         })
     }
 
@@ -219,7 +239,7 @@ impl Composer {
         let maps = self.maps;
         let patches = self.to_maps.forward(&self.norm.forward(&x)?)?; // [bs, n, maps L L]
         let mut logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
-        if self.motion_layers > 0 {
+        if self.motion_layers + self.pivot_layers > 0 {
             return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp);
         }
         let still = last_frame.unsqueeze(1)?;
@@ -271,9 +291,10 @@ impl Composer {
         &canvas + moved_tool.broadcast_mul(&(moved - &canvas)?)?
     }
 
-    /// The motion-layer composition (`motion_layers` = M > 0): per pixel, softmax weights over
-    /// [decoded, x_K moved by 0, 1/M, ..., 1 of d_j] from `logits` [b, s, M + 2, 1, H, W]; the layer
-    /// of the unmoved last frame starts at weight 0.95, as the keep map does.
+    /// The layer composition (`motion_layers` = M, `pivot_layers` = P, M + P > 0): per pixel,
+    /// softmax weights over [decoded, x_K moved by 0, 1/M, ..., 1 of d_j, x_K turned about each
+    /// candidate pivot] from `logits` [b, s, M + P + 2, 1, H, W]; the layer of the unmoved last frame
+    /// starts at weight 0.95, as the keep map does.
     fn compose_layers(
         &self,
         logits: &Tensor,
@@ -289,9 +310,9 @@ impl Composer {
             );
         };
         let m = self.motion_layers;
-        // ln(19 (M + 1)): the unmoved layer's weight is 0.95 when every other logit is 0.
+        // ln(19 (maps - 1)): the unmoved layer's weight is 0.95 when every other logit is 0.
         let offset: Vec<f32> = (0..maps)
-            .map(|k| if k == 1 { (19.0 * (m + 1) as f32).ln() } else { 0.0 })
+            .map(|k| if k == 1 { (19.0 * (maps - 1) as f32).ln() } else { 0.0 })
             .collect();
         let offset = Tensor::from_vec(offset, (1, 1, maps, 1, 1, 1), logits.device())?;
         let logits = logits.broadcast_add(&offset)?;
@@ -307,10 +328,40 @@ impl Composer {
                 .to_dtype(weights.dtype())?;
             weights = (hard + (&weights - weights.detach())?)?;
         }
+        if self.warp_layers {
+            // W_D D + (1 - W_D) x_K(x - f(x) d_j), f the moved layers' weighted mean fraction.
+            let fractions: Vec<f32> = (0..maps)
+                .map(|k| if k == 0 { 0.0 } else { (k - 1) as f32 / m as f32 })
+                .collect();
+            let fractions = Tensor::from_vec(fractions, (1, 1, maps, 1, 1, 1), logits.device())?;
+            let decoded_weight = weights.narrow(2, 0, 1)?.squeeze(2)?; // [b, s, 1, H, W]
+            let moved_weight = weights.narrow(2, 1, m + 1)?.sum(2)?;
+            let fraction = weights
+                .broadcast_mul(&fractions)?
+                .sum(2)?
+                .broadcast_div(&moved_weight.affine(1.0, 1e-6)?)?;
+            let shifts: Vec<(f64, f64)> = fut
+                .iter()
+                .zip(lastp)
+                .flat_map(|(steps, p)| steps.iter().map(move |q| displacement(q, p, w, h)))
+                .collect();
+            let warped = warp(last_frame, &fraction, &shifts)?;
+            return decoded_weight.broadcast_mul(decoded)? + moved_weight.broadcast_mul(&warped)?;
+        }
         let ch = last_frame.dim(1)?;
         let mut layers = Vec::with_capacity(b * s * maps);
+        let pivots = pivot_candidates(self.pivot_layers, w, h);
         for (i, steps) in fut.iter().enumerate() {
             let frame = last_frame.get(i)?;
+            let pixels = if pivots.is_empty() {
+                Vec::new()
+            } else {
+                frame
+                    .to_dtype(candle_core::DType::F32)?
+                    .flatten_all()?
+                    .to_vec1::<f32>()?
+            };
+            let tip = (lastp[i][0] as f64 * w as f64, lastp[i][1] as f64 * h as f64);
             for (j, q) in steps.iter().enumerate() {
                 let (dx, dy) = displacement(q, &lastp[i], w, h);
                 layers.push(decoded.get(i)?.get(j)?);
@@ -318,6 +369,14 @@ impl Composer {
                 for k in 1..=m {
                     let a = k as f64 / m as f64;
                     layers.push(translate(&frame, a * dx, a * dy)?);
+                }
+                // The turns are independent per pivot: one task each.
+                let turned: Vec<Vec<f32>> = pivots
+                    .par_iter()
+                    .map(|&pivot| pivot_turn(&pixels, (ch, h, w), pivot, tip, (tip.0 + dx, tip.1 + dy)))
+                    .collect();
+                for turned in turned {
+                    layers.push(Tensor::from_vec(turned, (ch, h, w), frame.device())?.to_dtype(frame.dtype())?);
                 }
             }
         }
@@ -328,11 +387,85 @@ impl Composer {
 
 /// Maps (or layers) the composer paints per pixel.
 fn map_count(cfg: &ComposerConfig) -> usize {
-    match (cfg.motion_layers, cfg.moves_tool) {
+    match (cfg.motion_layers + cfg.pivot_layers, cfg.moves_tool) {
         (0, true) => 2,
         (0, false) => 1,
-        (m, _) => m + 2,
+        (layers, _) => layers + 2,
     }
+}
+
+/// Radius of the circle of candidate pivots, in image sides about the centre: past the
+/// endoscope's circular field of view (radius 0.5), where the instruments' ports are.
+const PIVOT_RADIUS: f64 = 0.7;
+/// Bounds on the pivot transform's scale |z|, so a tip that passes near a candidate cannot blow the
+/// frame up or shrink it to a point.
+const PIVOT_SCALE: (f64, f64) = (0.5, 2.0);
+
+/// `count` candidate pivots in pixels of a w x h frame, evenly on the circle of `PIVOT_RADIUS`.
+fn pivot_candidates(count: usize, w: usize, h: usize) -> Vec<(f64, f64)> {
+    (0..count)
+        .map(|k| {
+            let angle = std::f64::consts::TAU * k as f64 / count as f64;
+            (
+                (0.5 + PIVOT_RADIUS * angle.cos()) * w as f64,
+                (0.5 + PIVOT_RADIUS * angle.sin()) * h as f64,
+            )
+        })
+        .collect()
+}
+
+/// `pixels` ([c, h, w], row-major) moved by the rotation and scaling about `pivot` that carries
+/// `from` onto `to` (pixel coordinates): out(x') = img(c + (x' - c) / z), z = (to - c) / (from - c)
+/// as complex numbers with |z| clamped to `PIVOT_SCALE`; bilinear, border replicated. The layer is
+/// data (the observed frame), so it needs no gradient.
+fn pivot_turn(
+    pixels: &[f32],
+    (c, h, w): (usize, usize, usize),
+    pivot: (f64, f64),
+    from: (f64, f64),
+    to: (f64, f64),
+) -> Vec<f32> {
+    let (ax, ay) = (from.0 - pivot.0, from.1 - pivot.1);
+    let (bx, by) = (to.0 - pivot.0, to.1 - pivot.1);
+    let norm = ax * ax + ay * ay;
+    // z = b / a; the map back is 1 / z = a / b. A tip on the pivot itself does not move anything.
+    let (mut zx, mut zy) = if norm > 1e-9 {
+        ((bx * ax + by * ay) / norm, (by * ax - bx * ay) / norm)
+    } else {
+        (1.0, 0.0)
+    };
+    let scale = (zx * zx + zy * zy).sqrt();
+    let clamped = scale.clamp(PIVOT_SCALE.0, PIVOT_SCALE.1);
+    if scale > 0.0 {
+        zx *= clamped / scale;
+        zy *= clamped / scale;
+    } else {
+        (zx, zy) = (clamped, 0.0);
+    }
+    let z2 = zx * zx + zy * zy;
+    let (ix, iy) = (zx / z2, -zy / z2); // 1 / z
+    let plane = h * w;
+    let mut out = vec![0f32; c * plane];
+    let at = |v: f64, n: usize| (v.floor() as i64, v - v.floor(), n as i64 - 1);
+    for y in 0..h {
+        for x in 0..w {
+            let (rx, ry) = (x as f64 - pivot.0, y as f64 - pivot.1);
+            let sx = pivot.0 + rx * ix - ry * iy;
+            let sy = pivot.1 + rx * iy + ry * ix;
+            let (x0, fx, xmax) = at(sx, w);
+            let (y0, fy, ymax) = at(sy, h);
+            let (xa, xb) = (x0.clamp(0, xmax) as usize, (x0 + 1).clamp(0, xmax) as usize);
+            let (ya, yb) = (y0.clamp(0, ymax) as usize, (y0 + 1).clamp(0, ymax) as usize);
+            let (fx, fy) = (fx as f32, fy as f32);
+            for ch in 0..c {
+                let img = &pixels[ch * plane..(ch + 1) * plane];
+                let top = img[ya * w + xa] + fx * (img[ya * w + xb] - img[ya * w + xa]);
+                let bottom = img[yb * w + xa] + fx * (img[yb * w + xb] - img[yb * w + xa]);
+                out[ch * plane + y * w + x] = top + fy * (bottom - top);
+            }
+        }
+    }
+    out
 }
 
 /// The tip displacement from `last` to `q` (normalised points) in pixels of a w x h frame.
@@ -371,6 +504,82 @@ pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
         }
     }
     out.ok_or_else(|| candle_core::Error::Msg("translate: no weight".into()))
+}
+
+/// `frames` [b, c, H, W] warped per pixel: out[i, j](y, x) = frames[i](y - f dy, x - f dx), bilinear,
+/// with f = `fraction`[i, j, 0, y, x] ([b, s, 1, H, W]) and (dx, dy) = `shifts`[i s + j], the border
+/// replicated. Differentiable with respect to `fraction` (through the bilinear weights), not
+/// `frames` (the observed frame is data).
+pub(crate) fn warp(frames: &Tensor, fraction: &Tensor, shifts: &[(f64, f64)]) -> Result<Tensor> {
+    let (b, c, h, w) = frames.dims4()?;
+    let (fb, s, one, fh, fw) = fraction.dims5()?;
+    if (fb, one, fh, fw) != (b, 1, h, w) || shifts.len() != b * s {
+        candle_core::bail!(
+            "warp: fraction {:?} and {} shifts do not fit frames {:?}",
+            fraction.dims(),
+            shifts.len(),
+            frames.dims()
+        );
+    }
+    let img = frames
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let f = fraction
+        .detach()
+        .to_dtype(candle_core::DType::F32)?
+        .flatten_all()?
+        .to_vec1::<f32>()?;
+    let plane = h * w;
+    // Per pixel: x - floor(sx) and y - floor(sy) (so the weight is that minus f d), and the four
+    // corners' values.
+    let (mut base_x, mut base_y) = (vec![0f32; b * s * plane], vec![0f32; b * s * plane]);
+    let mut corners: [Vec<f32>; 4] = std::array::from_fn(|_| vec![0f32; b * s * c * plane]);
+    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
+    for i in 0..b {
+        for j in 0..s {
+            let (dx, dy) = shifts[i * s + j];
+            let frame = i * s + j;
+            for y in 0..h {
+                for x in 0..w {
+                    let p = frame * plane + y * w + x;
+                    let (sx, sy) = (x as f64 - f[p] as f64 * dx, y as f64 - f[p] as f64 * dy);
+                    let (x0, y0) = (sx.floor(), sy.floor());
+                    base_x[p] = (x as f64 - x0) as f32;
+                    base_y[p] = (y as f64 - y0) as f32;
+                    let (x0, y0) = (x0 as i64, y0 as i64);
+                    let at = [
+                        (clamp(y0, h), clamp(x0, w)),
+                        (clamp(y0, h), clamp(x0 + 1, w)),
+                        (clamp(y0 + 1, h), clamp(x0, w)),
+                        (clamp(y0 + 1, h), clamp(x0 + 1, w)),
+                    ];
+                    for ch in 0..c {
+                        let src = (i * c + ch) * plane;
+                        let dst = (frame * c + ch) * plane + y * w + x;
+                        for (corner, &(yy, xx)) in corners.iter_mut().zip(&at) {
+                            corner[dst] = img[src + yy * w + xx];
+                        }
+                    }
+                }
+            }
+        }
+    }
+    let dev = frames.device();
+    let dims = (b, s, 1, h, w);
+    let (dxs, dys): (Vec<f32>, Vec<f32>) = shifts.iter().map(|&(dx, dy)| (dx as f32, dy as f32)).unzip();
+    let dxs = Tensor::from_vec(dxs, (b, s, 1, 1, 1), dev)?;
+    let dys = Tensor::from_vec(dys, (b, s, 1, 1, 1), dev)?;
+    let fraction = fraction.to_dtype(candle_core::DType::F32)?;
+    // wx = sx - floor(sx) = (x - floor(sx)) - f dx, differentiable in f.
+    let wx = (Tensor::from_vec(base_x, dims, dev)? - fraction.broadcast_mul(&dxs)?)?;
+    let wy = (Tensor::from_vec(base_y, dims, dev)? - fraction.broadcast_mul(&dys)?)?;
+    let [c00, c01, c10, c11] = corners.map(|v| Tensor::from_vec(v, (b, s, c, h, w), dev));
+    let (c00, c01, c10, c11) = (c00?, c01?, c10?, c11?);
+    // Bilinear: the rows' blends along x, then along y.
+    let top = (&c00 + wx.broadcast_mul(&(&c01 - &c00)?)?)?;
+    let bottom = (&c10 + wx.broadcast_mul(&(&c11 - &c10)?)?)?;
+    (&top + wy.broadcast_mul(&(bottom - &top)?)?)?.to_dtype(frames.dtype())
 }
 
 /// `img` moved by a whole `by` along `dim`: out[i] = img[clamp(i - by, 0, n - 1)], the border
@@ -486,35 +695,60 @@ mod tests {
         assert!(err < 0.02, "step 1 does not move the tool layer: {err}");
     }
 
+    /// One future frame's composer inputs for `cfg`: random grids and decoded frame, the given last
+    /// frame (random without one), the last tip and the forecast tip (normalised).
+    struct OneStep {
+        future: Tensor,
+        last: Tensor,
+        last_frame: Tensor,
+        decoded: Tensor,
+        last_tip: Tensor,
+        tip: Tensor,
+    }
+
+    impl OneStep {
+        fn new(cfg: &crate::model::ModelConfig, last_frame: Option<Tensor>, last_tip: [f32; 2], tip: [f32; 2]) -> Self {
+            let dev = Device::Cpu;
+            let (n, c2, side) = (
+                cfg.encoder.tokens_per_grid(),
+                2 * cfg.encoder.hidden_size,
+                cfg.encoder.image_size,
+            );
+            Self {
+                future: Tensor::randn(0f32, 1.0, (1, 1, n, c2), &dev).unwrap(),
+                last: Tensor::randn(0f32, 1.0, (1, n, c2), &dev).unwrap(),
+                last_frame: last_frame.unwrap_or_else(|| Tensor::rand(0f32, 1.0, (1, 3, side, side), &dev).unwrap()),
+                decoded: Tensor::rand(0f32, 1.0, (1, 1, 3, side, side), &dev).unwrap(),
+                last_tip: Tensor::new(&[last_tip], &dev).unwrap(),
+                tip: Tensor::new(&[[tip]], &dev).unwrap(),
+            }
+        }
+
+        fn frames(&self, first_step: usize) -> Frames<'_> {
+            Frames {
+                future: &self.future,
+                last: &self.last,
+                last_frame: &self.last_frame,
+                decoded: &self.decoded,
+                future_points: &self.tip,
+                last_point: &self.last_tip,
+                first_step,
+            }
+        }
+    }
+
     #[test]
     fn untrained_motion_layers_keep_the_last_frame_and_move_its_layers_by_fractions_of_the_tip() {
         use crate::model::ModelConfig;
         let mut cfg = ModelConfig::tiny();
         let m = 4;
         cfg.decoder.composer.motion_layers = m;
-        let dev = Device::Cpu;
         let vars = candle_nn::VarMap::new();
         let comp = seeded_composer(&cfg, &vars).unwrap();
-        let (n, c2, side) = (
-            cfg.encoder.tokens_per_grid(),
-            2 * cfg.encoder.hidden_size,
-            cfg.encoder.image_size,
-        );
-        let future = Tensor::randn(0f32, 1.0, (1, 1, n, c2), &dev).unwrap();
-        let last = Tensor::randn(0f32, 1.0, (1, n, c2), &dev).unwrap();
-        let last_frame = Tensor::rand(0f32, 1.0, (1, 3, side, side), &dev).unwrap();
-        let decoded = Tensor::rand(0f32, 1.0, (1, 1, 3, side, side), &dev).unwrap();
-        let lp = Tensor::new(&[[0.5f32, 0.5]], &dev).unwrap();
-        let fp = Tensor::new(&[[[0.6f32, 0.45]]], &dev).unwrap();
-        let input = Frames {
-            future: &future,
-            last: &last,
-            last_frame: &last_frame,
-            decoded: &decoded,
-            future_points: &fp,
-            last_point: &lp,
-            first_step: 3,
-        };
+        let side = cfg.encoder.image_size;
+        let step = OneStep::new(&cfg, None, [0.5, 0.5], [0.6, 0.45]);
+        let (last_frame, decoded) = (&step.last_frame, &step.decoded);
+        let input = step.frames(3);
         let out = comp.forward(&input).unwrap();
         assert_eq!(out.dims(), &[1, 1, 3, side, side]);
         // Near-zero logits: 0.95 of the unmoved last frame and 1 / (20 (M + 1)) of each other layer,
@@ -556,5 +790,198 @@ mod tests {
         let vars = candle_nn::VarMap::new();
         let err = seeded_composer(&cfg, &vars).expect_err("hard layers without motion layers were built");
         assert!(err.to_string().contains("hard_layers"), "{err}");
+    }
+
+    #[test]
+    fn warp_by_a_constant_fraction_is_the_translation_and_its_gradient_follows_the_fraction() {
+        let dev = Device::Cpu;
+        let (h, w) = (6, 7);
+        let frames = Tensor::rand(0f32, 1.0, (2, 3, h, w), &dev).unwrap();
+        let shifts = [(3.0, -2.0), (0.0, 0.0), (-1.5, 4.0), (10.0, 1.0)]; // [b = 2, s = 2]
+        let f = 0.35f32;
+        let fraction = Tensor::full(f, (2, 2, 1, h, w), &dev).unwrap();
+        let out = warp(&frames, &fraction, &shifts).unwrap();
+        assert_eq!(out.dims(), &[2, 2, 3, h, w]);
+        for (k, &(dx, dy)) in shifts.iter().enumerate() {
+            let (i, j) = (k / 2, k % 2);
+            let want = translate(&frames.get(i).unwrap(), f as f64 * dx, f as f64 * dy).unwrap();
+            let err = max_diff(&out.get(i).unwrap().get(j).unwrap(), &want);
+            assert!(err < 1e-5, "shift {k}: warp is not the translation: {err}");
+        }
+        // d out / d f against a central difference, per pixel through a fixed projection.
+        let var = candle_core::Var::from_tensor(&fraction).unwrap();
+        let proj = Tensor::rand(0f32, 1.0, (2, 2, 3, h, w), &dev).unwrap();
+        let loss = |t: &Tensor| (warp(&frames, t, &shifts).unwrap() * &proj).unwrap().sum_all().unwrap();
+        let grads = loss(var.as_tensor()).backward().unwrap();
+        let g = grads.get(var.as_tensor()).expect("no gradient for the fraction");
+        let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let eps = 1e-3f32;
+        let base = fraction.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        for at in [0usize, 17, 50, 101, 150] {
+            let bump = |by: f32| {
+                let mut v = base.clone();
+                v[at] += by;
+                let t = Tensor::from_vec(v, (2, 2, 1, h, w), &dev).unwrap();
+                loss(&t).to_scalar::<f32>().unwrap()
+            };
+            let numeric = (bump(eps) - bump(-eps)) / (2.0 * eps);
+            assert!(
+                (numeric - g[at]).abs() < 1e-2 * (1.0 + numeric.abs()),
+                "pixel {at}: gradient {} against the difference {numeric}",
+                g[at]
+            );
+        }
+        // A fraction that does not fit the frames is refused.
+        assert!(warp(&frames, &fraction.narrow(4, 0, 3).unwrap(), &shifts).is_err());
+        assert!(warp(&frames, &fraction, &shifts[..3]).is_err());
+    }
+
+    #[test]
+    fn untrained_warped_layers_keep_the_last_frame_moved_by_the_mean_fraction() {
+        use crate::model::ModelConfig;
+        let mut cfg = ModelConfig::tiny();
+        let m = 4;
+        cfg.decoder.composer.motion_layers = m;
+        cfg.decoder.composer.warp_layers = true;
+        let dev = Device::Cpu;
+        let comp = seeded_composer(&cfg, &candle_nn::VarMap::new()).unwrap();
+        let side = cfg.encoder.image_size;
+        // A smooth frame (slopes of at most 0.25 a pixel), so the head's small per-pixel departures from
+        // the mean fraction (hundredths of a pixel here) stay below the tolerance while moving by no
+        // fraction at all (a third of a pixel off) does not.
+        let wave: Vec<f32> = (0..3 * side * side)
+            .map(|i| {
+                let (c, y, x) = (i / (side * side), (i / side) % side, i % side);
+                0.5 + 0.5 * (0.3 * x as f32 + 0.2 * y as f32 + c as f32).sin()
+            })
+            .collect();
+        let last_frame = Tensor::from_vec(wave, (1, 3, side, side), &dev).unwrap();
+        let step = OneStep::new(&cfg, Some(last_frame), [0.5, 0.5], [0.6, 0.45]);
+        let (last_frame, decoded) = (&step.last_frame, &step.decoded);
+        let input = step.frames(3);
+        let out = comp.forward(&input).unwrap();
+        // Near-zero logits: the decoded layer weighs 1 / (20 (M + 1)), and the moved layers' mean
+        // fraction is (sum of k / M) / (20 (M + 1)) over their weight, the same at every pixel.
+        let rest = 1.0 / (20.0 * (m + 1) as f64);
+        let mean_fraction = (1..=m).map(|k| k as f64 / m as f64).sum::<f64>() * rest / (1.0 - rest);
+        let moved = translate(
+            &last_frame.get(0).unwrap(),
+            mean_fraction * 0.1 * side as f64,
+            -mean_fraction * 0.05 * side as f64,
+        )
+        .unwrap();
+        let want =
+            ((decoded.get(0).unwrap().get(0).unwrap() * rest).unwrap() + (moved * (1.0 - rest)).unwrap()).unwrap();
+        let err = max_diff(&out.get(0).unwrap().get(0).unwrap(), &want);
+        assert!(
+            err < 0.01,
+            "untrained warped layers are not the documented blend: {err}"
+        );
+        let unmoved = ((decoded.get(0).unwrap().get(0).unwrap() * rest).unwrap()
+            + (last_frame.get(0).unwrap() * (1.0 - rest)).unwrap())
+        .unwrap();
+        // The warp moves by a third of a pixel here, about 0.05 on this wave; the blend above is within
+        // 0.003 of the moved frame.
+        let off = max_diff(&out.get(0).unwrap().get(0).unwrap(), &unmoved);
+        assert!(off > 0.03, "the warp did not move: {off}");
+        // A warp without layers to weigh, or with the hard choice, is refused by name.
+        for (layers, hard) in [(0, false), (m, true)] {
+            cfg.decoder.composer.motion_layers = layers;
+            cfg.decoder.composer.hard_layers = hard;
+            let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a refused warp was built");
+            assert!(err.to_string().contains("warp_layers"), "{err}");
+        }
+    }
+
+    #[test]
+    fn a_pivot_turn_carries_the_tip_onto_the_forecast_and_keeps_the_pivot_fixed() {
+        let (c, h, w) = (2, 40, 48);
+        // A smooth frame, so bilinear samples are close to the function's values.
+        let value = |ch: usize, x: f64, y: f64| (0.5 + 0.4 * (0.21 * x - 0.13 * y + ch as f64).sin()) as f32;
+        let pixels: Vec<f32> = (0..c * h * w)
+            .map(|i| value(i / (h * w), (i % w) as f64, ((i / w) % h) as f64))
+            .collect();
+        // Unmoved tip: the identity, for any pivot.
+        let same = pivot_turn(&pixels, (c, h, w), (-10.0, 60.0), (20.0, 15.0), (20.0, 15.0));
+        assert!(same.iter().zip(&pixels).all(|(a, b)| (a - b).abs() < 1e-5));
+        // A turn of 30 degrees about (24, 60) (below the frame), the tip at (24, 20): what lay at
+        // the tip now lies at the turned tip, and a point halfway down the shaft has turned with it.
+        let pivot = (24.0, 60.0);
+        let from = (24.0, 20.0);
+        let (sin, cos) = 30f64.to_radians().sin_cos();
+        let turn = |(x, y): (f64, f64)| {
+            let (rx, ry) = (x - pivot.0, y - pivot.1);
+            (pivot.0 + rx * cos - ry * sin, pivot.1 + rx * sin + ry * cos)
+        };
+        let to = turn(from);
+        let out = pivot_turn(&pixels, (c, h, w), pivot, from, to);
+        let mid = (24.0, 34.0);
+        for point in [from, mid] {
+            let (x, y) = turn(point);
+            let (px, py) = (x.round() as usize, y.round() as usize);
+            for ch in 0..c {
+                // The output pixel at the turned point's nearest grid position shows what lay at its
+                // preimage (a grid position within half a pixel of the point).
+                let back = {
+                    let (rx, ry) = (px as f64 - pivot.0, py as f64 - pivot.1);
+                    (pivot.0 + rx * cos + ry * sin, pivot.1 - rx * sin + ry * cos)
+                };
+                let got = out[ch * h * w + py * w + px];
+                let want = value(ch, back.0, back.1);
+                assert!(
+                    (got - want).abs() < 0.03,
+                    "{point:?} channel {ch}: {got} against {want}"
+                );
+            }
+        }
+        // A scaling past the bounds is clamped: a tip moved ten times as far from the pivot moves
+        // as if twice as far.
+        let far = pivot_turn(&pixels, (c, h, w), pivot, from, (24.0, 60.0 - 400.0));
+        let twice = pivot_turn(&pixels, (c, h, w), pivot, from, (24.0, 60.0 - 80.0));
+        assert!(far.iter().zip(&twice).all(|(a, b)| (a - b).abs() < 1e-5));
+        // The candidates lie on the circle of radius 0.7 sides, the first to the right of centre.
+        let pivots = pivot_candidates(4, 100, 100);
+        assert_eq!(pivots.len(), 4);
+        assert!((pivots[0].0 - 120.0).abs() < 1e-9 && (pivots[0].1 - 50.0).abs() < 1e-9);
+        assert!((pivots[1].0 - 50.0).abs() < 1e-9 && (pivots[1].1 - 120.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn untrained_pivot_layers_keep_the_last_frame_and_blend_in_the_turned_frames() {
+        use crate::model::ModelConfig;
+        let mut cfg = ModelConfig::tiny();
+        let p = 3;
+        cfg.decoder.composer.pivot_layers = p;
+        let dev = Device::Cpu;
+        let comp = seeded_composer(&cfg, &candle_nn::VarMap::new()).unwrap();
+        let side = cfg.encoder.image_size;
+        let step = OneStep::new(&cfg, None, [0.5, 0.4], [0.58, 0.45]);
+        let (last_frame, decoded) = (&step.last_frame, &step.decoded);
+        let input = step.frames(0);
+        let out = comp.forward(&input).unwrap();
+        // 0.95 of the unmoved frame and 1 / (20 (P + 1)) of the decoded frame and of each turned one.
+        let rest = 1.0 / (20.0 * (p + 1) as f64);
+        let frame = last_frame.get(0).unwrap();
+        let pixels = frame.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let s = side as f64;
+        let mut want = ((&frame * 0.95).unwrap() + (decoded.get(0).unwrap().get(0).unwrap() * rest).unwrap()).unwrap();
+        for pivot in pivot_candidates(p, side, side) {
+            let turned = pivot_turn(
+                &pixels,
+                (3, side, side),
+                pivot,
+                (0.5 * s, 0.4 * s),
+                (0.58 * s, 0.45 * s),
+            );
+            let turned = Tensor::from_vec(turned, (3, side, side), &dev).unwrap();
+            want = (want + (turned * rest).unwrap()).unwrap();
+        }
+        let err = max_diff(&out.get(0).unwrap().get(0).unwrap(), &want);
+        assert!(err < 0.01, "untrained pivot layers are not the documented blend: {err}");
+        // They cannot be warped (the warp weighs translation fractions).
+        cfg.decoder.composer.motion_layers = 2;
+        cfg.decoder.composer.warp_layers = true;
+        let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a warp of pivot layers was built");
+        assert!(err.to_string().contains("pivot_layers"), "{err}");
     }
 }

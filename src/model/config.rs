@@ -293,6 +293,22 @@ pub struct ComposerConfig {
     /// A blend of shifted copies draws an uncertain instrument as a faded ghost spread over the
     /// places it may be; the hard choice draws it once, opaque, where the forecast tip puts it.
     pub hard_layers: bool,
+    /// With `motion_layers`: the moved layers are drawn as one warp of the last frame, each pixel
+    /// moved by the mean of its layers' fractions a_k weighted by their softmax weights, instead of
+    /// the weighted sum of the shifted copies. Where the weights spread over several fractions the
+    /// sum draws the instrument as overlapping ghosts; the warp draws it once, sharp, at the mean
+    /// displacement (a smooth flow field, as flow-based video predictors use). The decoded layer's
+    /// weight is kept as it is. Refused with `hard_layers`, which draws one layer already.
+    pub warp_layers: bool,
+    /// Pivot layers (beyond `motion_layers`, with which they may be combined): P more layers, each
+    /// the last frame moved by the rotation and scaling about a candidate pivot c_k that carries the
+    /// last tip onto the forecast one, x' = c_k + z_k (x - c_k) with z_k = (p_hat - c_k) / (p_K - c_k)
+    /// as complex numbers. An instrument pivots about its entry port, so the candidate nearest its
+    /// port moves its whole shaft rigidly, where a translation by a fraction of the tip's
+    /// displacement bends it; every candidate carries the tip exactly. The P candidates lie evenly
+    /// on a circle of 0.7 image sides' radius about the centre, outside the endoscope's field of
+    /// view. 0 (the default) adds none. Not with `warp_layers`.
+    pub pivot_layers: usize,
 }
 
 impl Default for ComposerConfig {
@@ -307,6 +323,8 @@ impl Default for ComposerConfig {
             step_embedding: true,
             motion_layers: 0,
             hard_layers: false,
+            warp_layers: false,
+            pivot_layers: 0,
         }
     }
 }
