@@ -288,8 +288,9 @@ pub struct ComposerConfig {
     /// about its port moves by a fraction of the tip's displacement that grows along the shaft, which
     /// one translation by d_j cannot draw; the fractions can. 0 (the default) keeps the two maps.
     pub motion_layers: usize,
-    /// With `motion_layers`: each pixel takes its one most likely layer (the softmax's arg max)
-    /// instead of the softmax blend, and training passes the blend's gradient straight through.
+    /// With `motion_layers` or `pivot_layers`: each pixel takes its one most likely layer (the
+    /// softmax's arg max) instead of the softmax blend, and training passes the blend's gradient
+    /// straight through.
     /// A blend of shifted copies draws an uncertain instrument as a faded ghost spread over the
     /// places it may be; the hard choice draws it once, opaque, where the forecast tip puts it.
     pub hard_layers: bool,
