@@ -446,21 +446,16 @@ fn pivot_turn(
     let (ix, iy) = (zx / z2, -zy / z2); // 1 / z
     let plane = h * w;
     let mut out = vec![0f32; c * plane];
-    let at = |v: f64, n: usize| (v.floor() as i64, v - v.floor(), n as i64 - 1);
     for y in 0..h {
         for x in 0..w {
             let (rx, ry) = (x as f64 - pivot.0, y as f64 - pivot.1);
-            let sx = pivot.0 + rx * ix - ry * iy;
-            let sy = pivot.1 + rx * iy + ry * ix;
-            let (x0, fx, xmax) = at(sx, w);
-            let (y0, fy, ymax) = at(sy, h);
-            let (xa, xb) = (x0.clamp(0, xmax) as usize, (x0 + 1).clamp(0, xmax) as usize);
-            let (ya, yb) = (y0.clamp(0, ymax) as usize, (y0 + 1).clamp(0, ymax) as usize);
-            let (fx, fy) = (fx as f32, fy as f32);
+            let at = BilinearTap::new(pivot.0 + rx * ix - ry * iy, pivot.1 + rx * iy + ry * ix, w, h);
+            let [tl, tr, bl, br] = at.corners;
+            let (fx, fy) = ((at.x - at.x0) as f32, (at.y - at.y0) as f32);
             for ch in 0..c {
                 let img = &pixels[ch * plane..(ch + 1) * plane];
-                let top = img[ya * w + xa] + fx * (img[ya * w + xb] - img[ya * w + xa]);
-                let bottom = img[yb * w + xa] + fx * (img[yb * w + xb] - img[yb * w + xa]);
+                let top = img[tl] + fx * (img[tr] - img[tl]);
+                let bottom = img[bl] + fx * (img[br] - img[bl]);
                 out[ch * plane + y * w + x] = top + fy * (bottom - top);
             }
         }
@@ -506,6 +501,33 @@ pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
     out.ok_or_else(|| candle_core::Error::Msg("translate: no weight".into()))
 }
 
+/// Where a bilinear sample at (x, y) of a w x h plane reads, the border replicated: the flat
+/// indices of its four corners (top left, top right, bottom left, bottom right) and the sample's
+/// floor (x0, y0), so its weights are x - x0 and y - y0 (`warp` and `pivot_turn`).
+struct BilinearTap {
+    corners: [usize; 4],
+    x: f64,
+    y: f64,
+    x0: f64,
+    y0: f64,
+}
+
+impl BilinearTap {
+    fn new(x: f64, y: f64, w: usize, h: usize) -> Self {
+        let (x0, y0) = (x.floor(), y.floor());
+        let clamp = |v: f64, n: usize| (v.max(0.0) as usize).min(n - 1);
+        let (xa, xb) = (clamp(x0, w), clamp(x0 + 1.0, w));
+        let (ya, yb) = (clamp(y0, h), clamp(y0 + 1.0, h));
+        Self {
+            corners: [ya * w + xa, ya * w + xb, yb * w + xa, yb * w + xb],
+            x,
+            y,
+            x0,
+            y0,
+        }
+    }
+}
+
 /// `frames` [b, c, H, W] warped per pixel: out[i, j](y, x) = frames[i](y - f dy, x - f dx), bilinear,
 /// with f = `fraction`[i, j, 0, y, x] ([b, s, 1, H, W]) and (dx, dy) = `shifts`[i s + j], the border
 /// replicated. Differentiable with respect to `fraction` (through the bilinear weights), not
@@ -535,7 +557,6 @@ pub(crate) fn warp(frames: &Tensor, fraction: &Tensor, shifts: &[(f64, f64)]) ->
     // corners' values.
     let (mut base_x, mut base_y) = (vec![0f32; b * s * plane], vec![0f32; b * s * plane]);
     let mut corners: [Vec<f32>; 4] = std::array::from_fn(|_| vec![0f32; b * s * c * plane]);
-    let clamp = |v: i64, n: usize| v.clamp(0, n as i64 - 1) as usize;
     for i in 0..b {
         for j in 0..s {
             let (dx, dy) = shifts[i * s + j];
@@ -543,22 +564,14 @@ pub(crate) fn warp(frames: &Tensor, fraction: &Tensor, shifts: &[(f64, f64)]) ->
             for y in 0..h {
                 for x in 0..w {
                     let p = frame * plane + y * w + x;
-                    let (sx, sy) = (x as f64 - f[p] as f64 * dx, y as f64 - f[p] as f64 * dy);
-                    let (x0, y0) = (sx.floor(), sy.floor());
-                    base_x[p] = (x as f64 - x0) as f32;
-                    base_y[p] = (y as f64 - y0) as f32;
-                    let (x0, y0) = (x0 as i64, y0 as i64);
-                    let at = [
-                        (clamp(y0, h), clamp(x0, w)),
-                        (clamp(y0, h), clamp(x0 + 1, w)),
-                        (clamp(y0 + 1, h), clamp(x0, w)),
-                        (clamp(y0 + 1, h), clamp(x0 + 1, w)),
-                    ];
+                    let at = BilinearTap::new(x as f64 - f[p] as f64 * dx, y as f64 - f[p] as f64 * dy, w, h);
+                    base_x[p] = (x as f64 - at.x0) as f32;
+                    base_y[p] = (y as f64 - at.y0) as f32;
                     for ch in 0..c {
                         let src = (i * c + ch) * plane;
                         let dst = (frame * c + ch) * plane + y * w + x;
-                        for (corner, &(yy, xx)) in corners.iter_mut().zip(&at) {
-                            corner[dst] = img[src + yy * w + xx];
+                        for (corner, &at) in corners.iter_mut().zip(&at.corners) {
+                            corner[dst] = img[src + at];
                         }
                     }
                 }
