@@ -23,6 +23,24 @@ fn load(dir: &Path) -> anyhow::Result<WorldModel> {
     WorldModel::load(dir, None, &Device::Cpu)
 }
 
+/// `src` converted with `opts` into a fresh directory `name` under the tests' scratch directory.
+fn converted(src: &Path, name: &str, opts: &ConvertOptions) -> PathBuf {
+    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join(name);
+    std::fs::remove_dir_all(&dst).ok();
+    surgwam::model::weights::convert_bundle(src, &dst, opts).unwrap();
+    dst
+}
+
+/// Five random frames and a tip moving right and up: (frames [1, 5, 3, 128, 128], points [1, 5, 2]).
+fn example_inputs() -> (candle_core::Tensor, candle_core::Tensor) {
+    let points: Vec<f32> = (0..5)
+        .flat_map(|t| [0.3 + 0.02 * t as f32, 0.6 - 0.01 * t as f32])
+        .collect();
+    let points = candle_core::Tensor::from_vec(points, (1, 5, 2), &Device::Cpu).unwrap();
+    let frames = candle_core::Tensor::rand(0f32, 1.0, (1, 5, 3, 128, 128), &Device::Cpu).unwrap();
+    (frames, points)
+}
+
 #[test]
 fn a_flipped_bit_an_unlisted_file_or_a_missing_file_is_refused() {
     let dir = random_bundle("bundle-checksums");
@@ -125,10 +143,8 @@ fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() 
     std::fs::remove_dir_all(&dst).ok();
     let bank = bank();
     let opts = ConvertOptions {
-        dtype: candle_core::DType::F32,
-        widen_traj_head: false,
         prior: Some(&bank),
-        tip_action: false,
+        ..ConvertOptions::default()
     };
     surgwam::model::weights::convert_bundle(&dir, &dst, &opts).unwrap();
     let model = load(&dst).unwrap();
@@ -181,24 +197,16 @@ fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() 
 #[test]
 fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
     let dir = random_bundle("bundle-tip-src");
-    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-tip-dst");
-    std::fs::remove_dir_all(&dst).ok();
     let opts = ConvertOptions {
-        dtype: candle_core::DType::F32,
-        widen_traj_head: false,
-        prior: None,
         tip_action: true,
+        ..ConvertOptions::default()
     };
-    surgwam::model::weights::convert_bundle(&dir, &dst, &opts).unwrap();
+    let dst = converted(&dir, "bundle-tip-dst", &opts);
     let text = std::fs::read_to_string(dst.join(bundle::CONFIG)).unwrap();
     assert!(text.contains("visual_head_action = \"tip\""), "{text}");
     let (src, tip) = (load(&dir).unwrap(), load(&dst).unwrap());
     assert!(tip.verified.is_some());
-    let points: Vec<f32> = (0..5)
-        .flat_map(|t| [0.3 + 0.02 * t as f32, 0.6 - 0.01 * t as f32])
-        .collect();
-    let points = candle_core::Tensor::from_vec(points, (1, 5, 2), &Device::Cpu).unwrap();
-    let frames = candle_core::Tensor::rand(0f32, 1.0, (1, 5, 3, 128, 128), &Device::Cpu).unwrap();
+    let (frames, points) = example_inputs();
     let a = src.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
     let b = tip.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
     let max_abs = |x: &candle_core::Tensor, y: &candle_core::Tensor| -> f32 {
@@ -223,4 +231,50 @@ fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
     let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-tip-again");
     let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
     assert!(format!("{err:#}").contains("already reads the tip"), "{err:#}");
+}
+
+#[test]
+fn a_bundle_given_a_depth_embedding_forecasts_the_same_until_trained() {
+    let dir = random_bundle("bundle-depth-src");
+    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 3, &Device::Cpu).unwrap();
+    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    let opts = ConvertOptions {
+        depth_embedding: true,
+        ..ConvertOptions::default()
+    };
+    let dst = converted(&dir, "bundle-depth-dst", &opts);
+    let text = std::fs::read_to_string(dst.join(bundle::CONFIG)).unwrap();
+    assert!(text.contains("depth_embedding = true"), "{text}");
+    for (file, chunks) in [
+        ("predictor_chunked.safetensors", 5),
+        ("predictor_oneshot.safetensors", 1),
+    ] {
+        let t = candle_core::safetensors::load(dst.join(file), &Device::Cpu).unwrap();
+        assert_eq!(
+            t["depth_embed"].dims(),
+            [chunks, ModelConfig::tiny().predictor.hidden_size],
+            "{file}"
+        );
+    }
+    let (src, deep) = (load(&dir).unwrap(), load(&dst).unwrap());
+    assert!(deep.verified.is_some());
+    let (frames, points) = example_inputs();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        let a = src.forecast(&frames, &points, mode, 15, false).unwrap();
+        let b = deep.forecast(&frames, &points, mode, 15, false).unwrap();
+        let gap: f32 = a
+            .points()
+            .sub(b.points())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert_eq!(gap, 0.0, "{mode:?}");
+    }
+    let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-depth-again");
+    let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
+    assert!(format!("{err:#}").contains("already have a depth embedding"), "{err:#}");
 }

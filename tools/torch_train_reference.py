@@ -19,6 +19,7 @@ candle_step.safetensors: the updated weights).
 
     python tools/torch_train_reference.py --dir DIR --check                 # parity of one step
     python tools/torch_train_reference.py --dir DIR --check --bench --runs 5 --threads 1 --json OUT
+    python tools/torch_train_reference.py --dir DIR --check --serve --threads 1 --json OUT  # surgwam bench's
     python tools/torch_train_reference.py --dir DIR --write-fixture tests/fixtures/bench_train
 
 --check compares every loss term and the gradient norm (relative error), and every updated weight
@@ -380,6 +381,13 @@ def main():
     ap.add_argument("--check", action="store_true", help="compare the first step with candle's")
     ap.add_argument("--write-fixture", type=Path, metavar="DIR", help="write the tests/bench_train.rs fixture")
     ap.add_argument("--bench", action="store_true", help="time --runs further steps (after the first)")
+    ap.add_argument(
+        "--serve",
+        action="store_true",
+        help="after the check, print 'ready' and time one step per 'step' line read from stdin "
+        "(answering each with a JSON line of its phases) until 'done' or the end of input: "
+        "how `surgwam bench` alternates the two sides' steps",
+    )
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--json", type=Path, help="also write the JSON report here")
@@ -396,13 +404,29 @@ def main():
     ok = report.get("parity", {}).get("ok", True)
     if not ok:
         print("training step parity FAILED: nothing timed", file=sys.stderr)
-    elif a.bench:
+    elif a.bench or a.serve:
         phases, steps = [[], [], [], []], []
-        for _ in range(max(a.runs, 1)):
+
+        def timed():
             _, _, ph = step.step()  # the first step's draws again: the same work
             steps.append(sum(ph))
             for slot, t in zip(phases, ph):
                 slot.append(t)
+            return ph
+
+        if a.serve:
+            print("ready", flush=True)
+            for line in sys.stdin:
+                if line.strip() == "done":
+                    break
+                if line.strip() != "step":
+                    print(f"unknown command {line.strip()!r}", file=sys.stderr)
+                    return 2
+                ph = timed()
+                print(json.dumps({"step_s": sum(ph), "phases_s": ph}), flush=True)
+        else:
+            for _ in range(max(a.runs, 1)):
+                timed()
         report["bench"] = {
             "torch_version": torch.__version__,
             "threads": torch.get_num_threads(),
@@ -415,7 +439,8 @@ def main():
             "peak_rss_mb": peak_rss_mb(),
         }
     text = json.dumps(report, indent=1)
-    print(text)
+    if not a.serve:  # in serve mode stdout is the protocol; the report goes to --json
+        print(text)
     if a.json:
         a.json.write_text(text + "\n")
     return 0 if ok else 1

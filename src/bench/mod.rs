@@ -366,7 +366,7 @@ pub(crate) fn table(r: &Value) -> String {
         }
     }
     let mut line = |name: &str, c: &Value, t: &Value, q: &Value| {
-        if !c.is_null() || !t.is_null() {
+        if !c.is_null() || !t.is_null() || !q.is_null() {
             out.push_str(&format!("{name:<44} {:>12} {:>12} {:>14}\n", f(c), f(t), f(q)));
         }
     };
@@ -389,6 +389,9 @@ pub(crate) fn table(r: &Value) -> String {
                 };
                 line(name, c, t, ratio);
             }
+            // The two sides' steps alternate; each candle step over the PyTorch step beside it.
+            let paired = &r["torch_train"]["paired_step_ratio_median"];
+            line("  train: median of the paired step ratios", &NONE, &NONE, paired);
             continue;
         }
         if label != "serve" {

@@ -370,8 +370,11 @@ pub(crate) struct Peer<'a> {
 }
 
 /// The bench item: the first step (warm-up, and the one PyTorch must reproduce), then `runs` timed
-/// steps; per phase the median. With a peer, PyTorch runs the same first step, checks it against
-/// candle's (failing the bench when it disagrees), then times its own steps.
+/// steps; per phase the median. With a peer, PyTorch runs the same first step and checks it against
+/// candle's (failing the bench when it disagrees, before anything is timed); then the two sides'
+/// timed steps alternate, one of each in turn (candle, PyTorch, PyTorch, candle, ...), so that a
+/// change in the machine's load during the run falls on both sides alike instead of on whichever
+/// ran second.
 pub(crate) fn bench(
     cfg: &ModelConfig,
     seed: u64,
@@ -389,14 +392,35 @@ pub(crate) fn bench(
     let mut opt = s.optimiser()?;
     let mut rng = s.rng();
     let (draws, first) = first_step(&s, &mut opt, &mut rng)?;
-    if peer.is_some() {
-        export_step(&dir, &s, &draws, &first, &opt)?;
-    }
+    let mut session = match &peer {
+        Some(p) => {
+            export_step(&dir, &s, &draws, &first, &opt)?;
+            let started = PeerSession::start(p, &dir);
+            if started.is_err() {
+                std::fs::remove_dir_all(&dir).ok();
+            }
+            Some(started?)
+        }
+        None => None,
+    };
     let mut phases = [Vec::new(), Vec::new(), Vec::new(), Vec::new()];
     let mut steps = Vec::new();
-    for _ in 0..runs.max(1) {
+    let mut paired = Vec::new();
+    for i in 0..runs.max(1) {
+        let candle_first = i % 4 == 0 || i % 4 == 3;
+        let mut torch_step = None;
+        if let (Some(p), false) = (session.as_mut(), candle_first) {
+            torch_step = Some(p.step()?);
+        }
         let out = step(&s, &mut opt, &mut rng)?;
-        steps.push(out.phases.iter().sum::<f64>());
+        if let (Some(p), true) = (session.as_mut(), candle_first) {
+            torch_step = Some(p.step()?);
+        }
+        let total = out.phases.iter().sum::<f64>();
+        if let Some(t) = torch_step {
+            paired.push(total / t);
+        }
+        steps.push(total);
         for (slot, t) in phases.iter_mut().zip(out.phases) {
             slot.push(t);
         }
@@ -412,13 +436,67 @@ pub(crate) fn bench(
         "trainable_parameters": s.vars.all_vars().iter().map(|v| v.elem_count()).sum::<usize>(),
         "peak_rss_mb": super::peak::peak_rss_mb(),
     });
-    if let Some(p) = peer {
-        let t = run_peer(&p, &dir, runs);
+    if let Some(p) = session {
+        let t = p.finish();
         std::fs::remove_dir_all(&dir).ok();
-        let t = t?;
-        let parity = &t["parity"];
-        if parity["ok"].as_bool() != Some(true) {
-            anyhow::bail!(
+        let mut t = t?;
+        t["paired_step_ratios"] = json!(paired);
+        t["paired_step_ratio_median"] = json!(median(&paired));
+        v["torch"] = t;
+    }
+    Ok(v)
+}
+
+/// The PyTorch peer as a child process in `--serve` mode: it takes the exported first step, checks
+/// it, and then times one step per `step` line it reads, answering each with that step's phases.
+struct PeerSession {
+    child: std::process::Child,
+    to: std::process::ChildStdin,
+    from: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+    report: PathBuf,
+}
+
+impl PeerSession {
+    /// Starts the peer and waits for its parity check: an error (the peer's own words) when the
+    /// check fails or the peer does not start.
+    fn start(p: &Peer, dir: &Path) -> anyhow::Result<Self> {
+        use std::io::BufRead;
+        use std::process::Stdio;
+        let report = dir.join("torch_train.json");
+        eprintln!(
+            "running {} {} --dir {} --check --serve ...",
+            p.python.display(),
+            p.script.display(),
+            dir.display()
+        );
+        let mut child = Command::new(p.python)
+            .arg(p.script)
+            .arg("--dir")
+            .arg(dir)
+            .arg("--check")
+            .arg("--serve")
+            .args(["--threads", &p.threads.to_string()])
+            .arg("--json")
+            .arg(&report)
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot run {}", p.python.display()))?;
+        let to = child.stdin.take().context("the peer's stdin")?;
+        let mut from = std::io::BufReader::new(child.stdout.take().context("the peer's stdout")?).lines();
+        let first = from.next().transpose()?;
+        if first.as_deref() == Some("ready") {
+            return Ok(Self {
+                child,
+                to,
+                from,
+                report,
+            });
+        }
+        let status = child.wait()?;
+        let parity = read_report(&report, p, status).map(|t| t["parity"].clone());
+        match parity {
+            Ok(parity) if parity["ok"].as_bool() == Some(false) => anyhow::bail!(
                 "the PyTorch training step disagrees with candle's beyond {TOL} relative: loss terms \
                  and gradient norm {}, updated weights {}, first moments {}, missing {}; nothing \
                  timed. Per term: {}",
@@ -427,34 +505,42 @@ pub(crate) fn bench(
                 parity["max_rel_moments"],
                 parity["missing"],
                 parity["terms"]
-            );
+            ),
+            Ok(_) => anyhow::bail!("the PyTorch peer stopped before timing (exit {status}, said {first:?})"),
+            Err(e) => Err(e),
         }
-        v["torch"] = t;
     }
-    Ok(v)
+
+    /// One timed PyTorch step; its whole time in seconds.
+    fn step(&mut self) -> anyhow::Result<f64> {
+        use std::io::Write;
+        writeln!(self.to, "step")?;
+        self.to.flush()?;
+        let line = self
+            .from
+            .next()
+            .transpose()?
+            .context("the PyTorch peer stopped mid-run")?;
+        let v: Value = serde_json::from_str(&line).with_context(|| format!("the PyTorch peer said {line:?}"))?;
+        v["step_s"]
+            .as_f64()
+            .with_context(|| format!("the PyTorch peer said {line:?}"))
+    }
+
+    /// Ends the peer and returns its report (parity, and the medians of the steps it timed).
+    fn finish(mut self) -> anyhow::Result<Value> {
+        use std::io::Write;
+        writeln!(self.to, "done")?;
+        drop(self.to);
+        let status = self.child.wait()?;
+        let report = std::fs::read_to_string(&self.report)
+            .with_context(|| format!("the PyTorch peer wrote no report (exit {status})"))?;
+        Ok(serde_json::from_str(&report)?)
+    }
 }
 
-fn run_peer(p: &Peer, dir: &Path, runs: usize) -> anyhow::Result<Value> {
-    let report: PathBuf = dir.join("torch_train.json");
-    eprintln!(
-        "running {} {} --dir {} --bench ...",
-        p.python.display(),
-        p.script.display(),
-        dir.display()
-    );
-    let status = Command::new(p.python)
-        .arg(p.script)
-        .arg("--dir")
-        .arg(dir)
-        .arg("--check")
-        .arg("--bench")
-        .args(["--runs", &runs.to_string(), "--threads", &p.threads.to_string()])
-        .arg("--json")
-        .arg(&report)
-        .stdout(std::process::Stdio::null())
-        .status()
-        .with_context(|| format!("cannot run {}", p.python.display()))?;
-    let text = std::fs::read_to_string(&report).with_context(|| {
+fn read_report(report: &Path, p: &Peer, status: std::process::ExitStatus) -> anyhow::Result<Value> {
+    let text = std::fs::read_to_string(report).with_context(|| {
         format!(
             "{} {} wrote no report (exit {status})",
             p.python.display(),

@@ -149,6 +149,16 @@ pub struct PredictorConfig {
     /// the head's point features are read from. The first chunk, and one-shot, are the same under both.
     #[serde(default)]
     pub(crate) traj_residual_base: TrajBase,
+    /// Whether the predictor is told how deep in a chunked rollout a forward is (an option beyond
+    /// the paper). `false` (the paper, and what bundles made before this field existed hold): every
+    /// chunk runs the same function of its window, so from the third chunk on, when the window holds
+    /// only fed-back predictions, the model cannot tell them from observed states. `true`: a learned
+    /// vector per chunk (`depth_embed`, [horizon / steps per forward, hidden]) is added to every
+    /// token of the fused input, so the model can learn how far to trust a window of its own
+    /// predictions. `surgwam convert --depth-embedding` adds it as zeros (the same forecast until
+    /// trained). One-shot prediction has one chunk, so it gets one constant vector.
+    #[serde(default)]
+    pub(crate) depth_embedding: bool,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -477,6 +487,7 @@ impl ModelConfig {
                 visual_head_action: VisualAction::None,
                 visual_residual_base: VisualBase::Latest,
                 traj_residual_base: TrajBase::Chained,
+                depth_embedding: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,
@@ -535,6 +546,7 @@ impl ModelConfig {
                 visual_head_action: VisualAction::None,
                 visual_residual_base: VisualBase::Latest,
                 traj_residual_base: TrajBase::Chained,
+                depth_embedding: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 layer_norm_eps: 1e-6,

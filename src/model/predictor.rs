@@ -107,6 +107,8 @@ pub struct Predictor {
     phi_traj: Mlp,
     /// [history, hidden]: which history step a token belongs to.
     time_embed: Tensor,
+    /// `depth_embedding`: [chunks of a rollout, hidden], which chunk of the rollout a forward is.
+    depth_embed: Option<Tensor>,
     /// [tokens, hidden]: where on the grid a token sits.
     space_embed: Tensor,
     blocks: Vec<TemporalSpatialBlock>,
@@ -168,6 +170,14 @@ impl Predictor {
             phi_final: Linear::new(de, d, true, vb.pp("phi_final"))?,
             phi_traj: Mlp::new(4, cfg.traj_embed_hidden, d, vb.pp("phi_traj"))?,
             time_embed: embedding_param(&[rollout.history, d], "time_embed", &vb)?,
+            depth_embed: match cfg.depth_embedding {
+                false => None,
+                true => Some(embedding_param(
+                    &[rollout.horizon.div_ceil(steps), d],
+                    DEPTH_EMBED,
+                    &vb,
+                )?),
+            },
             space_embed: embedding_param(&[n, d], "space_embed", &vb)?,
             blocks: (0..cfg.num_layers)
                 .map(|i| TemporalSpatialBlock::new(cfg, vb.pp("blocks").pp(i)))
@@ -326,7 +336,7 @@ impl Predictor {
             }
             None => None,
         };
-        self.forward_with_prior(window, prior.as_ref(), points_base.as_ref(), anchor)
+        self.forward_with_prior(window, first, prior.as_ref(), points_base.as_ref(), anchor)
     }
 
     /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
@@ -337,6 +347,7 @@ impl Predictor {
     fn forward_with_prior(
         &self,
         window: &LatentState,
+        first: usize,
         prior: Option<&Tensor>,
         points_base: Option<&Tensor>,
         anchor: Option<&Tensor>,
@@ -358,7 +369,20 @@ impl Predictor {
             .forward(&window.mid)?
             .add(&self.phi_final.forward(&window.last)?)?;
         let x = broadcast_add(&x, &traj)?;
-        let x = broadcast_add(&x, &self.time_embed.unsqueeze(1)?)?;
+        // The chunk's depth embedding joins the time embedding, so it costs no full-size pass.
+        let time = match &self.depth_embed {
+            None => self.time_embed.clone(),
+            Some(depth) => {
+                let (chunks, chunk) = (depth.dim(0)?, first / steps);
+                if chunk >= chunks {
+                    candle_core::bail!(
+                        "the depth embedding covers {chunks} chunks of {steps} steps; a forward {first} steps in was asked"
+                    );
+                }
+                self.time_embed.broadcast_add(&depth.narrow(0, chunk, 1)?)?
+            }
+        };
+        let x = broadcast_add(&x, &time.unsqueeze(1)?)?;
         let x = broadcast_add(&x, &self.space_embed)?;
         let mut x = x;
         for block in &self.blocks {
@@ -438,6 +462,9 @@ pub(crate) const TIP_FEATURES: usize = 5;
 
 /// The variables of the visual head's tip layer (`visual_head_action = "tip"`).
 pub(crate) const VISUAL_ACTION: [&str; 2] = ["visual_head.action.weight", "visual_head.action.bias"];
+
+/// The `depth_embedding` parameter's name in a predictor's weights file.
+pub(crate) const DEPTH_EMBED: &str = "depth_embed";
 
 /// Centres of a side x side token grid, row-major, as (x, y) in [0, 1]: [side * side, 2]. Frames
 /// are resized to the model's square without a crop, so normalised points map onto them directly.
@@ -842,6 +869,50 @@ mod tests {
             .unwrap();
         drop(data);
         assert!(diff(&pool.forward(&tokens).unwrap(), &mean) > 1e-3);
+    }
+
+    /// `depth_embedding`: the embedding's row for a chunk changes that chunk's forward alone (here
+    /// only row 2 is not zero, so chunks 1, 2, 4 and 5 forecast what the predictor without it does),
+    /// a forward past the rollout's chunks is refused, and the row gets a gradient.
+    #[test]
+    fn a_depth_embedding_changes_only_its_own_chunk() {
+        let (plain, mut deep, history, _) = predictor_pair(|cfg| cfg.predictor.depth_embedding = true);
+        let d = plain.time_embed.dim(1).unwrap();
+        let row = Tensor::randn(0f32, 1.0, (1, d), &Device::Cpu).unwrap();
+        let zeros = Tensor::zeros((2, d), candle_core::DType::F32, &Device::Cpu).unwrap();
+        let table = candle_core::Var::from_tensor(&Tensor::cat(&[&zeros, &row, &zeros], 0).unwrap()).unwrap();
+        assert_eq!(deep.depth_embed.as_ref().unwrap().dims(), [5, d]);
+        deep.depth_embed = Some(table.as_tensor().clone());
+        let (plan_p, plan_d) = (
+            plain.rollout_plan(&history, false).unwrap(),
+            deep.rollout_plan(&history, false).unwrap(),
+        );
+        for first in [0, 3, 6, 9, 12] {
+            let a = plain.forward_at(&history, &plan_p, first).unwrap();
+            let b = deep.forward_at(&history, &plan_d, first).unwrap();
+            let (points, grids) = (
+                max_diff(&a.points, &b.points),
+                max_diff(&a.grids().unwrap(), &b.grids().unwrap()),
+            );
+            if first == 6 {
+                assert!(points > 1e-6 && grids > 1e-6, "chunk 3: {points} {grids}");
+                let loss = b.points.sum_all().unwrap().add(&b.last.sum_all().unwrap()).unwrap();
+                let grads = loss.backward().unwrap();
+                let g = grads
+                    .get(table.as_tensor())
+                    .expect("the depth embedding gets a gradient");
+                let (own, others) = (
+                    g.narrow(0, 2, 1).unwrap().abs().unwrap().max_all().unwrap(),
+                    g.narrow(0, 0, 2).unwrap().abs().unwrap().max_all().unwrap(),
+                );
+                assert!(own.to_scalar::<f32>().unwrap() > 0.0);
+                assert_eq!(others.to_scalar::<f32>().unwrap(), 0.0);
+            } else {
+                assert_eq!((points, grids), (0.0, 0.0), "first = {first}");
+            }
+        }
+        let err = deep.forward_at(&history, &plan_d, 15).unwrap_err().to_string();
+        assert!(err.contains("depth embedding covers 5 chunks"), "{err}");
     }
 
     #[test]

@@ -303,6 +303,22 @@ pub struct ConvertOptions<'a> {
     pub prior: Option<&'a super::neighbours::NeighbourBaseline>,
     /// Give the visual heads the tip features, starting at zero.
     pub tip_action: bool,
+    /// Tell the predictors which chunk of a rollout a forward is (`predictor.depth_embedding`),
+    /// starting at zero.
+    pub depth_embedding: bool,
+}
+
+impl Default for ConvertOptions<'_> {
+    /// An f32 copy that changes nothing else.
+    fn default() -> Self {
+        Self {
+            dtype: DType::F32,
+            widen_traj_head: false,
+            prior: None,
+            tip_action: false,
+            depth_embedding: false,
+        }
+    }
 }
 
 /// Copies a model bundle with every weights file cast to `dtype` (e.g. F16 to halve the shipped size;
@@ -314,17 +330,19 @@ pub struct ConvertOptions<'a> {
 /// learned on another prior: the converted model forecasts the prior itself until it is trained.
 /// With `tip_action`, the predictors' visual heads get the tip features
 /// (`predictor.visual_head_action = "tip"`) through a layer of zeros, so the forecast is unchanged
-/// until the predictor is trained. Returns the files written.
+/// until the predictor is trained. With `depth_embedding`, the predictors get a depth embedding of
+/// zeros (`predictor.depth_embedding`), the same forecast until trained. Returns the files written.
 pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::Result<Vec<std::path::PathBuf>> {
     let ConvertOptions {
         dtype,
         widen_traj_head,
         prior,
         tip_action,
+        depth_embedding,
     } = *opts;
     // A damaged source must not be converted into a bundle whose fresh list vouches for it.
     super::bundle::verify_checksums(src).with_context(|| format!("refusing to convert {}", src.display()))?;
-    let cfg = if widen_traj_head || prior.is_some() || tip_action {
+    let cfg = if widen_traj_head || prior.is_some() || tip_action || depth_embedding {
         let mut c = super::bundle::read_config(src)?;
         if widen_traj_head && c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
             bail!(
@@ -353,6 +371,14 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 src.display()
             );
             c.predictor.visual_head_action = super::config::VisualAction::Tip;
+        }
+        if depth_embedding {
+            anyhow::ensure!(
+                !c.predictor.depth_embedding,
+                "{}'s predictors already have a depth embedding",
+                src.display()
+            );
+            c.predictor.depth_embedding = true;
         }
         Some(c)
     } else {
@@ -405,6 +431,21 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 let zeros = |shape: &[usize]| Tensor::zeros(shape, DType::F32, &Device::Cpu);
                 tensors.insert(weight.to_string(), zeros(&[d, super::predictor::TIP_FEATURES])?);
                 tensors.insert(bias.to_string(), zeros(&[d])?);
+            }
+            if let (Some(c), true) = (
+                cfg.as_ref().filter(|_| depth_embedding),
+                predictor_files.contains(&name),
+            ) {
+                // Zero: every chunk runs the function it ran before until the predictor is trained.
+                let mode = [super::RolloutMode::Chunked, super::RolloutMode::Oneshot]
+                    .into_iter()
+                    .find(|m| super::bundle::predictor(*m) == name)
+                    .expect("a predictor file names its mode");
+                let chunks = c.rollout.horizon.div_ceil(mode.steps_per_forward(&c.rollout));
+                tensors.insert(
+                    super::predictor::DEPTH_EMBED.to_string(),
+                    Tensor::zeros(&[chunks, c.predictor.hidden_size], DType::F32, &Device::Cpu)?,
+                );
             }
             let cast: HashMap<String, Tensor> = tensors
                 .into_iter()

@@ -15,6 +15,8 @@ use super::config::OptimConfig;
 pub struct AdamW {
     /// Sorted by name, so every run visits them in the same order.
     params: Vec<(String, Var)>,
+    /// Per parameter, its multiplier of the learning rate (`OptimConfig::lr_scale`; 1 for most).
+    lr_scale: Vec<f64>,
     m: Vec<Tensor>,
     v: Vec<Tensor>,
     step: u64,
@@ -39,10 +41,26 @@ impl AdamW {
             .map(|(k, v)| (k.clone(), v.clone()))
             .collect();
         params.sort_by(|a, b| a.0.cmp(&b.0));
+        for (name, &scale) in &cfg.lr_scale {
+            if name != "*" && !params.iter().any(|(n, _)| n == name) {
+                candle_core::bail!("optim.lr_scale names {name:?}, which is not a trainable parameter of this stage");
+            }
+            if !(scale.is_finite() && scale >= 0.0) {
+                candle_core::bail!("optim.lr_scale of {name:?} is {scale}; it must be a number >= 0");
+            }
+        }
+        let lr_scale = params
+            .iter()
+            .map(|(n, _)| {
+                let default = cfg.lr_scale.get("*").copied().unwrap_or(1.0);
+                cfg.lr_scale.get(n).copied().unwrap_or(default)
+            })
+            .collect();
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect::<Result<Vec<_>>>()?;
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect::<Result<Vec<_>>>()?;
         Ok(Self {
             params,
+            lr_scale,
             m,
             v,
             step: 0,
@@ -81,7 +99,7 @@ impl AdamW {
         let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
         let bc1 = 1.0 - b1.powi(self.step as i32);
         let bc2 = 1.0 - b2.powi(self.step as i32);
-        let consts = UpdateConsts {
+        let consts_at = |lr: f64| UpdateConsts {
             clip: clip as f32,
             b1: b1 as f32,
             one_minus_b1: (1.0 - b1) as f32,
@@ -95,6 +113,8 @@ impl AdamW {
         };
         for (i, (_, p)) in self.params.iter().enumerate() {
             let Some(g) = grads.get(p.as_tensor()) else { continue };
+            let lr = lr * self.lr_scale[i];
+            let consts = consts_at(lr);
             #[cfg(test)]
             let fuse = !self.composed_only;
             #[cfg(not(test))]
@@ -246,6 +266,56 @@ mod tests {
             assert!((a - want).abs() < 1e-5, "{after:?}");
         }
         assert_eq!(opt.step, 1);
+    }
+
+    /// `lr_scale` multiplies one parameter's rate (and decay) and no other's; a name that is not a
+    /// parameter, or a negative scale, is refused; `"*"` sets the others' scale.
+    #[test]
+    fn a_learning_rate_scale_moves_its_parameter_alone_faster() {
+        let vars = VarMap::new();
+        let vb = candle_nn::VarBuilder::from_varmap(&vars, DType::F32, &Device::Cpu);
+        let g = Tensor::new(&[2f32, -3., 0.5], &Device::Cpu).unwrap();
+        let (a, b) = (
+            vb.get_with_hints(3, "a", candle_nn::Init::Const(1.0)).unwrap(),
+            vb.get_with_hints(3, "b", candle_nn::Init::Const(1.0)).unwrap(),
+        );
+        let loss = a.mul(&g).unwrap().add(&b.mul(&g).unwrap()).unwrap().sum_all().unwrap();
+        let grads = loss.backward().unwrap();
+        let with = |scale: &[(&str, f64)]| OptimConfig {
+            weight_decay: 0.0,
+            grad_clip: 0.0,
+            lr_scale: scale.iter().map(|(n, s)| (n.to_string(), *s)).collect(),
+            ..OptimConfig::default()
+        };
+        let mut opt = AdamW::new(&vars, with(&[("b", 3.0)])).unwrap();
+        opt.step(&grads, 0.1).unwrap();
+        let data = vars.data().lock().unwrap();
+        let (a, b): (Vec<f32>, Vec<f32>) = (
+            data["a"].as_tensor().to_vec1().unwrap(),
+            data["b"].as_tensor().to_vec1().unwrap(),
+        );
+        drop(data);
+        for (got, want) in a.iter().zip([0.9f32, 1.1, 0.9]) {
+            assert!((got - want).abs() < 1e-5, "{a:?}");
+        }
+        for (got, want) in b.iter().zip([0.7f32, 1.3, 0.7]) {
+            assert!((got - want).abs() < 1e-5, "{b:?}");
+        }
+        let err = AdamW::new(&vars, with(&[("c", 3.0)])).err().unwrap().to_string();
+        assert!(err.contains("\"c\", which is not a trainable parameter"), "{err}");
+        let err = AdamW::new(&vars, with(&[("a", -1.0)])).err().unwrap().to_string();
+        assert!(err.contains("must be a number >= 0"), "{err}");
+
+        // "*" is every other parameter's scale; 0 leaves a parameter as it is.
+        let mut opt = AdamW::new(&vars, with(&[("*", 0.0), ("a", 1.0)])).unwrap();
+        opt.step(&grads, 0.1).unwrap();
+        let data = vars.data().lock().unwrap();
+        let (a2, b2): (Vec<f32>, Vec<f32>) = (
+            data["a"].as_tensor().to_vec1().unwrap(),
+            data["b"].as_tensor().to_vec1().unwrap(),
+        );
+        assert_eq!(b2, b, "a zero scale must not move b");
+        assert!(a2.iter().zip(&a).all(|(x, y)| (x - y).abs() > 0.05), "{a2:?} {a:?}");
     }
 
     /// The fused loop against candle's ops, bit for bit, over steps with clipping and weight decay.

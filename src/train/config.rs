@@ -31,6 +31,13 @@ pub struct OptimConfig {
     pub(crate) eps: f64,
     /// Global-norm gradient clipping; 0 turns it off.
     pub(crate) grad_clip: f64,
+    /// Per-parameter multipliers of the learning rate (and of its weight decay), by the parameter's
+    /// name in the weights file, e.g. `lr_scale = { depth_embed = 20.0 }`: a parameter added to a
+    /// trained model as zeros (`surgwam convert --depth-embedding`) can learn at a higher rate than
+    /// the fine-tune of the rest. `"*"` sets the scale of every parameter not named (default 1), and
+    /// a scale of 0 leaves a parameter as it is, so `{ "*" = 0.0, depth_embed = 1.0 }` trains the
+    /// depth embedding alone. Every other name must be a trainable parameter of the stage.
+    pub(crate) lr_scale: std::collections::BTreeMap<String, f64>,
 }
 
 impl Default for OptimConfig {
@@ -42,6 +49,7 @@ impl Default for OptimConfig {
             beta2: 0.999,
             eps: 1e-8,
             grad_clip: 1.0,
+            lr_scale: Default::default(),
         }
     }
 }

@@ -136,6 +136,10 @@ enum Command {
         /// option beyond the paper), through a layer that starts at zero, to train on from there.
         #[arg(long)]
         tip_action: bool,
+        /// Tell the predictors which chunk of a rollout a forward is (`depth_embedding = true`, an
+        /// option beyond the paper), through a depth embedding that starts at zero, to train on from there.
+        #[arg(long)]
+        depth_embedding: bool,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(data::SynthArgs),
@@ -231,6 +235,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             neighbour_prior,
             prior_k,
             tip_action,
+            depth_embedding,
         } => {
             let dtype = match dtype.as_str() {
                 "f16" => candle_core::DType::F16,
@@ -257,6 +262,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 widen_traj_head,
                 prior: bank.as_ref(),
                 tip_action,
+                depth_embedding,
             };
             for p in surgwam::model::weights::convert_bundle(&weights, &out, &opts)? {
                 println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
