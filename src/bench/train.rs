@@ -386,20 +386,21 @@ pub(crate) fn bench(
     let (tc, source) = recipe(&cfg.preset, batch)?;
     let s = TrainSetup::new(cfg, &tc, seed, dev)?;
     let dir = std::env::temp_dir().join(format!("surgwam-bench-train-{}", std::process::id()));
-    if peer.is_some() {
-        export(&dir, &s)?;
-    }
+    let _scratch = match peer {
+        Some(_) => {
+            let scratch = ScratchDir(dir.clone());
+            export(&dir, &s)?;
+            Some(scratch)
+        }
+        None => None,
+    };
     let mut opt = s.optimiser()?;
     let mut rng = s.rng();
     let (draws, first) = first_step(&s, &mut opt, &mut rng)?;
     let mut session = match &peer {
         Some(p) => {
             export_step(&dir, &s, &draws, &first, &opt)?;
-            let started = PeerSession::start(p, &dir);
-            if started.is_err() {
-                std::fs::remove_dir_all(&dir).ok();
-            }
-            Some(started?)
+            Some(PeerSession::start(p, &dir)?)
         }
         None => None,
     };
@@ -437,14 +438,21 @@ pub(crate) fn bench(
         "peak_rss_mb": super::peak::peak_rss_mb(),
     });
     if let Some(p) = session {
-        let t = p.finish();
-        std::fs::remove_dir_all(&dir).ok();
-        let mut t = t?;
+        let mut t = p.finish()?;
         t["paired_step_ratios"] = json!(paired);
         t["paired_step_ratio_median"] = json!(median(&paired));
         v["torch"] = t;
     }
     Ok(v)
+}
+
+/// The directory of an exported step, removed however the bench ends.
+struct ScratchDir(PathBuf);
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.0).ok();
+    }
 }
 
 /// The PyTorch peer as a child process in `--serve` mode: it takes the exported first step, checks
@@ -506,7 +514,7 @@ impl PeerSession {
                 parity["missing"],
                 parity["terms"]
             ),
-            Ok(_) => anyhow::bail!("the PyTorch peer stopped before timing (exit {status}, said {first:?})"),
+            Ok(_) => anyhow::bail!("the PyTorch peer stopped before timing ({status}, said {first:?})"),
             Err(e) => Err(e),
         }
     }
@@ -534,7 +542,7 @@ impl PeerSession {
         drop(self.to);
         let status = self.child.wait()?;
         let report = std::fs::read_to_string(&self.report)
-            .with_context(|| format!("the PyTorch peer wrote no report (exit {status})"))?;
+            .with_context(|| format!("the PyTorch peer wrote no report ({status})"))?;
         Ok(serde_json::from_str(&report)?)
     }
 }
@@ -542,7 +550,7 @@ impl PeerSession {
 fn read_report(report: &Path, p: &Peer, status: std::process::ExitStatus) -> anyhow::Result<Value> {
     let text = std::fs::read_to_string(report).with_context(|| {
         format!(
-            "{} {} wrote no report (exit {status})",
+            "{} {} wrote no report ({status})",
             p.python.display(),
             p.script.display()
         )
