@@ -57,16 +57,17 @@ pub(crate) fn run(
         .stdout(std::process::Stdio::null())
         .status()
         .with_context(|| format!("cannot run {}", python.display()))?;
-    let text = std::fs::read_to_string(&report);
+    let v = read_peer_report(&report, status);
     std::fs::remove_dir_all(&dir).ok();
-    let v: Value = serde_json::from_str(&text.with_context(|| {
-        format!(
-            "{} {} wrote no report (exit {status})",
-            python.display(),
-            script.display()
-        )
-    })?)?;
-    Ok(v)
+    v
+}
+
+/// A PyTorch peer's JSON report, once it has exited with `status` (this item's and the training
+/// item's peers).
+pub(super) fn read_peer_report(report: &std::path::Path, status: std::process::ExitStatus) -> anyhow::Result<Value> {
+    let text =
+        std::fs::read_to_string(report).with_context(|| format!("the PyTorch peer wrote no report ({status})"))?;
+    serde_json::from_str(&text).with_context(|| format!("the PyTorch peer's report {}", report.display()))
 }
 
 /// candle / PyTorch for each timing both sides measured (below 1: candle is faster).

@@ -30,6 +30,7 @@ use serde_json::{json, Value};
 
 use super::harness::median;
 use super::reference::{randomise_constants, save_tensors};
+use super::torch::read_peer_report;
 use crate::model::init::{frozen_var_builder, seeded_var_builder};
 use crate::model::{bundle, Decoder, Encoder, LatentState, ModelConfig, Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
@@ -502,7 +503,7 @@ impl PeerSession {
             });
         }
         let status = child.wait()?;
-        let parity = read_report(&report, p, status).map(|t| t["parity"].clone());
+        let parity = read_peer_report(&report, status).map(|t| t["parity"].clone());
         match parity {
             Ok(parity) if parity["ok"].as_bool() == Some(false) => anyhow::bail!(
                 "the PyTorch training step disagrees with candle's beyond {TOL} relative: loss terms \
@@ -541,21 +542,8 @@ impl PeerSession {
         writeln!(self.to, "done")?;
         drop(self.to);
         let status = self.child.wait()?;
-        let report = std::fs::read_to_string(&self.report)
-            .with_context(|| format!("the PyTorch peer wrote no report ({status})"))?;
-        Ok(serde_json::from_str(&report)?)
+        read_peer_report(&self.report, status)
     }
-}
-
-fn read_report(report: &Path, p: &Peer, status: std::process::ExitStatus) -> anyhow::Result<Value> {
-    let text = std::fs::read_to_string(report).with_context(|| {
-        format!(
-            "{} {} wrote no report ({status})",
-            p.python.display(),
-            p.script.display()
-        )
-    })?;
-    Ok(serde_json::from_str(&text)?)
 }
 
 /// candle / PyTorch per phase and for the whole step; `torch` is the peer's report.

@@ -384,7 +384,12 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
     } else {
         None
     };
-    let predictor_files = [super::RolloutMode::Chunked, super::RolloutMode::Oneshot].map(super::bundle::predictor);
+    // Which predictor (if any) a weights file of the bundle holds.
+    let predictor_mode = |name: &str| {
+        [super::RolloutMode::Chunked, super::RolloutMode::Oneshot]
+            .into_iter()
+            .find(|m| super::bundle::predictor(*m) == name)
+    };
     std::fs::create_dir_all(dst).with_context(|| format!("cannot create {}", dst.display()))?;
     let mut written = Vec::new();
     let mut names: Vec<_> = std::fs::read_dir(src)
@@ -403,7 +408,8 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
         }
         if name.ends_with(".safetensors") {
             let mut tensors = candle_core::safetensors::load(&from, &Device::Cpu)?;
-            if prior.is_some() && predictor_files.contains(&name) {
+            let mode = predictor_mode(&name);
+            if prior.is_some() && mode.is_some() {
                 for key in super::predictor::TRAJ_HEAD_OUTPUT {
                     let t = tensors
                         .get(key)
@@ -412,10 +418,7 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                     tensors.insert(key.to_string(), zero);
                 }
             }
-            if let (Some(c), true) = (
-                cfg.as_ref().filter(|_| widen_traj_head),
-                predictor_files.contains(&name),
-            ) {
+            if let (Some(c), true) = (cfg.as_ref().filter(|_| widen_traj_head), mode.is_some()) {
                 let key = super::predictor::TRAJ_HEAD_FIRST_WEIGHT;
                 let w = tensors
                     .get(key)
@@ -424,7 +427,7 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                     .with_context(|| format!("in {}", from.display()))?;
                 tensors.insert(key.to_string(), wide);
             }
-            if let (Some(c), true) = (cfg.as_ref().filter(|_| tip_action), predictor_files.contains(&name)) {
+            if let (Some(c), true) = (cfg.as_ref().filter(|_| tip_action), mode.is_some()) {
                 // Zero: the tip features change nothing until the predictor is trained with them.
                 let d = c.predictor.hidden_size;
                 let [weight, bias] = super::predictor::VISUAL_ACTION;
@@ -432,15 +435,8 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 tensors.insert(weight.to_string(), zeros(&[d, super::predictor::TIP_FEATURES])?);
                 tensors.insert(bias.to_string(), zeros(&[d])?);
             }
-            if let (Some(c), true) = (
-                cfg.as_ref().filter(|_| depth_embedding),
-                predictor_files.contains(&name),
-            ) {
+            if let (Some(c), Some(mode)) = (cfg.as_ref().filter(|_| depth_embedding), mode) {
                 // Zero: every chunk runs the function it ran before until the predictor is trained.
-                let mode = [super::RolloutMode::Chunked, super::RolloutMode::Oneshot]
-                    .into_iter()
-                    .find(|m| super::bundle::predictor(*m) == name)
-                    .expect("a predictor file names its mode");
                 let chunks = c.rollout.horizon.div_ceil(mode.steps_per_forward(&c.rollout));
                 tensors.insert(
                     super::predictor::DEPTH_EMBED.to_string(),

@@ -49,12 +49,10 @@ impl AdamW {
                 candle_core::bail!("optim.lr_scale of {name:?} is {scale}; it must be a number >= 0");
             }
         }
+        let others = cfg.lr_scale.get("*").copied().unwrap_or(1.0);
         let lr_scale = params
             .iter()
-            .map(|(n, _)| {
-                let default = cfg.lr_scale.get("*").copied().unwrap_or(1.0);
-                cfg.lr_scale.get(n).copied().unwrap_or(default)
-            })
+            .map(|(n, _)| cfg.lr_scale.get(n).copied().unwrap_or(others))
             .collect();
         let m = params.iter().map(|(_, p)| p.zeros_like()).collect::<Result<Vec<_>>>()?;
         let v = params.iter().map(|(_, p)| p.zeros_like()).collect::<Result<Vec<_>>>()?;
