@@ -1267,3 +1267,58 @@ fn skip_bad_clips_leaves_out_a_clip_without_annotation_and_one_with_a_cut_frame_
     let e = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && e.contains(&clips[0].clip_id), "{e}");
 }
+
+#[test]
+fn a_rollout_ensemble_is_recorded_noted_and_moves_the_forecast() {
+    let base = default_run();
+    let args = [
+        "--max-clips",
+        "2",
+        "--figure-clips",
+        "0",
+        "--no-lpips",
+        "--ensemble",
+        "3",
+        "--ensemble-noise",
+        "0.1",
+    ];
+    let r = eval_run("ensemble", &fixture().full, &args);
+    let e = &r.results["model"]["rollout_ensemble"];
+    assert_eq!(e["members"], 3, "{e}");
+    assert_eq!(e["noise_at"], "history", "{e}");
+    assert!(
+        r.text.contains("the mean of 3 predictions (rollout.ensemble)"),
+        "{}",
+        r.text
+    );
+    let (a, b) = (predictions(base), predictions(&r));
+    let mut moved = 0.0f64;
+    for i in 0..2 {
+        for mode in ["chunked", "oneshot"] {
+            let pa = points_of(&a["clips"][i]["predictions"][mode]["points_norm"]);
+            let pb = points_of(&b["clips"][i]["predictions"][mode]["points_norm"]);
+            moved = pa.iter().zip(&pb).map(|(x, y)| dist(*x, *y)).fold(moved, f64::max);
+        }
+    }
+    assert!(moved > 1e-6, "the ensemble left every forecast point where it was");
+    // An even ensemble cannot pair its noisy members: refused, by name, before anything runs.
+    let out = fixture().root.join("ensemble-even");
+    let o = surgwam_cli(&[
+        "eval",
+        "--data",
+        fixture().data.to_str().unwrap(),
+        "--weights",
+        fixture().full.to_str().unwrap(),
+        "--out",
+        out.to_str().unwrap(),
+        "--ensemble",
+        "2",
+        "--quiet",
+    ]);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(
+        !o.status.success() && err.contains("rollout.ensemble 2 must be odd"),
+        "{err}"
+    );
+    assert!(!out.join("results.json").exists());
+}

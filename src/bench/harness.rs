@@ -157,6 +157,51 @@ pub(crate) fn forecast(model: &WorldModel, x: &Inputs, runs: usize) -> anyhow::R
     }))
 }
 
+/// Members of the `ensemble` item's forecast: the rollout without noise and four opposite pairs.
+const ENSEMBLE_MEMBERS: usize = 9;
+
+/// What a rollout ensemble (`rollout.ensemble`, history noise, points averaged) costs a service
+/// request: the `forecast` item with one rollout and with `ENSEMBLE_MEMBERS`, the two timed in
+/// turn (single, ensemble, ensemble, single, ...) so a change in the machine's load falls on both.
+pub(crate) fn ensemble(model: &mut WorldModel, x: &Inputs, runs: usize) -> anyhow::Result<Value> {
+    let h = model.cfg.rollout.horizon;
+    let single = model.cfg.rollout.clone();
+    let members = crate::model::config::RolloutConfig {
+        ensemble: ENSEMBLE_MEMBERS,
+        ensemble_point_noise: 0.0078,
+        ensemble_mean: crate::model::config::EnsembleMean::Points,
+        ..single.clone()
+    };
+    let time = |model: &mut WorldModel, rollout: &crate::model::config::RolloutConfig| -> anyhow::Result<f64> {
+        model.cfg.rollout = rollout.clone();
+        let t = Instant::now();
+        let run = model.forecast(&x.frames, &x.points, RolloutMode::Chunked, h, true);
+        model.device().synchronize()?;
+        let elapsed = t.elapsed().as_secs_f64();
+        model.cfg.rollout = single.clone();
+        run?;
+        Ok(elapsed)
+    };
+    time(model, &single)?;
+    time(model, &members)?;
+    let (mut one, mut many) = (Vec::new(), Vec::new());
+    for r in 0..runs.max(1) {
+        if r % 2 == 0 {
+            one.push(time(model, &single)?);
+            many.push(time(model, &members)?);
+        } else {
+            many.push(time(model, &members)?);
+            one.push(time(model, &single)?);
+        }
+    }
+    let ratios: Vec<f64> = many.iter().zip(&one).map(|(m, o)| m / o).collect();
+    Ok(json!({
+        "mode": "chunked", "horizon": h, "members": ENSEMBLE_MEMBERS, "runs": one.len(),
+        "single_p50_s": median(&one), "ensemble_p50_s": median(&many),
+        "paired_ratio_median": median(&ratios),
+    }))
+}
+
 /// A client streaming video through the service's step cache: request r forecasts (chunked, full
 /// horizon, decoded) from frames r..r+K of one seeded sequence, so each request brings one new frame.
 /// Request 0 fills the cache and is the warm-up; requests 1..=runs are timed. The last request's

@@ -19,8 +19,9 @@ use serde_json::{json, Value};
 
 use crate::model::ModelConfig;
 
-pub(crate) const ITEMS: [&str; 9] = [
+pub(crate) const ITEMS: [&str; 10] = [
     "ops",
+    "ensemble",
     "encoder",
     "predictor",
     "decoder",
@@ -38,8 +39,9 @@ pub struct BenchSettings {
     pub preset: String,
     /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
     pub runs: usize,
-    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and
-    /// ops (the pieces of one encoder block, candle's ops against the kernels; not in the default).
+    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and,
+    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels) and
+    /// ensemble (a forecast with one rollout against one with a 9-member rollout ensemble, in turn).
     pub what: Vec<String>,
     /// Seed of the weights and of the input.
     pub seed: u64,
@@ -144,7 +146,7 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
         eprintln!("  {key}: {v}");
         report["candle"][key] = v;
     };
-    let built = if need_model {
+    let mut built = if need_model || on("ensemble") {
         eprintln!("building a seeded {} model ...", cfg.preset);
         let (model, vars) = reference::seeded_model(&cfg, o.seed, &dev)?;
         let model = match o.precision {
@@ -178,6 +180,9 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
         if on("forecast") {
             put(&mut report, "forecast", harness::forecast(model, x, o.runs)?);
         }
+    }
+    if let (true, Some((model, _, x))) = (on("ensemble"), &mut built) {
+        put(&mut report, "ensemble", harness::ensemble(model, x, o.runs)?);
     }
     if on("ops") {
         let v = ops::block_ops(&cfg.encoder, cfg.rollout.history, o.runs, &dev)?;

@@ -130,6 +130,7 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "image_size": eval.image_size,
             "frame_composition": eval.composition.as_str(),
             "trajectory_prior": eval.trajectory_prior,
+            "rollout_ensemble": eval.ensemble,
             "weights_sha256": eval.weights_sha256.iter().cloned().collect::<std::collections::BTreeMap<_, _>>(),
             "device": eval.device,
             "precision": a.precision.as_str(),

@@ -162,6 +162,10 @@ pub struct Evaluation {
     /// What the model rows' trajectory residual is added to (`predictor.traj_prior`), in words.
     #[serde(default)]
     pub(crate) trajectory_prior: String,
+    /// The chunked rollout's ensemble (`rollout.ensemble`, `rollout.ensemble_point_noise`): 1 is the
+    /// paper's single rollout.
+    #[serde(default)]
+    pub(crate) ensemble: RolloutEnsemble,
     /// Where the model computed (`cpu`, `cuda:N`).
     #[serde(default = "cpu_name")]
     pub(crate) device: String,
@@ -224,4 +228,31 @@ pub(crate) fn to_rgb(img: &ImageF32) -> image::RgbImage {
         let v = |c: usize| (img.data[c * w * h + i].clamp(0.0, 1.0) * 255.0).round() as u8;
         image::Rgb([v(0), v(1), v(2)])
     })
+}
+
+/// The chunked rollout's ensemble an evaluation ran with (`rollout.ensemble`).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub(crate) struct RolloutEnsemble {
+    /// Rollouts averaged.
+    pub(crate) members: usize,
+    /// Standard deviation of the point noise of every member but the first (fraction of the frame).
+    pub(crate) point_noise: f32,
+    /// Where the noise went.
+    #[serde(default)]
+    pub(crate) noise_at: crate::model::config::EnsembleNoise,
+    /// What was averaged.
+    #[serde(default)]
+    pub(crate) mean: crate::model::config::EnsembleMean,
+}
+
+impl Default for RolloutEnsemble {
+    /// What evaluations recorded before the ensemble existed ran: one rollout.
+    fn default() -> Self {
+        Self {
+            members: 1,
+            point_noise: 0.0,
+            noise_at: Default::default(),
+            mean: Default::default(),
+        }
+    }
 }

@@ -196,6 +196,12 @@ pub fn evaluate(args: &EvalSettings, out_dir: &Path, device: &Device) -> Result<
         preset: cfg.preset.clone(),
         composition: cfg.decoder.composition,
         trajectory_prior: model.trajectory_prior_description(),
+        ensemble: super::results::RolloutEnsemble {
+            members: cfg.rollout.ensemble,
+            point_noise: cfg.rollout.ensemble_point_noise,
+            noise_at: cfg.rollout.ensemble_noise_at,
+            mean: cfg.rollout.ensemble_mean,
+        },
         device: crate::device::describe(device),
         weights_sha256: model.weights_sha256.clone(),
         dataset_clips: ds.len(),
@@ -228,6 +234,16 @@ fn load_for_eval(args: &EvalSettings, device: &Device) -> Result<WorldModel> {
         );
         model.cfg.decoder.composition_deadband = b;
     }
+    if let Some(m) = args.ensemble {
+        model.cfg.rollout.ensemble = m;
+    }
+    if let Some(s) = args.ensemble_noise {
+        model.cfg.rollout.ensemble_point_noise = s;
+    }
+    model
+        .cfg
+        .validate()
+        .context("the bundle's config with the evaluation's overrides")?;
     let r = &model.cfg.rollout;
     ensure!(
         r.history == HISTORY && r.horizon >= TARGETS && TARGETS.is_multiple_of(r.chunk),

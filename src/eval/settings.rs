@@ -62,6 +62,12 @@ pub struct EvalSettings {
     pub composition: Option<crate::model::FrameComposition>,
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
     pub composition_deadband: Option<f32>,
+    /// Overrides the bundle's `rollout.ensemble`: chunked rollouts averaged into the forecast.
+    #[serde(default)]
+    pub ensemble: Option<usize>,
+    /// Overrides the bundle's `rollout.ensemble_point_noise` (a fraction of the frame's side).
+    #[serde(default)]
+    pub ensemble_noise: Option<f32>,
     /// Matmul precision of the model (`--dtype`): f32, or bf16 weights and products.
     #[serde(default)]
     pub precision: crate::device::Precision,

@@ -126,8 +126,9 @@ pub fn merge(dirs: &[PathBuf]) -> Result<Evaluation> {
             || e.lpips != f.lpips
             || e.composition != f.composition
             || e.trajectory_prior != f.trajectory_prior
+            || e.ensemble != f.ensemble
         {
-            differs("rows, LPIPS status, frame composition or trajectory prior")?;
+            differs("rows, LPIPS status, frame composition, trajectory prior or rollout ensemble")?;
         }
         let opened_without = |e: &Evaluation| {
             e.skipped

@@ -362,6 +362,24 @@ pub(crate) fn notes(eval: &Evaluation) -> Result<Vec<String>> {
             eval.settings.precision.as_str()
         ));
     }
+    let e = &eval.ensemble;
+    if e.members > 1 {
+        use crate::model::config::{EnsembleMean, EnsembleNoise};
+        let averaged = match e.mean {
+            EnsembleMean::All => "latents and points",
+            EnsembleMean::Points => "points (the frames are the noiseless member's)",
+        };
+        let noise = match e.noise_at {
+            EnsembleNoise::History => "history points (the one-shot row averages the same way)",
+            EnsembleNoise::Feedback => "fed-back points (the one-shot row is a single forward)",
+        };
+        n.push(format!(
+            "Model rows: the mean of {} predictions (rollout.ensemble), one noiseless and the others in pairs with \
+             opposite Gaussian noise of {} of the frame's side on their {noise}; averaged: {averaged}; the \
+             diagnosis rows are single rollouts",
+            e.members, e.point_noise
+        ));
+    }
     if eval.trajectory_prior.starts_with("neighbour") {
         n.push(format!(
             "Model rows: the trajectory residual is added to the {} (predictor.traj_prior), not to constant velocity",

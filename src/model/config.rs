@@ -216,6 +216,24 @@ pub(crate) enum TrajBase {
     Observed,
 }
 
+/// Where a rollout ensemble's point noise goes (see `RolloutConfig::ensemble_noise_at`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum EnsembleNoise {
+    #[default]
+    History,
+    Feedback,
+}
+
+/// What a rollout ensemble averages (see `RolloutConfig::ensemble_mean`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub(crate) enum EnsembleMean {
+    #[default]
+    All,
+    Points,
+}
+
 /// The trajectory head's spatial pooling (see `PredictorConfig::traj_head_pool`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -389,6 +407,39 @@ pub struct RolloutConfig {
     pub chunk: usize,
     /// H, the maximum forecast horizon.
     pub(crate) horizon: usize,
+    /// Beyond the paper: how many chunked rollouts are averaged into the forecast, an odd number.
+    /// Member 0 rolls out from the history as given, the others in pairs with opposite Gaussian noise
+    /// of `ensemble_point_noise` on their points (member 2q - 1 gets e, member 2q gets -e); each
+    /// member feeds back its own predictions, and each chunk's forecast is the members' mean
+    /// (`ensemble_mean`). 1 (the default, and what bundles made before this field existed hold) is
+    /// the paper's single rollout. A one-shot prediction averages its members' forwards the same
+    /// way when the noise is on the history, and is the single forward when it is on the feedback.
+    #[serde(default = "default_ensemble")]
+    pub(crate) ensemble: usize,
+    /// Standard deviation of the ensemble's point noise, as a fraction of the frame's width
+    /// (x) and height (y), independently per history step and coordinate.
+    #[serde(default)]
+    pub(crate) ensemble_point_noise: f32,
+    /// Where the ensemble's noise goes: `history` (the default) perturbs each member's observed
+    /// points once; `feedback` leaves the history alone and perturbs the points each member feeds
+    /// back after every chunk, so the first chunk is the single rollout's and the members differ as
+    /// the fed-back points' own errors would make them.
+    #[serde(default)]
+    pub(crate) ensemble_noise_at: EnsembleNoise,
+    /// What the ensemble averages: `all` (the default) the latents and the points; `points` the
+    /// points only, the latents (and so the decoded frames) being member 0's, the rollout without
+    /// noise, which averaging cannot blur.
+    #[serde(default)]
+    pub(crate) ensemble_mean: EnsembleMean,
+    /// Seed of the ensemble's noise. The noise depends on the seed, the member, the step and the
+    /// coordinate only (not on the clip or its place in a batch), so a forecast is a function of its
+    /// input alone.
+    #[serde(default)]
+    pub(crate) ensemble_seed: u64,
+}
+
+fn default_ensemble() -> usize {
+    1
 }
 
 impl RolloutConfig {
@@ -411,6 +462,11 @@ impl Default for RolloutConfig {
             history: 5,
             chunk: 3,
             horizon: 15,
+            ensemble: 1,
+            ensemble_point_noise: 0.0,
+            ensemble_noise_at: EnsembleNoise::History,
+            ensemble_mean: EnsembleMean::All,
+            ensemble_seed: 0,
         }
     }
 }
@@ -647,6 +703,19 @@ impl ModelConfig {
                 r.horizon, r.chunk
             ));
         }
+        if r.ensemble.is_multiple_of(2) {
+            problems.push(format!(
+                "rollout.ensemble {} must be odd: 1 (a single rollout), or the rollout without noise and pairs \
+                 of members with opposite noise",
+                r.ensemble
+            ));
+        }
+        if !(r.ensemble_point_noise.is_finite() && r.ensemble_point_noise >= 0.0) {
+            problems.push(format!(
+                "rollout.ensemble_point_noise {} must be a finite number >= 0",
+                r.ensemble_point_noise
+            ));
+        }
         if problems.is_empty() {
             Ok(())
         } else {
@@ -712,6 +781,7 @@ mod tests {
     fn paper_rollout_defaults() {
         let r = RolloutConfig::default();
         assert_eq!((r.history, r.chunk, r.horizon), (5, 3, 15));
+        assert_eq!(r.ensemble, 1, "the paper rolls out once");
         assert_eq!(RolloutMode::Chunked.steps_per_forward(&r), 3);
         assert_eq!(RolloutMode::Oneshot.steps_per_forward(&r), 15);
     }
@@ -721,8 +791,28 @@ mod tests {
         let mut cfg = ModelConfig::tiny();
         cfg.encoder.mid_layer = 9;
         cfg.rollout.horizon = 14;
+        cfg.rollout.ensemble = 0;
+        cfg.rollout.ensemble_point_noise = f32::NAN;
         let err = cfg.validate().unwrap_err().to_string();
         assert!(err.contains("mid_layer"), "{err}");
         assert!(err.contains("horizon"), "{err}");
+        assert!(err.contains("rollout.ensemble 0 must be odd"), "{err}");
+        assert!(err.contains("ensemble_point_noise NaN"), "{err}");
+    }
+
+    #[test]
+    fn a_config_without_the_ensemble_fields_is_a_single_rollout() {
+        let mut text = ModelConfig::tiny().to_toml_string().unwrap();
+        for field in [
+            "ensemble = 1\n",
+            "ensemble_point_noise = 0.0\n",
+            "ensemble_noise_at = \"history\"\n",
+            "ensemble_mean = \"all\"\n",
+            "ensemble_seed = 0\n",
+        ] {
+            assert!(text.contains(field), "{field} not written");
+            text = text.replace(field, "");
+        }
+        assert_eq!(ModelConfig::from_toml_str(&text).unwrap(), ModelConfig::tiny());
     }
 }

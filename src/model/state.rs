@@ -25,7 +25,7 @@ impl LatentState {
         self.points.dim(0)
     }
 
-    fn narrow(&self, dim: usize, start: usize, len: usize) -> Result<Self> {
+    pub(crate) fn narrow(&self, dim: usize, start: usize, len: usize) -> Result<Self> {
         Ok(Self {
             mid: self.mid.narrow(dim, start, len)?,
             last: self.last.narrow(dim, start, len)?,
@@ -50,6 +50,11 @@ impl LatentState {
     /// The states joined along the step dim.
     pub fn cat_steps(parts: &[&LatentState]) -> Result<Self> {
         Self::cat(parts, 1)
+    }
+
+    /// The states joined along the batch dim.
+    pub(crate) fn cat_batch(parts: &[&LatentState]) -> Result<Self> {
+        Self::cat(parts, 0)
     }
 
     /// The two grids side by side on the channel dim, [batch, steps, tokens, 2 * hidden]: what the

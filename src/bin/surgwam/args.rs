@@ -209,8 +209,9 @@ struct BenchOptions {
     /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
     #[arg(long, default_value_t = 5)]
     runs: usize,
-    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and
-    /// ops (the pieces of one encoder block, candle's ops against the kernels; not in the default).
+    /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and,
+    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels) and
+    /// ensemble (a forecast with one rollout against one with a 9-member rollout ensemble, in turn).
     #[arg(
         long,
         value_delimiter = ',',

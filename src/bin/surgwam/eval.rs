@@ -63,6 +63,14 @@ pub(crate) struct EvalArgs {
     /// Overrides the bundle's `decoder.composition_deadband` (docs/EVALUATION.md).
     #[arg(long)]
     composition_deadband: Option<f32>,
+    /// Overrides the bundle's `rollout.ensemble`: how many chunked rollouts, from the history and
+    /// from copies with noisy points, are averaged into the forecast (docs/EVALUATION.md).
+    #[arg(long, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..))]
+    ensemble: Option<usize>,
+    /// Overrides the bundle's `rollout.ensemble_point_noise`: the standard deviation of the
+    /// ensemble's point noise, as a fraction of the frame's side.
+    #[arg(long)]
+    ensemble_noise: Option<f32>,
     /// Matmul precision: f32, or bf16 weights and products (docs/PERFORMANCE.md, "bf16").
     #[arg(long, value_enum, default_value_t = surgwam::device::Precision::F32)]
     dtype: surgwam::device::Precision,
@@ -96,6 +104,8 @@ impl From<EvalArgs> for EvalSettings {
             neighbours: a.neighbours,
             composition: a.composition,
             composition_deadband: a.composition_deadband,
+            ensemble: a.ensemble,
+            ensemble_noise: a.ensemble_noise,
             precision: a.dtype,
             figure_clips: a.figure_clips,
             quiet: a.quiet,
