@@ -100,6 +100,8 @@ pub struct Composer {
     warp_layers: bool,
     /// `ComposerConfig::pivot_layers`.
     pivot_layers: usize,
+    /// `ComposerConfig::layer_temperature`.
+    layer_temperature: f64,
 }
 
 impl Composer {
@@ -118,6 +120,17 @@ impl Composer {
         if cfg.hard_layers && !layered {
             candle_core::bail!(
                 "decoder.composer: hard_layers chooses among motion_layers or pivot_layers, which are 0"
+            );
+        }
+        if !(cfg.layer_temperature.is_finite() && cfg.layer_temperature > 0.0) {
+            candle_core::bail!(
+                "decoder.composer: layer_temperature must be finite and above 0, not {}",
+                cfg.layer_temperature
+            );
+        }
+        if cfg.layer_temperature != 1.0 && !layered {
+            candle_core::bail!(
+                "decoder.composer: layer_temperature sharpens the softmax over motion_layers or pivot_layers, which are 0"
             );
         }
         if cfg.warp_layers && (cfg.motion_layers == 0 || cfg.hard_layers || cfg.pivot_layers > 0) {
@@ -172,6 +185,7 @@ impl Composer {
             hard_layers: cfg.hard_layers,
             warp_layers: cfg.warp_layers,
             pivot_layers: cfg.pivot_layers,
+            layer_temperature: cfg.layer_temperature,
         })
     }
 
@@ -316,6 +330,12 @@ impl Composer {
             .collect();
         let offset = Tensor::from_vec(offset, (1, 1, maps, 1, 1, 1), logits.device())?;
         let logits = logits.broadcast_add(&offset)?;
+        // A temperature of exactly 1 leaves the trained softmax bit for bit.
+        let logits = if self.layer_temperature == 1.0 {
+            logits
+        } else {
+            (logits / self.layer_temperature)?
+        };
         // Softmax over the layers, from ops candle differentiates (the max is only a shift).
         let shifted = logits.broadcast_sub(&logits.max_keepdim(2)?.detach())?.exp()?;
         let mut weights = shifted.broadcast_div(&shifted.sum_keepdim(2)?)?;
@@ -806,6 +826,54 @@ mod tests {
     }
 
     #[test]
+    fn a_layer_temperature_sharpens_the_blend_as_documented_and_bad_ones_are_refused() {
+        use crate::model::ModelConfig;
+        let mut cfg = ModelConfig::tiny();
+        let m = 4;
+        cfg.decoder.composer.motion_layers = m;
+        let step = OneStep::new(&cfg, None, [0.5, 0.5], [0.6, 0.45]);
+        let input = step.frames(3);
+        let compose = |cfg: &ModelConfig| {
+            let vars = candle_nn::VarMap::new();
+            let out = seeded_composer(cfg, &vars).unwrap().forward(&input).unwrap();
+            out.get(0).unwrap().get(0).unwrap()
+        };
+        let soft = compose(&cfg);
+        cfg.decoder.composer.layer_temperature = 0.5;
+        let sharp = compose(&cfg);
+        // Near-zero logits plus the unmoved layer's offset ln(19 (M + 1)), halved in temperature:
+        // the unmoved last frame takes a^2 / (a^2 + M + 1) with a = 19 (M + 1), each other layer
+        // 1 / (a^2 + M + 1).
+        let frame = step.last_frame.get(0).unwrap();
+        let a2 = (19.0 * (m + 1) as f64).powi(2);
+        let z = a2 + (m + 1) as f64;
+        let side = cfg.encoder.image_size as f64;
+        let mut want =
+            ((&frame * (a2 / z)).unwrap() + (step.decoded.get(0).unwrap().get(0).unwrap() / z).unwrap()).unwrap();
+        for k in 1..=m {
+            let f = k as f64 / m as f64;
+            let moved = translate(&frame, f * 0.1 * side, -f * 0.05 * side).unwrap();
+            want = (want + (moved / z).unwrap()).unwrap();
+        }
+        let err = max_diff(&sharp, &want);
+        assert!(err < 0.01, "a temperature of 0.5 is not the documented blend: {err}");
+        // Sharper means nearer the most likely layer (here the unmoved frame) than the trained blend.
+        assert!(max_diff(&sharp, &frame) < max_diff(&soft, &frame));
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY] {
+            cfg.decoder.composer.layer_temperature = bad;
+            let vars = candle_nn::VarMap::new();
+            let err = seeded_composer(&cfg, &vars).expect_err("a bad layer temperature was accepted");
+            assert!(err.to_string().contains("layer_temperature"), "{bad}: {err}");
+        }
+        // Without layers there is no softmax to sharpen.
+        cfg.decoder.composer.motion_layers = 0;
+        cfg.decoder.composer.layer_temperature = 0.5;
+        let vars = candle_nn::VarMap::new();
+        let err = seeded_composer(&cfg, &vars).expect_err("a layer temperature without layers was accepted");
+        assert!(err.to_string().contains("layer_temperature"), "{err}");
+    }
+
+    #[test]
     fn warp_by_a_constant_fraction_is_the_translation_and_its_gradient_follows_the_fraction() {
         let dev = Device::Cpu;
         let (h, w) = (6, 7);
@@ -828,18 +896,33 @@ mod tests {
         let grads = loss(var.as_tensor()).backward().unwrap();
         let g = grads.get(var.as_tensor()).expect("no gradient for the fraction");
         let g = g.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let eps = 1e-3f32;
+        // A pixel's fraction moves that pixel's output only, so the difference is taken over its three
+        // channels: a sum over the whole frame would bury it in f32 rounding (the frames are random).
+        // The warp is bilinear in the fraction between integer crossings (none within eps here), so a
+        // central difference is exact up to rounding.
+        let eps = 1e-2f32;
         let base = fraction.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         for at in [0usize, 17, 50, 101, 150] {
+            let (i, j, y, x) = (at / (2 * h * w), (at / (h * w)) % 2, (at / w) % h, at % w);
             let bump = |by: f32| {
                 let mut v = base.clone();
                 v[at] += by;
                 let t = Tensor::from_vec(v, (2, 2, 1, h, w), &dev).unwrap();
-                loss(&t).to_scalar::<f32>().unwrap()
+                let weighted = (warp(&frames, &t, &shifts).unwrap() * &proj).unwrap();
+                let pixel = weighted
+                    .get(i)
+                    .unwrap()
+                    .get(j)
+                    .unwrap()
+                    .narrow(1, y, 1)
+                    .unwrap()
+                    .narrow(2, x, 1)
+                    .unwrap();
+                pixel.sum_all().unwrap().to_scalar::<f32>().unwrap()
             };
             let numeric = (bump(eps) - bump(-eps)) / (2.0 * eps);
             assert!(
-                (numeric - g[at]).abs() < 1e-2 * (1.0 + numeric.abs()),
+                (numeric - g[at]).abs() < 1e-3 * (1.0 + numeric.abs()),
                 "pixel {at}: gradient {} against the difference {numeric}",
                 g[at]
             );

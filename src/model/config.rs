@@ -338,6 +338,13 @@ pub struct ComposerConfig {
     /// on a circle of 0.7 image sides' radius about the centre, outside the endoscope's field of
     /// view. 0 (the default) adds none. Not with `warp_layers`.
     pub pivot_layers: usize,
+    /// With `motion_layers` or `pivot_layers`: the per-pixel softmax over the layers divides its
+    /// logits by this temperature. 1 (the default) is the softmax the composer was trained with; below
+    /// 1 each pixel leans harder on its most likely layer, so an instrument the blend spreads over
+    /// several shifted copies is drawn more opaque in one place (0 would be `hard_layers`' arg max).
+    /// A serving-time knob: a bundle's composer can be sharpened without retraining. Must be finite
+    /// and above 0.
+    pub layer_temperature: f64,
 }
 
 impl Default for ComposerConfig {
@@ -354,6 +361,7 @@ impl Default for ComposerConfig {
             hard_layers: false,
             warp_layers: false,
             pivot_layers: 0,
+            layer_temperature: 1.0,
         }
     }
 }
