@@ -10,18 +10,8 @@ BIN=${BIN:-target/release}
 OUT=${OUT:-runs/stage11}
 mkdir -p "$OUT" data runs
 log="$OUT/stage11.log"
-step() {
-  local name=$1
-  shift
-  echo "== $(date -u +%FT%TZ) start $name: $*" | tee -a "$log"
-  /usr/bin/time -f "== $name wall %e s, peak RSS %M KB" -a -o "$log" "$@"
-  echo "== $(date -u +%FT%TZ) done $name" | tee -a "$log"
-}
-synth() { # synth DIR CLIPS SEED, kept when already complete
-  [[ -f "$1/.complete" ]] && return 0
-  step "synth-$3" "$BIN/surgwam" synth --out "$1" --clips "$2" --seed "$3"
-  touch "$1/.complete"
-}
+# shellcheck source=tools/recipe/common.sh
+source "$(dirname "$0")/common.sh"
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 grep -q '^traj_prior_k = 16$' "$OUT/b0/config.toml" || { echo "the bundle's prior is not k = 16" >&2; exit 1; }

@@ -8,18 +8,8 @@ BIN=${BIN:-target/release}
 OUT=${OUT:-runs/stage4a}
 mkdir -p "$OUT" data runs
 log="$OUT/stage4a.log"
-step() {
-  local name=$1
-  shift
-  echo "== $(date -u +%FT%TZ) start $name: $*" | tee -a "$log"
-  /usr/bin/time -f "== $name wall %e s, peak RSS %M KB" -a -o "$log" "$@"
-  echo "== $(date -u +%FT%TZ) done $name" | tee -a "$log"
-}
-synth() { # synth DIR CLIPS SEED, kept when already complete
-  [[ -f "$1/.complete" ]] && return 0
-  step "synth-$3" "$BIN/surgwam" synth --out "$1" --clips "$2" --seed "$3"
-  touch "$1/.complete"
-}
+# shellcheck source=tools/recipe/common.sh
+source "$(dirname "$0")/common.sh"
 export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
 # The prior's bank: the train splits of two fresh seeds (2 x 2,100 clips).
 synth data/synth-s16 3000 16 &
