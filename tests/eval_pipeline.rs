@@ -1322,3 +1322,66 @@ fn a_rollout_ensemble_is_recorded_noted_and_moves_the_forecast() {
     );
     assert!(!out.join("results.json").exists());
 }
+
+#[test]
+fn the_paired_comparisons_are_the_cell_differences_with_intervals_around_them() {
+    let run = default_run();
+    let paired = &run.results["paired_with_chunked"];
+    assert_eq!(paired["resamples"].as_u64(), Some(2000));
+    let comparisons = paired["comparisons"].as_array().expect("a list of comparisons");
+    let segments = ["t+1:3", "t+4:6", "t+7:9", "t+10:12", "t+13:15"];
+    // The bar's six rows on the bar's metrics, every segment.
+    let want = [
+        ("oneshot", "ade_px"),
+        ("constant_velocity", "ade_px"),
+        ("copy_last", "ade_px"),
+        ("nearest_neighbour", "ade_px"),
+        ("last_frame", "ssim"),
+        ("decoded_last_latent", "psnr"),
+    ];
+    assert_eq!(comparisons.len(), want.len() * segments.len(), "{comparisons:?}");
+    for (row, metric) in want {
+        for seg in segments {
+            let c = comparisons
+                .iter()
+                .find(|c| c["row"] == row && c["segment"] == seg)
+                .unwrap_or_else(|| panic!("no comparison with {row} at {seg}"));
+            assert_eq!(c["metric"], metric);
+            let clips = c["clips"].as_u64().unwrap();
+            assert!(clips >= 1);
+            // Every clip has both values here, so the mean difference is the difference of the cells.
+            let cells = num(&run.results, &["segments", "chunked", seg, metric])
+                - num(&run.results, &["segments", row, seg, metric]);
+            let d = num(c, &["chunked_minus_row"]);
+            assert!((d - cells).abs() < 1e-9, "{row} {seg}: {d} against the cells' {cells}");
+            let (lo, hi) = (
+                c["interval95"][0].as_f64().unwrap(),
+                c["interval95"][1].as_f64().unwrap(),
+            );
+            assert!(
+                lo <= d + 1e-12 && d <= hi + 1e-12,
+                "{row} {seg}: {d} outside [{lo}, {hi}]"
+            );
+            let share = num(c, &["chunked_better_share"]);
+            assert!((0.0..=1.0).contains(&share));
+            let lower_better = metric == "ade_px";
+            let verdict = c["verdict"].as_str().unwrap();
+            let better = if lower_better { hi < 0.0 } else { lo > 0.0 };
+            let worse = if lower_better { lo > 0.0 } else { hi < 0.0 };
+            let expect = if better {
+                "chunked better"
+            } else if worse {
+                "chunked worse"
+            } else {
+                "not resolved"
+            };
+            assert_eq!(verdict, expect, "{row} {seg}");
+        }
+    }
+    // And the table says the same.
+    let table = std::fs::read_to_string(run.out.join("table.md")).unwrap();
+    assert!(
+        table.contains("## Chunked rollout against the bar's rows, paired over clips"),
+        "{table}"
+    );
+}

@@ -11,6 +11,7 @@
 //! - [`report`] / [`settings`] / [`run`] / [`results`] / [`table`] / [`outputs`] / `figures`: `surgwam eval`, the
 //!   evaluation pipeline (docs/EVALUATION.md): `run` predicts and scores each row into `results`,
 //!   which `table`, `outputs` and `figures` read; rows, segments, horizons, difficulty breakdown, files and figures.
+//! - `paired`: the chunked rollout against each row the bar names, per clip, with bootstrap intervals.
 //! - [`score`]: `surgwam score`, the same image metrics for any pair, folders or eval predictions.
 //! - [`shard`]: `surgwam eval --shard I/N` and `surgwam eval merge`, one evaluation split across processes.
 //!
@@ -23,6 +24,7 @@ mod floats;
 pub mod image_metrics;
 pub mod lpips;
 pub mod outputs;
+pub(crate) mod paired;
 pub mod report;
 pub mod resize;
 pub mod results;

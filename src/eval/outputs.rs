@@ -76,6 +76,29 @@ fn spans_json(eval: &Evaluation, clips: &[usize], spans: &[Span]) -> Result<Valu
     Ok(Value::Object(rows))
 }
 
+/// The chunked rollout against each row the bar names, per segment (`eval::paired`); the list is
+/// empty when there is no chunked row to compare.
+fn paired_json(eval: &Evaluation, clips: &[usize]) -> Result<Value> {
+    let comparisons = super::paired::against_chunked(eval, clips)?;
+    Ok(json!({
+        "what": "per clip, chunked minus the row on the bar's metric; the mean over clips, a 95% percentile \
+                 bootstrap interval of that mean (resampling clips) and the share of clips where chunked is \
+                 strictly better; clips without both values are left out",
+        "resamples": super::paired::RESAMPLES,
+        "comparisons": comparisons.iter().map(|p| json!({
+            "row": eval.rows[p.row].kind.key(),
+            "metric": p.metric.key(),
+            "segment": p.span.label,
+            "clips": p.clips,
+            "chunked_minus_row": p.mean_difference,
+            "interval95": [p.interval.0, p.interval.1],
+            "chunked_better_share": p.chunked_better_share,
+            "verdict": if p.chunked_surely_better() { "chunked better" }
+                else if p.chunked_surely_worse() { "chunked worse" } else { "not resolved" },
+        })).collect::<Vec<_>>(),
+    }))
+}
+
 /// `{row key: {metric: [value at k = 1..=15]}}`: the metric over t+1:k (the horizon-k value).
 fn curves_json(eval: &Evaluation) -> Result<Value> {
     let all = table::all_clips(eval);
@@ -205,6 +228,7 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
         })).collect::<Vec<_>>(),
         "segments": spans_json(eval, &all, &SEGMENTS)?,
         "horizons": spans_json(eval, &all, &HORIZONS)?,
+        "paired_with_chunked": paired_json(eval, &all)?,
         "by_difficulty": difficulty,
         "curves": curves_json(eval)?,
     }))

@@ -139,7 +139,7 @@ impl SpanResult {
 
 /// One clip's value of `m` on `span`: image metrics averaged over the span's frames (PSNR over its
 /// finite frames; None when all are infinite), trajectory metrics on the span's points.
-fn clip_value(clip: &ClipResult, r: &ClipRow, m: Metric, span: Span) -> Result<Option<f64>> {
+pub(crate) fn clip_value(clip: &ClipResult, r: &ClipRow, m: Metric, span: Span) -> Result<Option<f64>> {
     let mean = |v: &[f64]| -> Result<Option<f64>> {
         let s: Vec<f64> = span.slice(v)?.iter().copied().filter(|x| x.is_finite()).collect();
         Ok((!s.is_empty()).then(|| s.iter().sum::<f64>() / s.len() as f64))
@@ -448,6 +448,14 @@ pub(crate) fn tables(eval: &Evaluation, detail: bool) -> Result<Vec<(String, Vec
             layout(eval, &all, "Horizon", &HORIZONS, &METRICS)?,
         ),
     ];
+    let paired = paired_table(eval, &all)?;
+    if paired.len() > 1 {
+        out.push((
+            "Chunked rollout against the bar's rows, paired over clips: mean of (chunked - row) [95% bootstrap interval]"
+                .to_string(),
+            paired,
+        ));
+    }
     for (d, idx) in difficulty_groups(eval) {
         let spans: Vec<_> = if detail {
             SEGMENTS.iter().chain(&HORIZONS).copied().collect()
@@ -458,6 +466,44 @@ pub(crate) fn tables(eval: &Evaluation, detail: bool) -> Result<Vec<(String, Vec
             format!("Difficulty {d} ({} clips)", idx.len()),
             layout(eval, &idx, "Span", &spans, &TABLE1)?,
         ));
+    }
+    Ok(out)
+}
+
+/// One line per compared row: its name, the metric, then per segment the mean per-clip difference
+/// and its interval, marked `better` or `worse` where the interval excludes zero (`eval::paired`).
+fn paired_table(eval: &Evaluation, clips: &[usize]) -> Result<Vec<Vec<String>>> {
+    let comparisons = super::paired::against_chunked(eval, clips)?;
+    let mut out = vec![["Row", "Metric"]
+        .iter()
+        .map(|s| s.to_string())
+        .chain(SEGMENTS.iter().map(|s| s.label.to_string()))
+        .collect::<Vec<_>>()];
+    let mut rows: Vec<(usize, Metric)> = comparisons.iter().map(|p| (p.row, p.metric)).collect();
+    rows.dedup();
+    for (row, metric) in rows {
+        let mut line = vec![eval.rows[row].kind.name().to_string(), metric.label().to_string()];
+        for span in &SEGMENTS {
+            let cell = comparisons
+                .iter()
+                .find(|p| p.row == row && p.metric == metric && p.span == *span)
+                .map_or("unavailable".to_string(), |p| {
+                    let d = metric.decimals();
+                    let verdict = if p.chunked_surely_better() {
+                        " better"
+                    } else if p.chunked_surely_worse() {
+                        " worse"
+                    } else {
+                        ""
+                    };
+                    format!(
+                        "{:+.d$} [{:+.d$}, {:+.d$}]{verdict}",
+                        p.mean_difference, p.interval.0, p.interval.1
+                    )
+                });
+            line.push(cell);
+        }
+        out.push(line);
     }
     Ok(out)
 }
