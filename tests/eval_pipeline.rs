@@ -166,12 +166,13 @@ fn num(v: &Value, path: &[&str]) -> f64 {
     x.as_f64().unwrap_or_else(|| panic!("{path:?} is not a number: {x}"))
 }
 
-const ROWS: [&str; 7] = [
+const ROWS: [&str; 8] = [
     "Chunked rollout",
     "Direct one-shot prediction",
     "Constant velocity (clipped)",
     "Copy last point",
     "Nearest neighbour (k=",
+    "Model's trajectory prior alone",
     "Last observed frame",
     "Decoded last latent",
 ];
@@ -304,7 +305,7 @@ fn table_has_the_rows_and_segments_of_table_1() {
         let cells: Vec<&str> = line.split_whitespace().collect();
         let n = cells.len();
         assert!(cells.contains(&SEGMENTS[seg].label), "row {i}: {line}");
-        let (images, traj) = (!(2..=4).contains(&row), row < 5);
+        let (images, traj) = (!(2..=5).contains(&row), row < 6);
         let lpips = if images { "unavailable" } else { "—" };
         assert_eq!(cells[n - 3], lpips, "LPIPS without weights: {line}");
         for (c, has) in [(n - 5, images), (n - 4, images), (n - 2, traj), (n - 1, traj)] {
@@ -417,7 +418,7 @@ fn lpips_is_a_number_with_fixture_weights_and_missing_predictor_is_reported() {
         let cells: Vec<&str> = line.split_whitespace().collect();
         let lpips = cells[cells.len() - 3];
         match i / SEGMENTS.len() {
-            0 | 5 | 6 => assert!(lpips.parse::<f64>().unwrap() > 0.0, "{line}"),
+            0 | 6 | 7 => assert!(lpips.parse::<f64>().unwrap() > 0.0, "{line}"),
             1 => assert!(cells[cells.len() - 5..].iter().all(|c| *c == "unavailable"), "{line}"),
             _ => assert_eq!(lpips, "—", "{line}"),
         }
@@ -472,7 +473,7 @@ fn cached_latents_give_the_same_forecasts() {
         .starts_with(cache.to_str().unwrap()));
     assert_eq!(
         r.results["rows"].as_array().unwrap().len(),
-        6,
+        7,
         "oneshot was not requested"
     );
     assert!(!r.out.join("figure_qualitative.png").exists());
@@ -544,6 +545,42 @@ fn train_points() -> (Paths, Paths) {
 
 fn clip01(p: [f64; 2]) -> [f64; 2] {
     [p[0].clamp(0.0, 1.0), p[1].clamp(0.0, 1.0)]
+}
+
+#[test]
+fn trajectory_prior_row_is_the_models_prior_without_its_residual() {
+    // The fixture's tiny config keeps the paper's prior, constant velocity: p5 + j (p5 - p4) in
+    // normalised coordinates, not clipped (the model rows' points are not clipped either).
+    let r = default_run();
+    let ds = test_split();
+    let preds = predictions(r);
+    let row = row_entry(&r.results, "trajectory_prior");
+    assert_eq!(row["status"], "ok", "{row}");
+    assert_eq!(
+        (row["images"].as_bool(), row["trajectory"].as_bool()),
+        (Some(false), Some(true))
+    );
+    assert_eq!(r.results["model"]["trajectory_prior"], "constant_velocity");
+    for (i, clip) in ds.clips().iter().enumerate() {
+        let n = clip.points_norm();
+        let (p4, p5) = (n[HISTORY - 2], n[HISTORY - 1]);
+        let got = points_of(&preds["clips"][i]["predictions"]["trajectory_prior"]["points_norm"]);
+        assert_eq!(got.len(), TARGETS);
+        for (j, g) in got.iter().enumerate() {
+            let k = (j + 1) as f64;
+            let want = [p5[0] + k * (p5[0] - p4[0]), p5[1] + k * (p5[1] - p4[1])];
+            assert!(dist(*g, want) < 1e-5, "clip {i} step {j}: {g:?} vs {want:?}");
+        }
+        // It is a baseline, not a copy of the model: the random model's residuals are not zero.
+        let chunked = points_of(&preds["clips"][i]["predictions"]["chunked"]["points_norm"]);
+        assert!(chunked.iter().zip(&got).any(|(a, b)| dist(*a, *b) > 1e-6), "clip {i}");
+    }
+    assert!(
+        r.text
+            .contains("Model's trajectory prior alone: the model rows' constant velocity"),
+        "{}",
+        r.text
+    );
 }
 
 #[test]
@@ -712,7 +749,7 @@ fn neighbour_leaves_an_evaluated_train_clip_out_of_its_own_neighbours() {
     assert!(r.text.contains("left out of their own neighbours"), "{}", r.text);
 }
 
-const DIAGNOSIS_KEYS: [&str; 10] = [
+const DIAGNOSIS_KEYS: [&str; 11] = [
     "chunked",
     "chunked_teacher_forced",
     "chunked_true_points",
@@ -721,6 +758,7 @@ const DIAGNOSIS_KEYS: [&str; 10] = [
     "constant_velocity",
     "copy_last",
     "nearest_neighbour",
+    "trajectory_prior",
     "last_frame",
     "decoded_last_latent",
 ];

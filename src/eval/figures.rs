@@ -36,6 +36,7 @@ pub(crate) fn row_color(kind: RowKind) -> Rgb<u8> {
         },
         RowKind::DecoderCeiling => Rgb([0, 0, 0]),
         RowKind::NearestNeighbour { .. } => Rgb([170, 170, 40]),
+        RowKind::TrajectoryPrior => Rgb([60, 140, 60]),
         RowKind::ConstantVelocity => Rgb([140, 80, 200]),
         RowKind::CopyLast => Rgb([120, 120, 120]),
         RowKind::LastFrame => viz::TRUTH,

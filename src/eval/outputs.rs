@@ -189,6 +189,9 @@ fn results_json(eval: &Evaluation) -> Result<Value> {
             "path_length_error_from_p5": "the same with both paths prefixed with the last observed anchor",
             "constant_velocity": "p5 + k (p5 - p4), clipped to [0, W] x [0, H] in pixels",
             "model_points": "the predictor's normalised points, not clipped",
+            "trajectory_prior": "the model's trajectory prior (model.trajectory_prior) from the observed history with \
+                                 no learned residual: what the rollouts forecast if their trajectory heads output zero; \
+                                 normalised, not clipped",
             "last_frame": "anchor 5's frame repeated for the 15 steps",
             "decoded_last_latent": "decoder(step-5 latent state of the history), repeated",
             "nearest_neighbour": {

@@ -32,6 +32,10 @@ pub(crate) enum RowKind {
     NearestNeighbour {
         k: usize,
     },
+    /// The model's own trajectory prior from the observed history, with no learned residual (the
+    /// bundle's neighbour bank, or constant velocity), not clipped like the model rows: what the
+    /// rollouts forecast if their trajectory heads output zero; no images.
+    TrajectoryPrior,
     /// Anchor 5's frame repeated; no trajectory.
     LastFrame,
     /// The decoder applied to the step-5 latent state, repeated; no trajectory.
@@ -53,6 +57,7 @@ impl RowKind {
             RowKind::ConstantVelocity => "constant_velocity",
             RowKind::CopyLast => "copy_last",
             RowKind::NearestNeighbour { .. } => "nearest_neighbour",
+            RowKind::TrajectoryPrior => "trajectory_prior",
             RowKind::LastFrame => "last_frame",
             RowKind::DecodedLast => "decoded_last_latent",
         }
@@ -72,6 +77,7 @@ impl RowKind {
             RowKind::ConstantVelocity => "Constant velocity (clipped)",
             RowKind::CopyLast => "Copy last point",
             RowKind::NearestNeighbour { k } => return format!("Nearest neighbour (k={k}, train split)"),
+            RowKind::TrajectoryPrior => "Model's trajectory prior alone",
             RowKind::LastFrame => "Last observed frame",
             RowKind::DecodedLast => "Decoded last latent",
         }
@@ -81,7 +87,7 @@ impl RowKind {
     pub(crate) fn has_images(self) -> bool {
         !matches!(
             self,
-            RowKind::ConstantVelocity | RowKind::CopyLast | RowKind::NearestNeighbour { .. }
+            RowKind::ConstantVelocity | RowKind::CopyLast | RowKind::NearestNeighbour { .. } | RowKind::TrajectoryPrior
         )
     }
 

@@ -410,6 +410,21 @@ fn predict(
                 ..Prediction::new(with_px(pts), Frames::None)
             }
         }
+        RowKind::TrajectoryPrior => {
+            // Both predictors carry the same prior (the bundle's bank and config); either gives it.
+            let predictor = model
+                .predictor(RolloutMode::Chunked)
+                .or_else(|_| model.predictor(RolloutMode::Oneshot))?;
+            let points = predictor.prior_points(&clip.history.points)?;
+            let norm = points
+                .get(0)?
+                .to_dtype(candle_core::DType::F32)?
+                .to_vec2::<f32>()?
+                .iter()
+                .map(|p| [p[0] as f64, p[1] as f64])
+                .collect();
+            Prediction::new(with_px(norm), Frames::None)
+        }
         RowKind::ConstantVelocity | RowKind::CopyLast => {
             // Rules in pixels, as the benchmark states them.
             let px = if kind == RowKind::CopyLast {
@@ -546,6 +561,11 @@ fn rows(model: &WorldModel, args: &EvalSettings, neighbours: &std::result::Resul
             k: neighbours.as_ref().map_or(args.neighbours, |f| f.baseline.k()),
         },
         unavailable: neighbours.as_ref().err().cloned(),
+    });
+    let no_prior = no_predictor(RolloutMode::Chunked).and(no_predictor(RolloutMode::Oneshot));
+    out.push(Row {
+        kind: RowKind::TrajectoryPrior,
+        unavailable: no_prior.map(|_| "the bundle has no predictor to take the trajectory prior from".to_string()),
     });
     for kind in [RowKind::LastFrame, RowKind::DecodedLast] {
         out.push(Row {

@@ -386,6 +386,11 @@ pub(crate) fn notes(eval: &Evaluation) -> Result<Vec<String>> {
             eval.trajectory_prior
         ));
     }
+    n.push(format!(
+        "Model's trajectory prior alone: the model rows' {} from the observed history with no learned residual \
+         (what the rollouts forecast if their trajectory heads output zero), not clipped",
+        eval.trajectory_prior.replace('_', " ")
+    ));
     if !eval.skipped.is_empty() {
         let shown: Vec<String> = eval
             .skipped

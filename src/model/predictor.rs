@@ -248,23 +248,36 @@ impl Predictor {
         let prior = self.rollout_prior(&history.points, leave_out_exact)?;
         let points_base = match self.traj_base {
             TrajBase::Chained => None,
-            TrajBase::Observed => {
-                let k = history.points.dim(1)?;
-                let p_last = history.points.narrow(1, k - 1, 1)?;
-                Some(match &prior {
-                    Some(d) => p_last.broadcast_add(d)?,
-                    None => {
-                        let velocity = p_last.sub(&history.points.narrow(1, k - 2, 1)?)?;
-                        constant_velocity(&p_last, &velocity, self.horizon)?
-                    }
-                })
-            }
+            TrajBase::Observed => Some(self.points_from_prior(&history.points, prior.as_ref())?),
         };
         Ok(RolloutPlan {
             prior,
             anchor,
             points_base,
         })
+    }
+
+    /// The trajectory prior's forecast of every rollout step from the observed window
+    /// `history_points` [b, K, 2], as points [b, horizon, 2]: the neighbour forecast with the bank, else
+    /// constant velocity from the window's last two points. A rollout whose trajectory residuals are
+    /// all zero forecasts exactly these points, so it is the baseline that shows what the learned
+    /// residual adds (the evaluation's `trajectory_prior` row).
+    pub(crate) fn prior_points(&self, history_points: &Tensor) -> Result<Tensor> {
+        let prior = self.rollout_prior(history_points, false)?;
+        self.points_from_prior(history_points, prior.as_ref())
+    }
+
+    /// The window's last point plus the prior's displacements, or constant velocity without them.
+    fn points_from_prior(&self, history_points: &Tensor, prior: Option<&Tensor>) -> Result<Tensor> {
+        let k = history_points.dim(1)?;
+        let p_last = history_points.narrow(1, k - 1, 1)?;
+        match prior {
+            Some(d) => p_last.broadcast_add(d),
+            None => {
+                let velocity = p_last.sub(&history_points.narrow(1, k - 2, 1)?)?;
+                constant_velocity(&p_last, &velocity, self.horizon)
+            }
+        }
     }
 
     fn rollout_prior(&self, history_points: &Tensor, leave_out_exact: bool) -> Result<Option<Tensor>> {
