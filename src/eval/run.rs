@@ -416,14 +416,7 @@ fn predict(
                 .predictor(RolloutMode::Chunked)
                 .or_else(|_| model.predictor(RolloutMode::Oneshot))?;
             let points = predictor.prior_points(&clip.history.points)?;
-            let norm = points
-                .get(0)?
-                .to_dtype(candle_core::DType::F32)?
-                .to_vec2::<f32>()?
-                .iter()
-                .map(|p| [p[0] as f64, p[1] as f64])
-                .collect();
-            Prediction::new(with_px(norm), Frames::None)
+            Prediction::new(with_px(first_clip_points(&points)?), Frames::None)
         }
         RowKind::ConstantVelocity | RowKind::CopyLast => {
             // Rules in pixels, as the benchmark states them.
@@ -595,7 +588,12 @@ fn encode_truth(model: &WorldModel, sample: &crate::data::ClipSample, history: &
 
 /// The points of a single-clip state as `f64` pairs.
 fn state_points(state: &LatentState) -> Result<Vec<Point>> {
-    let pts: Vec<Vec<f32>> = state.points.get(0)?.to_vec2()?;
+    first_clip_points(&state.points)
+}
+
+/// The first clip's points of a [b, steps, 2] tensor, whatever its dtype.
+fn first_clip_points(points: &candle_core::Tensor) -> Result<Vec<Point>> {
+    let pts: Vec<Vec<f32>> = points.get(0)?.to_dtype(candle_core::DType::F32)?.to_vec2()?;
     Ok(pts.iter().map(|p| [p[0] as f64, p[1] as f64]).collect())
 }
 
