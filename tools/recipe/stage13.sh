@@ -18,10 +18,7 @@ rm -rf "$OUT/b-transplant" "$OUT/b-trained"
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b-transplant" --dtype f32
 step transplant python3 tools/oneshot_to_chunked.py "$OUT/b-transplant"
 synth data/synth 1000 0
-for split in train val; do
-  step "cache-$split" "$BIN/surgwam" data cache data/synth --split "$split" \
-    --weights "$OUT/b-transplant" --cache-dir runs/cache-s0
-done
+caches data/synth "$OUT/b-transplant" runs/cache-s0
 cp -r "$OUT/b-transplant" "$OUT/b-trained"
 # The trainer writes the trained predictor into --bundle.
 step train-chunked "$BIN/surgwam-train" --config configs/tiny-predictor-from-oneshot-chunked.toml \

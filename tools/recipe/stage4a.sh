@@ -20,24 +20,9 @@ step convert-prior "$BIN/surgwam" convert --weights weights --out "$OUT/w-prior0
   --neighbour-prior data/synth-s16 --neighbour-prior data/synth-s17
 # The training set: a third fresh seed the bank does not hold.
 synth data/synth-s18 3000 18
-for split in train val; do
-  step "cache-$split" "$BIN/surgwam" data cache data/synth-s18 --split "$split" \
-    --weights "$OUT/w-prior0" --cache-dir runs/cache-s18
-done
-rm -rf "$OUT/w-prior-c" "$OUT/w-prior-o"
-cp -r "$OUT/w-prior0" "$OUT/w-prior-c"
-cp -r "$OUT/w-prior0" "$OUT/w-prior-o"
-# Both predictors at once, one thread each (the trainer writes the trained predictor into --bundle).
-RAYON_NUM_THREADS=1 step train-chunked "$BIN/surgwam-train" --config configs/tiny-predictor-neighbour-prior-chunked.toml \
-  --out runs/neighbour-prior-chunked --bundle "$OUT/w-prior-c" --no-progress &
-pc=$!
-RAYON_NUM_THREADS=1 step train-oneshot "$BIN/surgwam-train" --config configs/tiny-predictor-neighbour-prior-oneshot.toml \
-  --out runs/neighbour-prior-oneshot --bundle "$OUT/w-prior-o" --no-progress
-wait $pc
+caches data/synth-s18 "$OUT/w-prior0" runs/cache-s18
 # One bundle: the chunked run's, with the one-shot run's one-shot predictor.
-rm -rf "$OUT/w-final32"
-cp -r "$OUT/w-prior-c" "$OUT/w-final32"
-cp "$OUT/w-prior-o/predictor_oneshot.safetensors" "$OUT/w-final32/"
-(cd "$OUT/w-final32" && sha256sum config.toml *.safetensors > SHA256SUMS)
+train_pair "$OUT/w-prior0" configs/tiny-predictor-neighbour-prior-chunked.toml runs/neighbour-prior-chunked \
+  configs/tiny-predictor-neighbour-prior-oneshot.toml runs/neighbour-prior-oneshot "$OUT/w-final32"
 step convert-f16 "$BIN/surgwam" convert --weights "$OUT/w-final32" --out "$OUT/w-ship" --dtype f16
 echo "== $(date -u +%FT%TZ) stage 4a done: $OUT/w-ship" | tee -a "$log"
