@@ -125,6 +125,8 @@ class Step:
         self.dir = d
         self.model = Model(d)
         self.tc = tomllib.loads((d / "train_config.toml").read_text())
+        if self.tc["loss"].get("traj_units", "normalised") != "normalised":
+            sys.exit("torch_train_reference: loss.traj_units other than \"normalised\" has no PyTorch peer here; bench a config without it")
         if self.tc["loss"].get("ssim", 0.0) != 0.0:
             sys.exit("torch_train_reference: the SSIM term (loss.ssim) has no PyTorch peer here; bench a config without it")
         self.batch = load_file(d / "train_batch.safetensors")

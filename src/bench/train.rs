@@ -53,6 +53,9 @@ pub(crate) const SETUP: &str = "train_setup.json";
 /// clipped gradient, so they compare the backward pass itself.
 pub const MOMENT_PREFIX: &str = "adam_m.";
 
+/// The original (width, height) of the step's clips: the synthetic benchmark's.
+const BENCH_FRAME_SIZE: (u32, u32) = (480, 270);
+
 /// Relative tolerance of the loss terms and the updated weights (tools/torch_train_reference.py).
 pub const TOL: f64 = 1e-4;
 
@@ -159,6 +162,8 @@ impl TrainSetup {
             truth: Truth {
                 state: LatentState { mid, last, points },
                 frames: Some(frames),
+                // The synthetic benchmark's frame size; only `loss.traj_units = "pixels"` reads it.
+                sizes: vec![BENCH_FRAME_SIZE; b],
             },
         })
     }

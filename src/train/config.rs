@@ -120,6 +120,8 @@ pub struct LossConfig {
     pub(crate) traj_position: f64,
     pub(crate) velocity: f64,
     pub(crate) endpoint: f64,
+    /// The units the three trajectory terms measure point errors in (`TrajUnits`).
+    pub(crate) traj_units: TrajUnits,
     /// Per-step weights rise linearly from `step_weight_first` (step 1) to `step_weight_last` (step H).
     pub(crate) step_weight_first: f64,
     pub(crate) step_weight_last: f64,
@@ -147,11 +149,25 @@ impl Default for LossConfig {
             traj_position: 5.0,
             velocity: 2.0,
             endpoint: 2.0,
+            traj_units: TrajUnits::Normalised,
             step_weight_first: 1.0,
             step_weight_last: 1.8,
             rgb_steps_per_sample: 0,
         }
     }
+}
+
+/// The units of the trajectory loss terms (position, velocity, endpoint).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrajUnits {
+    /// The paper's: x / width and y / height. On a 480 x 270 frame a pixel of vertical error then
+    /// costs 480 / 270 = 1.78 times a pixel of horizontal error.
+    #[default]
+    Normalised,
+    /// Beyond the paper: both axes in units of the frame's longer side, so a pixel of error costs
+    /// the same in x and in y, as it does in ADE and FDE (the longer axis keeps its scale).
+    Pixels,
 }
 
 /// Which tip displacement moves the composer's tool layer while it trains (stage `composer`).

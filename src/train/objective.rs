@@ -4,7 +4,7 @@
 use candle_core::{Device, Result, Tensor};
 use serde::Serialize;
 
-use super::config::{LossConfig, TrainConfig};
+use super::config::{LossConfig, TrainConfig, TrajUnits};
 use super::losses;
 use crate::model::kernels::autograd::{broadcast_add, broadcast_mul};
 use crate::model::state::{slide_window, LatentState};
@@ -69,10 +69,32 @@ impl LossTerms {
 }
 
 /// Ground truth of a batch: all 20 anchors. Latents [b, 20, n, d]; points [b, 20, 2]; frames
-/// [b, 20, 3, s, s] (needed only when an image loss has weight).
+/// [b, 20, 3, s, s] (needed only when an image loss has weight); each clip's original (width,
+/// height), which `loss.traj_units = "pixels"` measures point errors by.
 pub(crate) struct Truth {
     pub(crate) state: LatentState,
     pub(crate) frames: Option<Tensor>,
+    pub(crate) sizes: Vec<(u32, u32)>,
+}
+
+/// Per-clip factors [b, 1, 2] that turn normalised points (x / width, y / height) into units of
+/// the frame's longer side: (width, height) / max(width, height). `None` for the paper's
+/// normalised units.
+pub(crate) fn traj_unit_scale(units: TrajUnits, sizes: &[(u32, u32)], dev: &Device) -> Result<Option<Tensor>> {
+    match units {
+        TrajUnits::Normalised => Ok(None),
+        TrajUnits::Pixels => {
+            let mut f = Vec::with_capacity(sizes.len() * 2);
+            for &(w, h) in sizes {
+                if w == 0 || h == 0 {
+                    candle_core::bail!("a clip's original size is {w} x {h}: trajectory units need both sides");
+                }
+                let m = w.max(h) as f32;
+                f.extend([w as f32 / m, h as f32 / m]);
+            }
+            Tensor::from_vec(f, (sizes.len(), 1, 2), dev).map(Some)
+        }
+    }
 }
 
 /// How predictions are fed back into the window during a training rollout.
@@ -196,6 +218,15 @@ pub(crate) fn predictor_loss(
     let gt = truth.state.narrow_steps(history, h)?;
     let (pg, tg) = (pred.grids()?, gt.grids()?);
     let p_last = truth.state.points.narrow(1, history - 1, 1)?;
+    // The trajectory terms' points, in the units `loss.traj_units` measures errors in.
+    let scale = traj_unit_scale(loss.traj_units, &truth.sizes, &dev)?;
+    let in_units = |p: &Tensor| -> Result<Tensor> {
+        match &scale {
+            Some(s) => p.broadcast_mul(s),
+            None => Ok(p.clone()),
+        }
+    };
+    let (pred_points, gt_points, p_last) = (in_units(&pred.points)?, in_units(&gt.points)?, in_units(&p_last)?);
 
     let mut terms = LossTerms::default();
     let mut total = Tensor::zeros((), candle_core::DType::F32, &dev)?;
@@ -210,17 +241,17 @@ pub(crate) fn predictor_loss(
     add(token_mse, loss.token_mse, &mut terms.token_mse)?;
     add(token_cosine, loss.token_cosine, &mut terms.token_cosine)?;
     add(
-        losses::trajectory_position(&pred.points, &gt.points, &w)?,
+        losses::trajectory_position(&pred_points, &gt_points, &w)?,
         loss.traj_position,
         &mut terms.traj_position,
     )?;
     add(
-        losses::velocity(&pred.points, &gt.points, &p_last, &w)?,
+        losses::velocity(&pred_points, &gt_points, &p_last, &w)?,
         loss.velocity,
         &mut terms.velocity,
     )?;
     add(
-        losses::endpoint(&pred.points, &gt.points)?,
+        losses::endpoint(&pred_points, &gt_points)?,
         loss.endpoint,
         &mut terms.endpoint,
     )?;
@@ -390,6 +421,61 @@ mod tests {
             },
             points,
         )
+    }
+
+    #[test]
+    fn pixel_units_make_a_pixel_of_error_cost_the_same_in_x_and_in_y() {
+        let cfg = ModelConfig::tiny();
+        let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+        let (state, _) = truth(&cfg);
+        let truth = Truth {
+            state,
+            frames: None,
+            sizes: vec![(480, 270)],
+        };
+        let future = truth.state.narrow_steps(5, 15).unwrap();
+        // The truth's own future, its points moved 12 px right or 12 px down at every step.
+        let moved = |dx: f32, dy: f32| LatentState {
+            points: future
+                .points
+                .broadcast_add(&Tensor::from_vec(vec![dx / 480.0, dy / 270.0], (1, 1, 2), &Device::Cpu).unwrap())
+                .unwrap(),
+            ..future.clone()
+        };
+        let terms = |pred: &LatentState, units: TrajUnits| {
+            let loss = LossConfig {
+                traj_units: units,
+                ..LossConfig::default()
+            };
+            predictor_loss(&model, pred, &truth, 5, &loss, &mut Rng::new(0))
+                .unwrap()
+                .terms
+        };
+        let (right, down) = (moved(12.0, 0.0), moved(0.0, 12.0));
+        let paper = (
+            terms(&right, TrajUnits::Normalised),
+            terms(&down, TrajUnits::Normalised),
+        );
+        let pixels = (terms(&right, TrajUnits::Pixels), terms(&down, TrajUnits::Pixels));
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-4 * b.abs().max(1e-12);
+        // The paper's units: 12 px down costs 480 / 270 times 12 px right.
+        assert!(paper.0.traj_position > 0.0);
+        assert!(close(paper.1.traj_position / paper.0.traj_position, 480.0 / 270.0));
+        assert!(close(paper.1.endpoint / paper.0.endpoint, 480.0 / 270.0));
+        // Pixel units: the same cost either way, and the longer axis keeps its scale.
+        assert!(close(pixels.1.traj_position, pixels.0.traj_position));
+        assert!(close(pixels.1.endpoint, pixels.0.endpoint));
+        assert!(close(pixels.0.traj_position, paper.0.traj_position));
+        // The velocity term sees the offset once, in the step from the last observed point.
+        assert!(close(paper.1.velocity / paper.0.velocity, 480.0 / 270.0));
+        assert!(close(pixels.1.velocity, pixels.0.velocity));
+        // The token terms are untouched by the units.
+        assert_eq!(pixels.1.token_mse, paper.1.token_mse);
+        // A clip without a size cannot be measured in pixels.
+        assert!(traj_unit_scale(TrajUnits::Pixels, &[(480, 0)], &Device::Cpu).is_err());
+        assert!(traj_unit_scale(TrajUnits::Normalised, &[(480, 0)], &Device::Cpu)
+            .unwrap()
+            .is_none());
     }
 
     /// The last chunk's points as a function of the history: with rho = 1 its window holds only

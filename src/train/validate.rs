@@ -63,6 +63,8 @@ pub(crate) fn validate_predictor(
                 points: frames.points(clips, &dev)?,
             },
             frames: Some(frames.frames(clips, &dev)?),
+            // `points` above checked every clip index.
+            sizes: clips.iter().map(|&c| frames.sizes()[c]).collect(),
         };
         let history = truth.state.narrow_steps(0, r.history)?;
         // Detached: nothing is trained here, so the loss and the decode below keep no graph alive
