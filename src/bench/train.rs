@@ -65,7 +65,16 @@ pub const TOL: f64 = 1e-4;
 pub(crate) fn recipe(preset: &str, batch: Option<usize>) -> anyhow::Result<(TrainConfig, String)> {
     let (mut tc, mut source) = match std::fs::read_to_string(RECIPE) {
         Ok(text) => (TrainConfig::from_toml_str(&text)?, RECIPE.to_string()),
-        Err(_) => (TrainConfig::default(), "TrainConfig::default()".to_string()),
+        Err(e) => {
+            // Said aloud: from another directory the bench would otherwise time a different step
+            // (batch 1, no image-term subsampling) with only the JSON's `recipe` to show it.
+            eprintln!(
+                "note: {RECIPE} not readable from {} ({e}); the train item times the paper's defaults \
+                 (TrainConfig::default()); run from the repository root for the recipe's step",
+                std::env::current_dir().map_or_else(|_| "here".to_string(), |d| d.display().to_string())
+            );
+            (TrainConfig::default(), "TrainConfig::default()".to_string())
+        }
     };
     let b = batch.unwrap_or(if preset == "tiny" { tc.batch_size } else { 1 });
     if b != tc.batch_size {
