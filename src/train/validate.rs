@@ -35,6 +35,13 @@ pub(crate) fn psnr(pred: &Tensor, truth: &Tensor) -> anyhow::Result<Vec<f64>> {
     )
 }
 
+/// Validation clips rolled out, decoded and scored at once by `validate_predictor`. Its image terms
+/// decode all 15 steps of every clip, and the SSIM term's dozen intermediates of that size are the
+/// predictor stage's peak memory: 4 clips rather than 8 took a chunked epoch of the tiny recipe on
+/// 2,100 clips from 918,356 to 757,512 kB peak RSS (docs/PERFORMANCE.md), for a validation score
+/// that moves in the 8th digit (ADE and PSNR unchanged).
+const PREDICTOR_VAL_CLIPS: usize = 4;
+
 /// Closed loop over the validation clips: the model sees only its own predictions after the history.
 pub(crate) fn validate_predictor(
     model: &WorldModel,
@@ -54,7 +61,7 @@ pub(crate) fn validate_predictor(
         ..cfg.loss.clone()
     };
     let idx: Vec<usize> = (0..n).collect();
-    for clips in idx.chunks(8) {
+    for clips in idx.chunks(PREDICTOR_VAL_CLIPS) {
         let (mid, last) = batch::latents(cache, clips)?;
         let truth = Truth {
             state: LatentState {
