@@ -123,6 +123,16 @@ pub struct PredictorConfig {
     /// Neighbours averaged by the `neighbour` prior.
     #[serde(default = "default_traj_prior_k")]
     pub(crate) traj_prior_k: usize,
+    /// Beyond the default: the weight of the vertical components in the `neighbour` prior's
+    /// distance between histories (normalised points, x / width and y / height). 1 (the default,
+    /// and what bundles made before this field existed hold) weighs a pixel of vertical difference
+    /// width / height times a horizontal one; height / width (0.5625 at 480x270) makes a pixel count
+    /// the same either way, as ADE does. Read at load time, like `traj_prior_k`.
+    #[serde(
+        default = "default_traj_prior_y_scale",
+        skip_serializing_if = "is_default_traj_prior_y_scale"
+    )]
+    pub(crate) traj_prior_y_scale: f64,
     /// What the visual head knows of the forecast's own action. `none` (the paper's eq. (4), and what
     /// bundles made before this field existed hold): only the context and the future-step
     /// embedding. `tip` (an option beyond the paper): each token of step K+j also gets where the
@@ -178,6 +188,14 @@ pub(crate) enum PointFeatures {
 
 fn default_traj_prior_k() -> usize {
     8
+}
+
+fn default_traj_prior_y_scale() -> f64 {
+    1.0
+}
+
+fn is_default_traj_prior_y_scale(v: &f64) -> bool {
+    *v == default_traj_prior_y_scale()
 }
 
 /// The prior of the trajectory head's residual (see `PredictorConfig::traj_prior`).
@@ -554,6 +572,7 @@ impl ModelConfig {
                 depth_embedding: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
+                traj_prior_y_scale: default_traj_prior_y_scale(),
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -613,6 +632,7 @@ impl ModelConfig {
                 depth_embedding: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
+                traj_prior_y_scale: default_traj_prior_y_scale(),
                 layer_norm_eps: 1e-6,
                 head_init_std: 2e-3,
             },
@@ -695,6 +715,12 @@ impl ModelConfig {
         }
         if p.traj_prior_k == 0 {
             problems.push("predictor.traj_prior_k must be at least 1".into());
+        }
+        if !(p.traj_prior_y_scale.is_finite() && p.traj_prior_y_scale > 0.0) {
+            problems.push(format!(
+                "predictor.traj_prior_y_scale must be a positive number, got {}",
+                p.traj_prior_y_scale
+            ));
         }
         if r.history < 2 {
             problems.push("rollout.history must be at least 2 (the velocity needs two points)".into());
@@ -786,6 +812,17 @@ mod tests {
     }
 
     #[test]
+    fn the_priors_vertical_weight_is_written_only_when_set() {
+        // Bundles made before the field existed (the shipped one among them) keep their text.
+        let text = ModelConfig::tiny().to_toml_string().unwrap();
+        assert!(!text.contains("traj_prior_y_scale"), "{text}");
+        let mut cfg = ModelConfig::tiny();
+        cfg.predictor.traj_prior_y_scale = 0.5625;
+        let back = ModelConfig::from_toml_str(&cfg.to_toml_string().unwrap()).unwrap();
+        assert_eq!(back.predictor.traj_prior_y_scale, 0.5625);
+    }
+
+    #[test]
     fn paper_rollout_defaults() {
         let r = RolloutConfig::default();
         assert_eq!((r.history, r.chunk, r.horizon), (5, 3, 15));
@@ -801,7 +838,12 @@ mod tests {
         cfg.rollout.horizon = 14;
         cfg.rollout.ensemble = 0;
         cfg.rollout.ensemble_point_noise = f32::NAN;
+        cfg.predictor.traj_prior_y_scale = 0.0;
         let err = cfg.validate().unwrap_err().to_string();
+        assert!(
+            err.contains("traj_prior_y_scale must be a positive number, got 0"),
+            "{err}"
+        );
         assert!(err.contains("mid_layer"), "{err}");
         assert!(err.contains("horizon"), "{err}");
         assert!(err.contains("rollout.ensemble 0 must be odd"), "{err}");

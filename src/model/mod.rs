@@ -373,6 +373,7 @@ impl WorldModel {
                     )
                 })?;
                 let bank = neighbours::NeighbourBaseline::from_tensors(&tensors, cfg.predictor.traj_prior_k)
+                    .and_then(|b| b.with_y_scale(cfg.predictor.traj_prior_y_scale))
                     .with_context(|| format!("in {}", path.display()))?;
                 anyhow::ensure!(
                     bank.steps() >= cfg.rollout.horizon,

@@ -27,6 +27,8 @@ use candle_core::{DType, Device, Tensor};
 pub struct NeighbourBaseline {
     k: usize,
     history_len: usize,
+    /// The weight of the vertical components of the feature (`with_y_scale`; 1 by default).
+    y_scale: f64,
     /// Per training clip: its history as fitted (what the bank file stores).
     histories: Vec<Vec<[f64; 2]>>,
     features: Vec<Vec<f64>>,
@@ -85,24 +87,39 @@ impl NeighbourBaseline {
         Ok(Self {
             k: k.min(histories.len()),
             history_len,
-            features: histories.iter().map(|h| Self::feature(h)).collect(),
+            y_scale: 1.0,
+            features: histories.iter().map(|h| Self::feature(h, 1.0)).collect(),
             histories,
             futures_rel,
         })
     }
 
-    /// The weighted feature of a history (the type's docs): 2 (n - 1) shape values, 2 velocity, 2 position.
-    pub(crate) fn feature(history: &[[f64; 2]]) -> Vec<f64> {
+    /// The same bank with the vertical components of every feature weighted by `y_scale`
+    /// (`predictor.traj_prior_y_scale`): height / width makes a pixel of difference count the same
+    /// in x and y. Must be positive and finite.
+    pub(crate) fn with_y_scale(mut self, y_scale: f64) -> anyhow::Result<Self> {
+        anyhow::ensure!(
+            y_scale.is_finite() && y_scale > 0.0,
+            "the vertical weight must be a positive number, got {y_scale}"
+        );
+        self.y_scale = y_scale;
+        self.features = self.histories.iter().map(|h| Self::feature(h, y_scale)).collect();
+        Ok(self)
+    }
+
+    /// The weighted feature of a history (the type's docs): 2 (n - 1) shape values, 2 velocity, 2
+    /// position; every y component also times `y_scale`.
+    pub(crate) fn feature(history: &[[f64; 2]], y_scale: f64) -> Vec<f64> {
         let (ws, wv, wp) = Self::WEIGHTS;
         let n = history.len();
         let last = history[n - 1];
         let mut f = Vec::with_capacity(2 * n + 2);
         for p in &history[..n - 1] {
-            f.extend([ws * (p[0] - last[0]), ws * (p[1] - last[1])]);
+            f.extend([ws * (p[0] - last[0]), ws * y_scale * (p[1] - last[1])]);
         }
         let prev = history[n - 2];
-        f.extend([wv * (last[0] - prev[0]), wv * (last[1] - prev[1])]);
-        f.extend([wp * last[0], wp * last[1]]);
+        f.extend([wv * (last[0] - prev[0]), wv * y_scale * (last[1] - prev[1])]);
+        f.extend([wp * last[0], wp * y_scale * last[1]]);
         f
     }
 
@@ -137,7 +154,7 @@ impl NeighbourBaseline {
             history.len(),
             self.history_len
         );
-        let q = Self::feature(history);
+        let q = Self::feature(history, self.y_scale);
         let mut d: Vec<(f64, usize)> = self
             .features
             .iter()
@@ -265,7 +282,7 @@ mod tests {
     #[test]
     fn neighbour_feature_has_the_documented_layout() {
         let h = [[0.1, 0.2], [0.2, 0.2], [0.3, 0.25], [0.35, 0.3], [0.4, 0.4]];
-        let f = NeighbourBaseline::feature(&h);
+        let f = NeighbourBaseline::feature(&h, 1.0);
         let (ws, wv, wp) = NeighbourBaseline::WEIGHTS;
         let want = [
             ws * -0.3,
@@ -326,6 +343,25 @@ mod tests {
                 assert!((a[0] - b[0]).abs() < 1e-12 && (a[1] - b[1]).abs() < 1e-12, "clip {i}");
             }
         }
+    }
+
+    #[test]
+    fn the_vertical_weight_changes_which_history_is_nearest() {
+        // The query rests at (0.5, 0.5); clip 0 rests 0.10 below it, clip 1 0.08 to its right.
+        let still = |x: f64, y: f64| vec![[x, y]; 5];
+        let histories = vec![still(0.5, 0.6), still(0.58, 0.5)];
+        let futures = vec![vec![[0.5, 0.7]; 3], vec![[0.68, 0.5]; 3]];
+        let bank = NeighbourBaseline::fit(&histories, &futures, 1).unwrap();
+        let query = still(0.5, 0.5);
+        // Both axes alike: clip 1 is nearer (0.08 against 0.10), and its future moves right.
+        assert_eq!(bank.neighbours(&query, None).unwrap(), vec![1]);
+        assert!(bank.predict(&query).unwrap()[0][0] > 0.55);
+        // Vertical differences at half weight: clip 0 is nearer (0.05 against 0.08).
+        let bank = bank.with_y_scale(0.5).unwrap();
+        assert_eq!(bank.neighbours(&query, None).unwrap(), vec![0]);
+        assert!(bank.predict(&query).unwrap()[0][1] > 0.55);
+        assert!(bank.clone().with_y_scale(0.0).is_err());
+        assert!(bank.with_y_scale(f64::NAN).is_err());
     }
 
     #[test]
