@@ -440,14 +440,15 @@ impl WorldModel {
     }
 
     /// What the predictors' trajectory residual is added to, in words: `constant_velocity`, or
-    /// `neighbour prior (k = 8, 4200 training trajectories)`.
+    /// `neighbour prior (k = 16, 4200 training trajectories, vertical weight 1.778)`.
     pub fn trajectory_prior_description(&self) -> String {
         match &self.trajectory_prior {
             None => "constant_velocity".to_string(),
             Some(bank) => format!(
-                "neighbour prior (k = {}, {} training trajectories)",
+                "neighbour prior (k = {}, {} training trajectories, vertical weight {})",
                 bank.k(),
-                bank.len()
+                bank.len(),
+                bank.y_scale()
             ),
         }
     }

@@ -123,6 +123,11 @@ impl NeighbourBaseline {
         f
     }
 
+    /// The weight of the vertical components of the search's feature (`with_y_scale`).
+    pub(crate) fn y_scale(&self) -> f64 {
+        self.y_scale
+    }
+
     /// The k actually used (the requested k, at most the number of training clips).
     pub(crate) fn k(&self) -> usize {
         self.k
