@@ -363,6 +363,36 @@ fn frame_cache_files(cache: &Path) -> Vec<PathBuf> {
 }
 
 #[test]
+fn without_image_terms_the_predictor_stage_takes_points_and_sizes_from_the_latent_cache() {
+    // With no image term the stage opens no train frame cache: every batch's points and clip sizes
+    // come from its latent cache files (one read per clip), and pixel trajectory units use them.
+    let dir = tmp("no-image-terms");
+    let bundle = autoencoder_bundle(&dir);
+    let run = |units: &str| {
+        let mut c = config(Stage::Predictor, &dir, 1);
+        c.data.cache = dir.join("cache-predictor");
+        let text = format!("[loss]\nrgb = 0.0\nsobel = 0.0\ntemporal_diff = 0.0\ntraj_units = \"{units}\"\n");
+        c.loss = TrainConfig::from_toml_str(&text).unwrap().loss;
+        let out = dir.join(format!("pred-{units}"));
+        surgwam::train::run(&c, &args(&out, &bundle)).unwrap();
+        (c.data.cache, scores(&out))
+    };
+    let (cache, normalised) = run("normalised");
+    let (_, pixels) = run("pixels");
+    let files = frame_cache_files(&cache);
+    assert!(
+        files
+            .iter()
+            .all(|p| !p.file_name().unwrap().to_string_lossy().starts_with("frames-train-")),
+        "{files:?}"
+    );
+    let position = |s: &[serde_json::Value]| s[0]["train"]["traj_position"].as_f64().unwrap();
+    assert!(position(&normalised).is_finite() && position(&pixels).is_finite());
+    // The 160 x 90 clips' sizes reached the loss: their vertical errors are weighed 90 / 160.
+    assert_ne!(position(&normalised), position(&pixels));
+}
+
+#[test]
 fn frames_stream_from_a_cache_built_once_and_rebuilt_when_truncated() {
     let dir = tmp("frames");
     let c = config(Stage::Autoencoder, &dir, 2);

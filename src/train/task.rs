@@ -112,24 +112,17 @@ impl<'a> PredictorTask<'a> {
 
 impl StageTask for PredictorTask<'_> {
     fn loss(&self, clips: &[usize], rho: f64, rng: &mut Rng) -> anyhow::Result<(Tensor, LossTerms)> {
-        let (mid, last) = batch::latents(&self.train_cache, clips)?;
-        let (points, sizes) = match &self.train_frames {
-            // `points` checks every clip index, so `sizes` may index with them.
-            Some(f) => (
-                f.points(clips, &self.device)?,
-                clips.iter().map(|&c| f.sizes()[c]).collect(),
-            ),
-            None => {
-                let cached = clips
-                    .iter()
-                    .map(|&c| self.train_cache.get(c))
-                    .collect::<anyhow::Result<Vec<_>>>()?;
-                let points: Vec<&Tensor> = cached.iter().map(|x| &x.points_norm).collect();
-                (
-                    Tensor::stack(&points, 0)?,
-                    cached.iter().map(|x| x.original_size).collect(),
-                )
-            }
+        // One read of each clip's latent file gives its latents, points and size; the points come
+        // from the frame cache when the image terms read it anyway.
+        let batch::CachedBatch {
+            mid,
+            last,
+            points,
+            sizes,
+        } = batch::cached(&self.train_cache, clips)?;
+        let points = match &self.train_frames {
+            Some(f) => f.points(clips, &self.device)?,
+            None => points,
         };
         let truth = Truth {
             sizes,

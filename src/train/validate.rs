@@ -84,8 +84,8 @@ pub(crate) fn validate_predictor(
         let p = pred.points.to_vec3::<f32>()?;
         let g = truth.state.points.narrow(1, r.history, r.horizon)?.to_vec3::<f32>()?;
         let as_points = |steps: &[Vec<f32>]| steps.iter().map(|q| [q[0] as f64, q[1] as f64]).collect::<Vec<_>>();
-        for (i, &c) in clips.iter().enumerate() {
-            let (w, h) = (frames.sizes()[c].0 as f64, frames.sizes()[c].1 as f64);
+        for (i, &(w, h)) in truth.sizes.iter().enumerate() {
+            let (w, h) = (w as f64, h as f64);
             let (pp, gp) = (to_pixels(&as_points(&p[i]), w, h), to_pixels(&as_points(&g[i]), w, h));
             ade += crate::eval::trajectory_metrics::ade(&pp, &gp)?;
             fde += crate::eval::trajectory_metrics::fde(&pp, &gp)?;

@@ -1,8 +1,16 @@
 # Shared by the stage scripts of tools/recipe (sourced, not run): `step` runs one command of a stage
 # under GNU time, logging its start, end, wall time and peak RSS to $log; `synth` makes a synthetic
 # set once, keeping one that is already complete; `caches` builds a set's train and val latent caches;
-# `train_pair` trains both predictors side by side and merges them into one bundle. The caller sets BIN
-# (the release binaries) and log.
+# `train_pair` trains both predictors side by side and merges them into one bundle. A stage script
+# sources this file, then calls `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release binaries,
+# overridable), OUT (overridable), the log $OUT/NAME.log and two compute threads unless set.
+recipe_start() { # recipe_start NAME DEFAULT_OUT
+  BIN=${BIN:-target/release}
+  OUT=${OUT:-$2}
+  mkdir -p "$OUT" data runs
+  log="$OUT/$1.log"
+  export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+}
 step() {
   local name=$1
   shift

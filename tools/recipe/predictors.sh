@@ -7,13 +7,9 @@
 # every step (GNU time) to OUT/predictors.log. Whether the result ships is decided on validation
 # afterwards; this script only builds OUT/b-scratch (f32) and OUT/b-scratch-f16.
 set -euo pipefail
-BIN=${BIN:-target/release}
-OUT=${OUT:-runs/stage15}
-mkdir -p "$OUT" data runs
-log="$OUT/predictors.log"
 # shellcheck source=tools/recipe/common.sh
 source "$(dirname "$0")/common.sh"
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+recipe_start predictors runs/stage15
 echo "== $(date -u +%FT%TZ) stage 15 start" | tee -a "$log"
 rm -rf "$OUT/b-frozen" "$OUT/b-scratch-f16"
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b-frozen" --dtype f32

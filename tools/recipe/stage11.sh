@@ -6,13 +6,9 @@
 # step (GNU time) to OUT/stage11.log. Which of the two trained predictors ships is decided on
 # validation afterwards (docs/ABLATION.md, "Stage 11": neither was adopted); this script only trains them.
 set -euo pipefail
-BIN=${BIN:-target/release}
-OUT=${OUT:-runs/stage11}
-mkdir -p "$OUT" data runs
-log="$OUT/stage11.log"
 # shellcheck source=tools/recipe/common.sh
 source "$(dirname "$0")/common.sh"
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+recipe_start stage11 runs/stage11
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 grep -q '^traj_prior_k = 16$' "$OUT/b0/config.toml" || { echo "the bundle's prior is not k = 16" >&2; exit 1; }
 synth data/synth-s21 3000 21

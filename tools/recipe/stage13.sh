@@ -7,13 +7,9 @@
 # builds the two candidates: OUT/b-transplant (the one-shot weights, untrained as chunked) and
 # OUT/b-trained (after the epoch), both f32.
 set -euo pipefail
-BIN=${BIN:-target/release}
-OUT=${OUT:-runs/stage13}
-mkdir -p "$OUT" data runs
-log="$OUT/stage13.log"
 # shellcheck source=tools/recipe/common.sh
 source "$(dirname "$0")/common.sh"
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+recipe_start stage13 runs/stage13
 rm -rf "$OUT/b-transplant" "$OUT/b-trained"
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b-transplant" --dtype f32
 step transplant python3 tools/oneshot_to_chunked.py "$OUT/b-transplant"

@@ -6,13 +6,9 @@
 # `cargo build --release`; BIN and OUT may be overridden. Logs the wall time and peak RSS of every
 # step (GNU time) to OUT/stage16.log. Whether anything ships is decided on validation afterwards.
 set -euo pipefail
-BIN=${BIN:-target/release}
-OUT=${OUT:-runs/stage16}
-mkdir -p "$OUT" data runs
-log="$OUT/stage16.log"
 # shellcheck source=tools/recipe/common.sh
 source "$(dirname "$0")/common.sh"
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+recipe_start stage16 runs/stage16
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 synth data/synth-s43 3000 43
 caches data/synth-s43 "$OUT/b0" runs/cache-s43

@@ -4,13 +4,9 @@
 # repository root after `cargo build --release`; BIN and OUT may be overridden. Logs the wall time
 # and peak RSS of every step (GNU time) to OUT/stage4a.log.
 set -euo pipefail
-BIN=${BIN:-target/release}
-OUT=${OUT:-runs/stage4a}
-mkdir -p "$OUT" data runs
-log="$OUT/stage4a.log"
 # shellcheck source=tools/recipe/common.sh
 source "$(dirname "$0")/common.sh"
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}
+recipe_start stage4a runs/stage4a
 # The prior's bank: the train splits of two fresh seeds (2 x 2,100 clips).
 synth data/synth-s16 3000 16 &
 p16=$!
