@@ -1,0 +1,16 @@
+#!/usr/bin/env bash
+# Stage 19 (an experiment on top of the shipped recipe; docs/ABLATION.md, "Stage 19"): a second
+# closed-loop epoch in pixel units for each shipped (stage-17) predictor, on 2,100 clips of seed 44.
+# Run from the repository root after `cargo build --release`; BIN and OUT may be overridden. Logs the
+# wall time and peak RSS of every step (GNU time) to OUT/stage19.log. Whether anything ships is decided
+# on validation afterwards.
+set -euo pipefail
+# shellcheck source=tools/recipe/common.sh
+source "$(dirname "$0")/common.sh"
+recipe_start stage19 runs/stage19
+step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
+synth data/synth-s44 3000 44
+caches data/synth-s44 "$OUT/b0" runs/cache-s44
+train_pair "$OUT/b0" configs/tiny-predictor-second-pixels-chunked.toml runs/second-pixels-chunked \
+  configs/tiny-predictor-second-pixels-oneshot.toml runs/second-pixels-oneshot "$OUT/b"
+echo "== $(date -u +%FT%TZ) stage 19 done: $OUT/b" | tee -a "$log"
