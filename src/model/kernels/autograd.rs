@@ -552,7 +552,14 @@ impl CustomOp1 for Sobel {
 
 /// A gradient, contiguous, as f32 CPU data.
 fn grad_vec(t: &Tensor, what: &str) -> Result<Vec<f32>> {
-    with_cpu_f32(&t.contiguous()?, what, |g| Ok(g.to_vec()))
+    with_contiguous_f32(t, what, |g| Ok(g.to_vec()))
+}
+
+/// `f` on the f32 data of `t`, made contiguous first if it is not (a no-op when it is): a backward
+/// that only reads a gradient borrows it instead of copying it (`grad_vec`), which for a linear's
+/// output gradient is a pass over megabytes per node.
+fn with_contiguous_f32<T>(t: &Tensor, what: &str, f: impl FnOnce(&[f32]) -> Result<T>) -> Result<T> {
+    with_cpu_f32(&t.contiguous()?, what, f)
 }
 
 /// dst[m, n] = a[m, k] b[k, n] with the m rows split over the threads (one single-threaded GEMM
@@ -639,50 +646,51 @@ impl TrainLinear {
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let (n, k) = w.dims2()?;
         let rows = x.elem_count() / k.max(1);
-        let g = grad_vec(grad, "linear grad")?;
-        let g_ref = MatRef::row_major(&g, n);
-        let dx = if x.track_op() {
-            let (storage, layout) = w.storage_and_layout();
-            let candle_core::Storage::Cpu(s) = &*storage else {
-                candle_core::bail!("linear: weight not on the CPU")
-            };
-            let WeightView { data, rs, cs } = weight_view(s, layout)?;
-            // W [n, k] is W^T read with swapped strides.
-            let w_ref = MatRef {
-                ptr: data.as_ptr(),
-                rs: cs,
-                cs: rs,
-            };
-            let mut dx = GemmOutput::new(rows * k);
-            // SAFETY: g is rows x n, W n x k, dx rows x k.
-            unsafe { par_gemm(rows, k, n, dx.ptr().0, g_ref, w_ref) };
-            // SAFETY: the GEMMs wrote every row.
-            Some(Tensor::from_vec(unsafe { dx.assume_init() }, x.shape(), x.device())?)
-        } else {
-            None
-        };
-        let dw = if w.track_op() {
-            let g_t = MatRef {
-                ptr: g.as_ptr(),
-                rs: 1,
-                cs: n as isize,
-            };
-            let dw = with_cpu_f32(x, "linear x", |x| {
-                let mut dw = GemmOutput::new(n * k);
-                // SAFETY: g^T is n x rows, x rows x k, dW n x k.
-                unsafe { par_gemm(n, k, rows, dw.ptr().0, g_t, MatRef::row_major(x, k)) };
+        with_contiguous_f32(grad, "linear grad", |g| {
+            let g_ref = MatRef::row_major(g, n);
+            let dx = if x.track_op() {
+                let (storage, layout) = w.storage_and_layout();
+                let candle_core::Storage::Cpu(s) = &*storage else {
+                    candle_core::bail!("linear: weight not on the CPU")
+                };
+                let WeightView { data, rs, cs } = weight_view(s, layout)?;
+                // W [n, k] is W^T read with swapped strides.
+                let w_ref = MatRef {
+                    ptr: data.as_ptr(),
+                    rs: cs,
+                    cs: rs,
+                };
+                let mut dx = GemmOutput::new(rows * k);
+                // SAFETY: g is rows x n, W n x k, dx rows x k.
+                unsafe { par_gemm(rows, k, n, dx.ptr().0, g_ref, w_ref) };
                 // SAFETY: the GEMMs wrote every row.
-                Ok(unsafe { dw.assume_init() })
-            })?;
-            Some(Tensor::from_vec(dw, (n, k), w.device())?)
-        } else {
-            None
-        };
-        let db = match bias {
-            Some(b) if b.track_op() => Some(Tensor::from_vec(column_sums(&g, n), n, b.device())?),
-            _ => None,
-        };
-        Ok((dx, dw, db))
+                Some(Tensor::from_vec(unsafe { dx.assume_init() }, x.shape(), x.device())?)
+            } else {
+                None
+            };
+            let dw = if w.track_op() {
+                let g_t = MatRef {
+                    ptr: g.as_ptr(),
+                    rs: 1,
+                    cs: n as isize,
+                };
+                let dw = with_cpu_f32(x, "linear x", |x| {
+                    let mut dw = GemmOutput::new(n * k);
+                    // SAFETY: g^T is n x rows, x rows x k, dW n x k.
+                    unsafe { par_gemm(n, k, rows, dw.ptr().0, g_t, MatRef::row_major(x, k)) };
+                    // SAFETY: the GEMMs wrote every row.
+                    Ok(unsafe { dw.assume_init() })
+                })?;
+                Some(Tensor::from_vec(dw, (n, k), w.device())?)
+            } else {
+                None
+            };
+            let db = match bias {
+                Some(b) if b.track_op() => Some(Tensor::from_vec(column_sums(g, n), n, b.device())?),
+                _ => None,
+            };
+            Ok((dx, dw, db))
+        })
     }
 }
 
@@ -786,7 +794,7 @@ impl LayerNormOp {
         b: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let g = grad_vec(grad, "layer_norm grad")?;
+        let grad = grad.contiguous()?;
         let cols = w.elem_count();
         let rows = x.elem_count() / cols.max(1);
         let per_task = rows_per_task(cols);
@@ -796,17 +804,19 @@ impl LayerNormOp {
         // Per task: the partial sums of g xhat and g over its rows.
         let mut partial = vec![0f32; tasks * 2 * cols];
         let partial_ptr = OutPtr(partial.as_mut_ptr());
-        with_cpu_f32(x, "layer_norm x", |x| {
-            if x.len() != g.len() {
-                candle_core::bail!("layer_norm: gradient of {} for {} inputs", g.len(), x.len());
-            }
-            for_each_chunk_mut(&mut dx, per_task * cols, |t, dx| {
-                let span = t * per_task * cols..t * per_task * cols + dx.len();
-                // SAFETY: each task owns its 2 cols of partial sums.
-                let acc = unsafe { std::slice::from_raw_parts_mut(partial_ptr.at(t * 2 * cols), 2 * cols) };
-                simd::layer_norm_grad_rows(dx, acc, &x[span.clone()], &g[span], &w_data, self.eps);
-            });
-            Ok(())
+        with_cpu_f32(&grad, "layer_norm grad", |g| {
+            with_cpu_f32(x, "layer_norm x", |x| {
+                if x.len() != g.len() {
+                    candle_core::bail!("layer_norm: gradient of {} for {} inputs", g.len(), x.len());
+                }
+                for_each_chunk_mut(&mut dx, per_task * cols, |t, dx| {
+                    let span = t * per_task * cols..t * per_task * cols + dx.len();
+                    // SAFETY: each task owns its 2 cols of partial sums.
+                    let acc = unsafe { std::slice::from_raw_parts_mut(partial_ptr.at(t * 2 * cols), 2 * cols) };
+                    simd::layer_norm_grad_rows(dx, acc, &x[span.clone()], &g[span], &w_data, self.eps);
+                });
+                Ok(())
+            })
         })?;
         let mut sums = vec![0f32; 2 * cols];
         for p in partial.chunks_exact(2 * cols) {
@@ -838,7 +848,7 @@ impl FusedAttention {
     /// the RoPE rotation's transpose applied to dQ and dK.
     pub(super) fn backward(&self, qkv: &Tensor, grad: &Tensor, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
         let (b, n, three_c) = qkv.dims3()?;
-        let g = grad_vec(grad, "attention grad")?;
+        let grad = grad.contiguous()?;
         let tables = match rope {
             Some((cos, sin)) => Some((grad_vec(cos, "rope cos")?, grad_vec(sin, "rope sin")?)),
             None => None,
@@ -847,17 +857,19 @@ impl FusedAttention {
         let (heads, hd, scale) = (self.heads, self.head_dim, self.scale);
         let mut dqkv = GemmOutput::new(b * n * three_c);
         let dst = dqkv.ptr();
-        with_cpu_f32(qkv, "attention qkv", |qkv| {
-            for_each_range(b * heads, |tasks| {
-                BACKWARD_SCRATCH.with_borrow_mut(|s| {
-                    s.fit(n, hd);
-                    for task in tasks {
-                        // SAFETY: each task writes only its head's q, k and v columns.
-                        unsafe { one_head_backward(s, qkv, &g, dst, task, n, heads, hd, scale, tables) };
-                    }
-                })
-            });
-            Ok(())
+        with_cpu_f32(&grad, "attention grad", |g| {
+            with_cpu_f32(qkv, "attention qkv", |qkv| {
+                for_each_range(b * heads, |tasks| {
+                    BACKWARD_SCRATCH.with_borrow_mut(|s| {
+                        s.fit(n, hd);
+                        for task in tasks {
+                            // SAFETY: each task writes only its head's q, k and v columns.
+                            unsafe { one_head_backward(s, qkv, g, dst, task, n, heads, hd, scale, tables) };
+                        }
+                    })
+                });
+                Ok(())
+            })
         })?;
         // SAFETY: the (batch, head) tasks tile dqkv: every row's q, k and v columns of every head.
         Tensor::from_vec(unsafe { dqkv.assume_init() }, (b, n, three_c), qkv.device())
