@@ -1,9 +1,10 @@
 # Shared by the stage scripts of tools/recipe (sourced, not run): `step` runs one command of a stage
 # under GNU time, logging its start, end, wall time and peak RSS to $log; `synth` makes a synthetic
 # set once, keeping one that is already complete; `caches` builds a set's train and val latent caches;
-# `train_pair` trains both predictors side by side and merges them into one bundle. A stage script
-# sources this file, then calls `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release binaries,
-# overridable), OUT (overridable), the log $OUT/NAME.log and two compute threads unless set.
+# `fresh_data` does both for a stage's 3,000 clips of a new seed; `train_pair` trains both predictors
+# side by side and merges them into one bundle. A stage script sources this file, then calls
+# `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release binaries, overridable), OUT
+# (overridable), the log $OUT/NAME.log and two compute threads unless set.
 recipe_start() { # recipe_start NAME DEFAULT_OUT
   BIN=${BIN:-target/release}
   OUT=${OUT:-$2}
@@ -28,6 +29,11 @@ caches() { # caches DATA BUNDLE CACHE_DIR: the latent caches of DATA's train and
   for split in train val; do
     step "cache-$split" "$BIN/surgwam" data cache "$1" --split "$split" --weights "$2" --cache-dir "$3"
   done
+}
+fresh_data() { # fresh_data SEED BUNDLE: 3,000 clips of SEED in data/synth-sSEED, and their train and
+  # val latent caches by BUNDLE's encoder in runs/cache-sSEED (a fine-tuning stage's fresh clips)
+  synth "data/synth-s$1" 3000 "$1"
+  caches "data/synth-s$1" "$2" "runs/cache-s$1"
 }
 train_pair() { # train_pair BASE CHUNKED_CONFIG CHUNKED_RUN ONESHOT_CONFIG ONESHOT_RUN MERGED
   # Both predictors at once, one thread each, each from its own copy of the bundle BASE (the trainer

@@ -13,8 +13,7 @@ recipe_start predictors runs/stage15
 echo "== $(date -u +%FT%TZ) stage 15 start" | tee -a "$log"
 rm -rf "$OUT/b-frozen" "$OUT/b-scratch-f16"
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b-frozen" --dtype f32
-synth data/synth-s31 3000 31
-caches data/synth-s31 "$OUT/b-frozen" runs/cache-s31
+fresh_data 31 "$OUT/b-frozen"
 train_pair "$OUT/b-frozen" configs/tiny-predictor-scratch-chunked.toml runs/scratch-chunked \
   configs/tiny-predictor-scratch-oneshot.toml runs/scratch-oneshot "$OUT/b-scratch"
 step convert-f16 "$BIN/surgwam" convert --weights "$OUT/b-scratch" --out "$OUT/b-scratch-f16" --dtype f16

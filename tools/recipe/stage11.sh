@@ -11,8 +11,7 @@ source "$(dirname "$0")/common.sh"
 recipe_start stage11 runs/stage11
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 grep -q '^traj_prior_k = 16$' "$OUT/b0/config.toml" || { echo "the bundle's prior is not k = 16" >&2; exit 1; }
-synth data/synth-s21 3000 21
-caches data/synth-s21 "$OUT/b0" runs/cache-s21
+fresh_data 21 "$OUT/b0"
 # Both trained predictors in one bundle too, for the validation comparison.
 train_pair "$OUT/b0" configs/tiny-predictor-k16-chunked.toml runs/k16-chunked \
   configs/tiny-predictor-k16-oneshot.toml runs/k16-oneshot "$OUT/b-both"

@@ -10,8 +10,7 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage16 runs/stage16
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
-synth data/synth-s43 3000 43
-caches data/synth-s43 "$OUT/b0" runs/cache-s43
+fresh_data 43 "$OUT/b0"
 for units in pixels normalised; do
   train_pair "$OUT/b0" "configs/tiny-predictor-units-chunked-$units.toml" "runs/units-chunked-$units" \
     "configs/tiny-predictor-units-oneshot-$units.toml" "runs/units-oneshot-$units" "$OUT/b-$units"

@@ -9,8 +9,7 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage19 runs/stage19
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
-synth data/synth-s44 3000 44
-caches data/synth-s44 "$OUT/b0" runs/cache-s44
+fresh_data 44 "$OUT/b0"
 train_pair "$OUT/b0" configs/tiny-predictor-second-pixels-chunked.toml runs/second-pixels-chunked \
   configs/tiny-predictor-second-pixels-oneshot.toml runs/second-pixels-oneshot "$OUT/b"
 echo "== $(date -u +%FT%TZ) stage 19 done: $OUT/b" | tee -a "$log"
