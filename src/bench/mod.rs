@@ -3,6 +3,7 @@
 //! step that tools/torch_train_reference.py checks. See docs/PERFORMANCE.md.
 
 pub mod encoder_block;
+pub(crate) mod gemm;
 pub(crate) mod harness;
 pub(crate) mod ops;
 pub(crate) mod peak;
@@ -19,8 +20,9 @@ use serde_json::{json, Value};
 
 use crate::model::ModelConfig;
 
-pub(crate) const ITEMS: [&str; 10] = [
+pub(crate) const ITEMS: [&str; 11] = [
     "ops",
+    "gemm",
     "ensemble",
     "encoder",
     "predictor",
@@ -40,8 +42,9 @@ pub struct BenchSettings {
     /// Timed runs per item (after one warm-up run); the forecast p50/p95 are over these.
     pub runs: usize,
     /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and,
-    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels) and
-    /// ensemble (a forecast with one rollout against one with a 9-member rollout ensemble, in turn).
+    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels),
+    /// gemm (the training step's matrix products, shape by shape) and ensemble (a forecast with one
+    /// rollout against one with a 9-member rollout ensemble, in turn).
     pub what: Vec<String>,
     /// Seed of the weights and of the input.
     pub seed: u64,
@@ -55,6 +58,8 @@ pub struct BenchSettings {
     pub torch_script: PathBuf,
     /// The PyTorch peer of the training step (the `train` item).
     pub torch_train_script: PathBuf,
+    /// The PyTorch peer of the step's matrix products (the `gemm` item).
+    pub torch_gemm_script: PathBuf,
     /// Batch size of the `train` item (default: configs/tiny-predictor.toml's for tiny, 1, the
     /// paper's, for other presets).
     pub train_batch: Option<usize>,
@@ -197,6 +202,18 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
             let v = serve::run(model, &o.examples, &o.concurrency, o.serve_requests)?;
             report["candle"]["serve"] = v;
         }
+    }
+    if on("gemm") {
+        let batch = train::recipe(&cfg.preset, o.train_batch)?.0.batch_size;
+        eprintln!(
+            "matrix products of the {} training step (batch {batch}) ...",
+            cfg.preset
+        );
+        let peer = o
+            .torch
+            .as_deref()
+            .map(|python| (python, o.torch_gemm_script.as_path(), threads));
+        put(&mut report, "gemm", gemm::bench(&cfg, batch, o.runs, peer, &dev)?);
     }
     if on("train") {
         eprintln!("training step of the chunked predictor ({}) ...", cfg.preset);
@@ -412,6 +429,30 @@ pub(crate) fn table(r: &Value) -> String {
             let name = format!("serve req/s, batching {on}, concurrency {}", s["concurrency"]);
             line(&name, &s["throughput_rps"], &NONE, &NONE);
         }
+    }
+    for g in r["candle"]["gemm"]["items"].as_array().into_iter().flatten() {
+        let name = format!(
+            "gemm: {} [{}x{}x{}], GFLOP/s",
+            g["name"].as_str().unwrap_or("?"),
+            g["m"],
+            g["k"],
+            g["n"]
+        );
+        // The ratio is of times (candle / PyTorch), so below 1 candle is faster, as in every row.
+        line(&name, &g["gflops"], &g["torch_gflops"], &g["ratio"]);
+    }
+    line(
+        "gemm: all shapes, time candle / pytorch",
+        &NONE,
+        &NONE,
+        &r["candle"]["gemm"]["ratio_of_sums"],
+    );
+    if let Some(worst) = r["candle"]["gemm"]["torch"]["parity"]["max_relative"].as_f64() {
+        // The item refuses to report timings whose products differ, so this is always within it.
+        out.push_str(&format!(
+            "gemm parity candle vs PyTorch: max relative {} (L2 norm; within 1e-4)\n",
+            f(&json!(worst))
+        ));
     }
     for op in r["candle"]["ops"]["items"].as_array().into_iter().flatten() {
         let name = format!("ops: {}, s", op["op"].as_str().unwrap_or("?"));

@@ -210,8 +210,9 @@ struct BenchOptions {
     #[arg(long, default_value_t = 5)]
     runs: usize,
     /// Comma-separated items: encoder, predictor, decoder, forecast, stream, matmul, serve, train, and,
-    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels) and
-    /// ensemble (a forecast with one rollout against one with a 9-member rollout ensemble, in turn).
+    /// not in the default, ops (the pieces of one encoder block, candle's ops against the kernels),
+    /// gemm (the training step's matrix products, shape by shape) and ensemble (a forecast with one
+    /// rollout against one with a 9-member rollout ensemble, in turn).
     #[arg(
         long,
         value_delimiter = ',',
@@ -235,6 +236,9 @@ struct BenchOptions {
     /// The PyTorch peer of the training step (the `train` item).
     #[arg(long, default_value = "tools/torch_train_reference.py")]
     torch_train_script: PathBuf,
+    /// The PyTorch peer of the training step's matrix products (the `gemm` item).
+    #[arg(long, default_value = "tools/torch_gemm_reference.py")]
+    torch_gemm_script: PathBuf,
     /// Batch size of the `train` item (default: configs/tiny-predictor.toml's for tiny, 1, the
     /// paper's, for other presets).
     #[arg(long)]
@@ -268,6 +272,7 @@ impl From<BenchOptions> for BenchSettings {
             torch: o.torch,
             torch_script: o.torch_script,
             torch_train_script: o.torch_train_script,
+            torch_gemm_script: o.torch_gemm_script,
             train_batch: o.train_batch,
             concurrency: o.concurrency,
             serve_requests: o.serve_requests,

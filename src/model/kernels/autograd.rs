@@ -631,6 +631,20 @@ impl TrainLinear {
                 wl.shape()
             );
         }
+        // A trained weight is row-major [n, k], so the GEMM reads W^T [k, n] by columns, which it
+        // packs slower than rows (the phi layer's [1280, 1024] x [1024, 512]: 67 against 89 GFLOP/s
+        // on one thread, `surgwam bench --what gemm`); a copy in [k, n] costs n k moves per forward.
+        let transposed: Vec<f32>;
+        let w = if w.rs == 1 && n > 1 && super::enabled(super::Kernel::TrainWeightLayout) {
+            transposed = transpose(w.data, n, k);
+            WeightView {
+                data: &transposed,
+                rs: n as isize,
+                cs: 1,
+            }
+        } else {
+            w
+        };
         let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
         let mut dims = xl.shape().dims().to_vec();
         *dims.last_mut().expect("k matched the weight") = n;
@@ -692,6 +706,75 @@ impl TrainLinear {
             Ok((dx, dw, db))
         })
     }
+}
+
+/// The three products of a linear layer's training step, as `TrainLinear` computes them: the
+/// forward x W^T, the input gradient g W and the weight gradient g^T x. `surgwam bench --what gemm`
+/// times each at the step's shapes against PyTorch's.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Product {
+    /// out[m, n] = a[m, k] b[n, k]^T (b a weight [out, in]).
+    XWt,
+    /// out[m, n] = a[m, k] b[k, n] (a the output gradient, b the weight [out = k, in = n]).
+    GW,
+    /// out[m, n] = a[k, m]^T b[k, n] (a the output gradient [rows = k, out = m], b the input).
+    GtX,
+}
+
+/// `product` of row-major `a` and `b` (shapes as `Product` says) through the same GEMM calls the
+/// training step makes, on candle's thread count.
+pub(crate) fn product(kind: Product, a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Result<Vec<f32>> {
+    if a.len() != m * k || b.len() != n * k {
+        candle_core::bail!(
+            "product {kind:?}: operands of {} and {} values do not make [{m}, {k}] x [{k}, {n}]",
+            a.len(),
+            b.len()
+        );
+    }
+    match kind {
+        Product::XWt => {
+            // The strides of W^T [k, n] over row-major W [n, k], as `weight_view` gives them.
+            let w = WeightView {
+                data: b,
+                rs: 1,
+                cs: k as isize,
+            };
+            gemm_onto(None, a, &w, m, k, n)
+        }
+        Product::GW | Product::GtX => {
+            let a_ref = if kind == Product::GW {
+                MatRef::row_major(a, k)
+            } else {
+                MatRef {
+                    ptr: a.as_ptr(),
+                    rs: 1,
+                    cs: m as isize,
+                }
+            };
+            let mut out = GemmOutput::new(m * n);
+            // SAFETY: a covers m x k with its strides, b k x n, out m x n (checked above).
+            unsafe { par_gemm(m, n, k, out.ptr().0, a_ref, MatRef::row_major(b, n)) };
+            // SAFETY: the GEMMs wrote every row.
+            Ok(unsafe { out.assume_init() })
+        }
+    }
+}
+
+/// The row-major [cols, rows] transpose of a row-major [rows, cols] matrix, in tiles that stay in
+/// cache on both sides.
+fn transpose(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
+    const TILE: usize = 32;
+    let mut out = vec![0f32; rows * cols];
+    for r0 in (0..rows).step_by(TILE) {
+        for c0 in (0..cols).step_by(TILE) {
+            for r in r0..(r0 + TILE).min(rows) {
+                for c in c0..(c0 + TILE).min(cols) {
+                    out[c * rows + r] = a[r * cols + c];
+                }
+            }
+        }
+    }
+    out
 }
 
 /// Sums of the columns of a row-major [rows, n] matrix, by row chunks in parallel.
@@ -1040,6 +1123,45 @@ fn rotate_transpose(out: &mut [f32], g: &[f32], cos: &[f32], sin: &[f32], scale:
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
+
+    #[test]
+    fn transpose_moves_every_element_across_tile_edges() {
+        for (rows, cols) in [(1, 1), (3, 70), (65, 33)] {
+            let a: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
+            let t = transpose(&a, rows, cols);
+            for r in 0..rows {
+                for c in 0..cols {
+                    assert_eq!(t[c * rows + r], a[r * cols + c], "{rows}x{cols} at ({r}, {c})");
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn the_bench_products_are_the_three_matrix_products_they_name() {
+        // Shapes past one GEMM block and not multiples of the SIMD width; rows split over threads.
+        for (m, n, k) in [(7, 5, 3), (67, 33, 129)] {
+            let mut rng = crate::rng::Rng::new(41);
+            let mut draw = |len: usize| -> Vec<f32> { (0..len).map(|_| rng.normal() as f32).collect() };
+            let (a, b) = (draw(m * k), draw(n * k));
+            let naive = |at: &dyn Fn(usize, usize) -> f32, bt: &dyn Fn(usize, usize) -> f32| -> Vec<f32> {
+                (0..m * n)
+                    .map(|o| (0..k).map(|r| at(o / n, r) * bt(r, o % n)).sum())
+                    .collect()
+            };
+            let cases: [(Product, Vec<f32>); 3] = [
+                (Product::XWt, naive(&|i, r| a[i * k + r], &|r, j| b[j * k + r])),
+                (Product::GW, naive(&|i, r| a[i * k + r], &|r, j| b[r * n + j])),
+                (Product::GtX, naive(&|i, r| a[r * m + i], &|r, j| b[r * n + j])),
+            ];
+            for (kind, want) in cases {
+                let got = product(kind, &a, &b, m, n, k).unwrap();
+                let err = got.iter().zip(&want).map(|(g, w)| (g - w).abs()).fold(0f32, f32::max);
+                assert!(err < 1e-4, "{kind:?} {m}x{n}x{k}: max error {err}");
+            }
+        }
+        assert!(product(Product::XWt, &[0.0; 5], &[0.0; 6], 2, 2, 3).is_err());
+    }
 
     /// max |a - b| / max |b|.
     fn rel(a: &Tensor, b: &Tensor) -> f32 {
