@@ -631,20 +631,6 @@ impl TrainLinear {
                 wl.shape()
             );
         }
-        // A trained weight is row-major [n, k], so the GEMM reads W^T [k, n] by columns, which it
-        // packs slower than rows (the phi layer's [1280, 1024] x [1024, 512]: 67 against 89 GFLOP/s
-        // on one thread, `surgwam bench --what gemm`); a copy in [k, n] costs n k moves per forward.
-        let transposed: Vec<f32>;
-        let w = if w.rs == 1 && n > 1 && super::enabled(super::Kernel::TrainWeightLayout) {
-            transposed = transpose(w.data, n, k);
-            WeightView {
-                data: &transposed,
-                rs: n as isize,
-                cs: 1,
-            }
-        } else {
-            w
-        };
         let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
         let mut dims = xl.shape().dims().to_vec();
         *dims.last_mut().expect("k matched the weight") = n;
@@ -758,23 +744,6 @@ pub(crate) fn product(kind: Product, a: &[f32], b: &[f32], m: usize, n: usize, k
             Ok(unsafe { out.assume_init() })
         }
     }
-}
-
-/// The row-major [cols, rows] transpose of a row-major [rows, cols] matrix, in tiles that stay in
-/// cache on both sides.
-fn transpose(a: &[f32], rows: usize, cols: usize) -> Vec<f32> {
-    const TILE: usize = 32;
-    let mut out = vec![0f32; rows * cols];
-    for r0 in (0..rows).step_by(TILE) {
-        for c0 in (0..cols).step_by(TILE) {
-            for r in r0..(r0 + TILE).min(rows) {
-                for c in c0..(c0 + TILE).min(cols) {
-                    out[c * rows + r] = a[r * cols + c];
-                }
-            }
-        }
-    }
-    out
 }
 
 /// Sums of the columns of a row-major [rows, n] matrix, by row chunks in parallel.
@@ -1123,19 +1092,6 @@ fn rotate_transpose(out: &mut [f32], g: &[f32], cos: &[f32], sin: &[f32], scale:
 mod tests {
     use super::*;
     use candle_core::{Device, Var};
-
-    #[test]
-    fn transpose_moves_every_element_across_tile_edges() {
-        for (rows, cols) in [(1, 1), (3, 70), (65, 33)] {
-            let a: Vec<f32> = (0..rows * cols).map(|i| i as f32).collect();
-            let t = transpose(&a, rows, cols);
-            for r in 0..rows {
-                for c in 0..cols {
-                    assert_eq!(t[c * rows + r], a[r * cols + c], "{rows}x{cols} at ({r}, {c})");
-                }
-            }
-        }
-    }
 
     #[test]
     fn the_bench_products_are_the_three_matrix_products_they_name() {

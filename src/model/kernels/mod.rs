@@ -40,14 +40,10 @@ pub(crate) enum Kernel {
     Backward,
     /// The AVX-512 BF16 matmul of the bf16 path (`bf16`); off: candle's bf16 matmul.
     Bf16Gemm,
-    /// Trained linear weights ([out, in], row-major) copied [in, out] before each forward GEMM
-    /// (`autograd::TrainLinear`), the layout the GEMM packs fastest; off: read in place, transposed
-    /// by strides.
-    TrainWeightLayout,
 }
 
 impl Kernel {
-    const ALL: [Kernel; 8] = [
+    const ALL: [Kernel; 7] = [
         Kernel::Attention,
         Kernel::Linear,
         Kernel::LayerNorm,
@@ -55,7 +51,6 @@ impl Kernel {
         Kernel::SpinPool,
         Kernel::Backward,
         Kernel::Bf16Gemm,
-        Kernel::TrainWeightLayout,
     ];
 
     /// Whether `all` switches it off: every kernel but the thread pool, which is not a kernel of its
@@ -73,7 +68,6 @@ impl Kernel {
             Kernel::SpinPool => "spin_pool",
             Kernel::Backward => "backward",
             Kernel::Bf16Gemm => "bf16_gemm",
-            Kernel::TrainWeightLayout => "train_weight_layout",
         }
     }
 }
