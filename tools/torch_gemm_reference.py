@@ -4,6 +4,8 @@ one shape at a time, on the operands candle used.
 
     python tools/torch_gemm_reference.py --shapes shapes.json --check candle_products.safetensors \
         --runs 5 --threads 1 --json out.json
+    python tools/torch_gemm_reference.py --shapes ... --check ... --threads 1 --serve --json out.json
+
 
 shapes.json is the list `surgwam bench` writes (name, kind, m, n, k per product). Each operand is
 made by the formula of `src/bench/gemm.rs` (value i of operand w: ((i + 7 w) 2654435761 mod 1009)
@@ -11,10 +13,16 @@ made by the formula of `src/bench/gemm.rs` (value i of operand w: ((i + 7 w) 265
 linear forward (kind x_wt, W [n, k]), g @ W for its input gradient (g_w), g.t() @ x for its weight
 gradient (gt_x, g [k, m]). Before timing, every product is compared with candle's
 (||torch - candle|| / ||candle|| in the L2 norm, at most 1e-4); the report says which, and
-`parity.ok` is false if any differs. Timings are the best of --runs after one warm-up.
+`parity.ok` is false if any differs, in which case nothing is timed and it exits 1. Timings are the
+best of --runs after one warm-up; with --serve (how `surgwam bench` runs it, so that the two sides
+take turns) it prints `ready` after the check and then times one product per `time I` line read
+from stdin, answering each with a JSON line {"s": seconds}, until `done`; the report then holds the
+best of the served timings and goes to --json only.
 """
 import argparse
 import json
+import math
+import os
 import sys
 import time
 
@@ -52,41 +60,76 @@ def main() -> int:
     ap.add_argument("--check", required=True, help="candle's products (out0, out1, ...)")
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cpu", type=int, help="pin this process to this CPU (surgwam bench passes the one it pinned itself to)")
+    ap.add_argument("--serve", action="store_true", help="after the check, time one product per 'time I' line on stdin")
     ap.add_argument("--json", required=True)
     args = ap.parse_args()
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})
     torch.set_num_threads(max(1, args.threads))
     shapes = json.load(open(args.shapes))
     expected = load_file(args.check)
-    items, worst, ok = [], 0.0, True
+    fns, worst, ok, rels = [], 0.0, True, []
     with torch.no_grad():
         for i, s in enumerate(shapes):
             m, n, k = int(s["m"]), int(s["n"]), int(s["k"])
             f = product_fn(s["kind"], m, n, k)
-            out = f()
+            out = f()  # also the warm-up
             want = torch.from_numpy(expected[f"out{i}"]).to(torch.float64)
             if tuple(want.shape) != (m, n):
                 print(f"{s['name']}: candle's product is {tuple(want.shape)}, not {(m, n)}", file=sys.stderr)
-                ok = False
                 rel = float("inf")
             else:
                 rel = float((out.to(torch.float64) - want).norm() / want.norm().clamp_min(1e-30))
+            # NaN (a product that is not finite) fails too, and JSON has no NaN: it is written as null.
+            if not math.isfinite(rel):
+                rel = float("inf")
             worst = max(worst, rel)
             ok = ok and rel <= TOLERANCE
-            best = float("inf")
-            for _ in range(max(1, args.runs)):
-                t = time.perf_counter()
-                f()
-                best = min(best, time.perf_counter() - t)
-            items.append({
-                "name": s["name"], "kind": s["kind"], "m": m, "n": n, "k": k,
-                "best_s": best, "gflops": 2.0 * m * n * k / best / 1e9, "relative_difference": rel,
-            })
+            fns.append(f)
+            rels.append(rel)
+        best = [float("inf")] * len(fns)
+
+        def timed(i):
+            t = time.perf_counter()
+            fns[i]()
+            dt = time.perf_counter() - t
+            best[i] = min(best[i], dt)
+            return dt
+
+        if not ok:
+            print("gemm parity FAILED: nothing timed", file=sys.stderr)
+        elif args.serve:
+            print("ready", flush=True)
+            for line in sys.stdin:
+                words = line.split()
+                if words == ["done"]:
+                    break
+                if len(words) != 2 or words[0] != "time" or not words[1].isdigit() or int(words[1]) >= len(fns):
+                    print(f"unknown command {line.strip()!r}", file=sys.stderr)
+                    return 2
+                print(json.dumps({"s": timed(int(words[1]))}), flush=True)
+        else:
+            for i in range(len(fns)):
+                for _ in range(max(1, args.runs)):
+                    timed(i)
+    items = []
+    for s, b, rel in zip(shapes, best, rels):
+        m, n, k = int(s["m"]), int(s["n"]), int(s["k"])
+        timed_ok = math.isfinite(b)
+        items.append({
+            "name": s["name"], "kind": s["kind"], "m": m, "n": n, "k": k,
+            "best_s": b if timed_ok else None,
+            "gflops": 2.0 * m * n * k / b / 1e9 if timed_ok else None,
+            "relative_difference": rel if math.isfinite(rel) else None,
+        })
     report = {
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
+        "cpus": sorted(os.sched_getaffinity(0)),
         "mkl": torch.backends.mkl.is_available(),
         "items": items,
-        "parity": {"ok": ok, "max_relative": worst, "tolerance": TOLERANCE},
+        "parity": {"ok": ok, "max_relative": worst if math.isfinite(worst) else None, "tolerance": TOLERANCE},
     }
     with open(args.json, "w") as fh:
         json.dump(report, fh, indent=2)

@@ -35,6 +35,7 @@ from __future__ import annotations
 import argparse
 import hashlib
 import json
+import os
 import sys
 import time
 import tomllib
@@ -392,8 +393,11 @@ def main():
     )
     ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--cpu", type=int, help="pin this process to this CPU (surgwam bench passes the one it pinned itself to)")
     ap.add_argument("--json", type=Path, help="also write the JSON report here")
     a = ap.parse_args()
+    if a.cpu is not None:
+        os.sched_setaffinity(0, {a.cpu})
     torch.set_num_threads(a.threads)
     step = Step(a.dir)
     terms, norm, first_phases = step.step()  # the step candle exported; also the warm-up
@@ -432,6 +436,7 @@ def main():
         report["bench"] = {
             "torch_version": torch.__version__,
             "threads": torch.get_num_threads(),
+            "cpus": sorted(os.sched_getaffinity(0)),
             "runs": len(steps),
             "step_s": median(steps),
             "rollout_s": median(phases[0]),

@@ -11,9 +11,13 @@ use anyhow::Context;
 use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 
-use super::harness::time_runs;
+use super::harness::median;
+use super::torch::{read_peer_report, ServedPeer};
 use crate::model::kernels::autograd::{product, Product};
 use crate::model::ModelConfig;
+
+/// Untimed runs of every shape on each side before any is timed.
+const WARM_UP_RUNS: usize = 3;
 
 /// One product of the step: its label, kind and [m, k] x [k, n] shape.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -77,13 +81,15 @@ pub(crate) fn operand(len: usize, which: u64) -> Vec<f32> {
         .collect()
 }
 
-/// Times every shape (best of `runs`, after a warm-up) and, with `peer` (python, script, threads),
-/// the PyTorch products of the same operands after checking that they agree with candle's.
+/// Times every shape (best of `runs`, at least 5, after `WARM_UP_RUNS` of every shape) and, with
+/// `peer`, the PyTorch products of the same operands, once they are checked against
+/// candle's. The two sides take turns run by run (candle first in runs 0 and 3 of every 4, as the
+/// train item does), so a slow spell of the machine falls on both.
 pub(crate) fn bench(
     cfg: &ModelConfig,
     batch: usize,
     runs: usize,
-    peer: Option<(&Path, &Path, usize)>,
+    peer: Option<super::train::Peer>,
     dev: &Device,
 ) -> anyhow::Result<Value> {
     anyhow::ensure!(
@@ -91,87 +97,150 @@ pub(crate) fn bench(
         "the gemm item times the CPU kernels; run it without --device cuda"
     );
     let shapes = step_shapes(cfg, batch);
-    let mut items = Vec::new();
-    let mut outputs = Vec::new();
-    for (i, s) in shapes.iter().enumerate() {
-        let a = operand(s.m * s.k, 0);
-        let b = operand(s.n * s.k, 1);
-        let times = time_runs(dev, runs.max(5), || {
-            Ok(product(s.kind, &a, &b, s.m, s.n, s.k).map(|_| ())?)
-        })?;
-        let best = times.iter().copied().fold(f64::INFINITY, f64::min);
-        let out = product(s.kind, &a, &b, s.m, s.n, s.k)?;
-        outputs.push((format!("out{i}"), Tensor::from_vec(out, (s.m, s.n), dev)?));
-        items.push(json!({
-            "name": s.name, "kind": s.kind_name(), "m": s.m, "n": s.n, "k": s.k,
-            "best_s": best, "gflops": s.flops() / best / 1e9,
-        }));
-    }
-    let mut report = json!({ "batch": batch, "items": items });
-    if let Some((python, script, threads)) = peer {
-        let t = run_peer(python, script, &report, &outputs, runs, threads)?;
-        if let (Some(cs), Some(ts)) = (report["items"].as_array_mut(), t["items"].as_array()) {
-            for (c, tt) in cs.iter_mut().zip(ts) {
-                if let (Some(cb), Some(tb)) = (c["best_s"].as_f64(), tt["best_s"].as_f64()) {
-                    c["torch_gflops"] = tt["gflops"].clone();
-                    c["ratio"] = json!(cb / tb);
-                }
+    let operands: Vec<(Vec<f32>, Vec<f32>)> = shapes
+        .iter()
+        .map(|s| (operand(s.m * s.k, 0), operand(s.n * s.k, 1)))
+        .collect();
+    let run = |i: usize| {
+        let (s, (a, b)) = (&shapes[i], &operands[i]);
+        product(s.kind, a, b, s.m, s.n, s.k)
+    };
+    let dir = std::env::temp_dir().join(format!("surgwam-bench-gemm-{}", std::process::id()));
+    let mut session = match peer {
+        Some(peer) => {
+            // candle's products (also its warm-up) for the peer's parity check.
+            let outputs = (0..shapes.len())
+                .map(|i| {
+                    Ok((
+                        format!("out{i}"),
+                        Tensor::from_vec(run(i)?, (shapes[i].m, shapes[i].n), dev)?,
+                    ))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let started = start_peer(&peer, &dir, &shapes, &outputs);
+            if started.is_err() {
+                std::fs::remove_dir_all(&dir).ok();
+            }
+            Some(started?)
+        }
+        None => None,
+    };
+    // Warm-up, both sides, every shape: a first product of a fraction of a millisecond, timed cold,
+    // ran at two thirds of its later speed (the allocator's and the caches' first touches).
+    for i in 0..shapes.len() {
+        for _ in 0..WARM_UP_RUNS {
+            run(i)?;
+            if let Some(p) = session.as_mut() {
+                ask_time(p, i)?;
             }
         }
-        // Over all shapes: the summed candle times over the summed PyTorch times, where both timed all.
-        let pairs: Vec<(f64, f64)> = report["items"]
-            .as_array()
-            .into_iter()
-            .flatten()
-            .zip(t["items"].as_array().into_iter().flatten())
-            .filter_map(|(c, tt)| Some((c["best_s"].as_f64()?, tt["best_s"].as_f64()?)))
-            .collect();
-        if pairs.len() == shapes.len() {
-            let (ct, tt): (f64, f64) = pairs.iter().fold((0.0, 0.0), |(a, b), (c, t)| (a + c, b + t));
-            report["ratio_of_sums"] = json!(ct / tt);
+    }
+    let mut items = Vec::new();
+    let (mut candle_sum, mut torch_sum) = (0.0, 0.0);
+    for (i, s) in shapes.iter().enumerate() {
+        let (mut candle, mut torch, mut paired) = (Vec::new(), Vec::new(), Vec::new());
+        for r in 0..runs.max(5) {
+            let candle_first = r % 4 == 0 || r % 4 == 3;
+            let mut torch_s = None;
+            if let (Some(p), false) = (session.as_mut(), candle_first) {
+                torch_s = Some(ask_time(p, i)?);
+            }
+            let t = std::time::Instant::now();
+            run(i)?;
+            let candle_s = t.elapsed().as_secs_f64();
+            if let (Some(p), true) = (session.as_mut(), candle_first) {
+                torch_s = Some(ask_time(p, i)?);
+            }
+            candle.push(candle_s);
+            if let Some(t) = torch_s {
+                torch.push(t);
+                paired.push(candle_s / t);
+            }
         }
-        report["torch"] = t;
+        let best = |v: &[f64]| v.iter().copied().fold(f64::INFINITY, f64::min);
+        let best_candle = best(&candle);
+        let mut item = json!({
+            "name": s.name, "kind": s.kind_name(), "m": s.m, "n": s.n, "k": s.k,
+            "best_s": best_candle, "gflops": s.flops() / best_candle / 1e9,
+        });
+        item["runs_s"] = json!(candle);
+        if !torch.is_empty() {
+            let best_torch = best(&torch);
+            item["torch_runs_s"] = json!(torch);
+            item["torch_best_s"] = json!(best_torch);
+            item["torch_gflops"] = json!(s.flops() / best_torch / 1e9);
+            item["ratio"] = json!(best_candle / best_torch);
+            item["paired_ratio_median"] = json!(median(&paired));
+            candle_sum += best_candle;
+            torch_sum += best_torch;
+        }
+        items.push(item);
+    }
+    let mut report = json!({ "batch": batch, "runs": runs.max(5), "items": items });
+    if let Some(p) = session {
+        let t = p.finish();
+        std::fs::remove_dir_all(&dir).ok();
+        report["torch"] = t?;
+        // The summed best times of all shapes, candle over PyTorch.
+        report["ratio_of_sums"] = json!(candle_sum / torch_sum);
     }
     Ok(report)
 }
 
-fn run_peer(
-    python: &Path,
-    script: &Path,
-    report: &Value,
+/// Starts tools/torch_gemm_reference.py in `--serve` mode on the shapes and candle's products in
+/// `dir`; an error, with the peer's measured difference, when its parity check fails.
+fn start_peer(
+    peer: &super::train::Peer,
+    dir: &Path,
+    shapes: &[Shape],
     outputs: &[(String, Tensor)],
-    runs: usize,
-    threads: usize,
-) -> anyhow::Result<Value> {
-    let dir = std::env::temp_dir().join(format!("surgwam-bench-gemm-{}", std::process::id()));
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let shapes = dir.join("shapes.json");
-    std::fs::write(&shapes, serde_json::to_string_pretty(&report["items"])?)?;
+) -> anyhow::Result<ServedPeer> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let listed: Vec<Value> = shapes
+        .iter()
+        .map(|s| json!({ "name": s.name, "kind": s.kind_name(), "m": s.m, "n": s.n, "k": s.k }))
+        .collect();
+    let shapes_file = dir.join("shapes.json");
+    std::fs::write(&shapes_file, serde_json::to_string_pretty(&listed)?)?;
     let expected = dir.join("candle_products.safetensors");
     super::reference::save_tensors(&expected, outputs)?;
-    let out = dir.join("torch_gemm.json");
-    eprintln!("running {} {} ...", python.display(), script.display());
-    let status = Command::new(python)
-        .arg(script)
+    let report = dir.join("torch_gemm.json");
+    eprintln!(
+        "running {} {} --serve ...",
+        peer.python.display(),
+        peer.script.display()
+    );
+    let mut cmd = Command::new(peer.python);
+    cmd.arg(peer.script)
         .arg("--shapes")
-        .arg(&shapes)
+        .arg(&shapes_file)
         .arg("--check")
         .arg(&expected)
-        .args(["--runs", &runs.max(5).to_string(), "--threads", &threads.to_string()])
+        .args(["--threads", &peer.threads.to_string()])
+        .arg("--serve")
         .arg("--json")
-        .arg(&out)
-        .stdout(std::process::Stdio::null())
-        .status()
-        .with_context(|| format!("cannot run {}", python.display()));
-    let v = status.and_then(|status| super::torch::read_peer_report(&out, status));
-    std::fs::remove_dir_all(&dir).ok();
-    let v = v?;
-    anyhow::ensure!(
-        v["parity"]["ok"].as_bool() == Some(true),
-        "the PyTorch products differ from candle's (max relative {}): nothing timed compares",
-        v["parity"]["max_relative"]
-    );
-    Ok(v)
+        .arg(&report);
+    if let Some(cpu) = peer.cpu {
+        cmd.args(["--cpu", &cpu.to_string()]);
+    }
+    match ServedPeer::start(cmd, report.clone())? {
+        Ok(peer) => Ok(peer),
+        Err((status, first)) => {
+            let v = read_peer_report(&report, status)?;
+            anyhow::bail!(
+                "the PyTorch products differ from candle's (max relative {}, at most {} allowed; said \
+                 {first:?}): nothing timed compares",
+                v["parity"]["max_relative"],
+                v["parity"]["tolerance"]
+            )
+        }
+    }
+}
+
+/// One timed PyTorch product of shape `i`, in seconds.
+fn ask_time(peer: &mut ServedPeer, i: usize) -> anyhow::Result<f64> {
+    let v = peer.ask(&format!("time {i}"))?;
+    v["s"].as_f64().with_context(|| format!("the PyTorch peer said {v}"))
 }
 
 #[cfg(test)]

@@ -129,6 +129,15 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     let threads = candle_core::utils::get_num_threads();
     let cfg = ModelConfig::preset(&o.preset)?;
     let (cpu, cpus) = peak::machine();
+    // One thread a side against PyTorch: both on one CPU (before candle starts any thread, which
+    // then inherits it), so the alternating sides see the same core.
+    let pinned = match (threads, &o.torch) {
+        (1, Some(_)) if device.is_cpu() => peak::pin_to_current_cpu(),
+        _ => None,
+    };
+    if let Some(c) = pinned {
+        eprintln!("pinned to CPU {c}, with the PyTorch peers of the train and gemm items");
+    }
     let mut report = json!({
         "preset": cfg.preset, "runs": o.runs, "threads": threads, "seed": o.seed,
         "device": crate::device::describe(device), "precision": o.precision.as_str(),
@@ -138,7 +147,7 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
             _ => "-",
         },
         "amx": if device.is_cpu() { crate::model::kernels::bf16::amx().name() } else { "-" },
-        "machine": {"cpu": cpu, "cpus": cpus},
+        "machine": {"cpu": cpu, "cpus": cpus}, "pinned_cpu": pinned,
         "candle": {}, "memory": {},
     });
     let dev = device.clone();
@@ -209,10 +218,12 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
             "matrix products of the {} training step (batch {batch}) ...",
             cfg.preset
         );
-        let peer = o
-            .torch
-            .as_deref()
-            .map(|python| (python, o.torch_gemm_script.as_path(), threads));
+        let peer = o.torch.as_deref().map(|python| train::Peer {
+            python,
+            script: &o.torch_gemm_script,
+            threads,
+            cpu: pinned,
+        });
         put(&mut report, "gemm", gemm::bench(&cfg, batch, o.runs, peer, &dev)?);
     }
     if on("train") {
@@ -221,6 +232,7 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
             python,
             script: &o.torch_train_script,
             threads,
+            cpu: pinned,
         });
         let mut v = train::bench(&cfg, o.seed, o.runs, o.train_batch, peer, &dev)?;
         if let Some(t) = v.get_mut("torch").map(Value::take) {
@@ -380,6 +392,11 @@ pub(crate) fn table(r: &Value) -> String {
         "pytorch",
         "candle/pytorch"
     );
+    if let Some(c) = r["pinned_cpu"].as_u64() {
+        out.push_str(&format!(
+            "pinned to CPU {c} (and the train and gemm items' PyTorch peers)\n"
+        ));
+    }
     let (ran, asked) = (r["precision"].as_str(), r["precision_requested"].as_str());
     if let (Some(ran), Some(asked)) = (ran, asked) {
         if ran != "f32" || asked != "f32" {

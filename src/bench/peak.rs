@@ -35,3 +35,27 @@ pub(crate) fn machine() -> (String, usize) {
     let cpus = std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1);
     (name, cpus)
 }
+
+/// Pins this process, and every thread it starts from now on, to the CPU it runs on now; that CPU,
+/// or None where the system refuses (or is not Linux). With one thread per side, `surgwam bench`
+/// pins itself and its alternating PyTorch peers to one CPU, so that a slow spell of one core of a
+/// shared machine cannot fall on one side only.
+pub(crate) fn pin_to_current_cpu() -> Option<usize> {
+    #[cfg(target_os = "linux")]
+    {
+        // SAFETY: plain libc calls on a zeroed, then filled, cpu_set_t of the right size.
+        unsafe {
+            let cpu = libc::sched_getcpu();
+            if cpu < 0 {
+                return None;
+            }
+            let mut set: libc::cpu_set_t = std::mem::zeroed();
+            libc::CPU_SET(cpu as usize, &mut set);
+            (libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) == 0).then_some(cpu as usize)
+        }
+    }
+    #[cfg(not(target_os = "linux"))]
+    {
+        None
+    }
+}

@@ -70,6 +70,68 @@ pub(super) fn read_peer_report(report: &std::path::Path, status: std::process::E
     serde_json::from_str(&text).with_context(|| format!("the PyTorch peer's report {}", report.display()))
 }
 
+/// A PyTorch peer in `--serve` mode, so that the two sides can take turns: after its parity check
+/// it prints `ready`, then answers each request line with one JSON line, until `done`; its report
+/// goes to the file `report` (the train and gemm items' peers).
+pub(super) struct ServedPeer {
+    child: std::process::Child,
+    to: std::process::ChildStdin,
+    from: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
+    report: std::path::PathBuf,
+}
+
+/// How a peer that never said `ready` ended, and the first line it printed, if any.
+pub(super) type Stopped = (std::process::ExitStatus, Option<String>);
+
+impl ServedPeer {
+    /// Runs `cmd` (the script and its arguments) and waits for `ready`; `Ok(Err(..))` when the peer
+    /// exits first (a failed parity check, which its report says), `Err` when it cannot be run.
+    pub(super) fn start(mut cmd: Command, report: std::path::PathBuf) -> anyhow::Result<Result<Self, Stopped>> {
+        use std::io::BufRead;
+        use std::process::Stdio;
+        let mut child = cmd
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .spawn()
+            .with_context(|| format!("cannot run {:?}", cmd.get_program()))?;
+        let to = child.stdin.take().context("the peer's stdin")?;
+        let mut from = std::io::BufReader::new(child.stdout.take().context("the peer's stdout")?).lines();
+        let first = from.next().transpose()?;
+        if first.as_deref() == Some("ready") {
+            return Ok(Ok(Self {
+                child,
+                to,
+                from,
+                report,
+            }));
+        }
+        drop(to);
+        Ok(Err((child.wait()?, first)))
+    }
+
+    /// Sends one request line and returns the peer's JSON answer.
+    pub(super) fn ask(&mut self, request: &str) -> anyhow::Result<Value> {
+        use std::io::Write;
+        writeln!(self.to, "{request}")?;
+        self.to.flush()?;
+        let line = self
+            .from
+            .next()
+            .transpose()?
+            .context("the PyTorch peer stopped mid-run")?;
+        serde_json::from_str(&line).with_context(|| format!("the PyTorch peer said {line:?}"))
+    }
+
+    /// Ends the peer and returns its report.
+    pub(super) fn finish(mut self) -> anyhow::Result<Value> {
+        use std::io::Write;
+        writeln!(self.to, "done")?;
+        drop(self.to);
+        let status = self.child.wait()?;
+        read_peer_report(&self.report, status)
+    }
+}
+
 /// candle / PyTorch for each timing both sides measured (below 1: candle is faster).
 pub(crate) fn ratios(candle: &Value, torch: &Value) -> Value {
     let pairs = [

@@ -382,6 +382,8 @@ pub(crate) struct Peer<'a> {
     pub(crate) python: &'a Path,
     pub(crate) script: &'a Path,
     pub(crate) threads: usize,
+    /// The CPU the bench pinned itself to, where the peer pins itself too.
+    pub(crate) cpu: Option<usize>,
 }
 
 /// The bench item: the first step (warm-up, and the one PyTorch must reproduce), then `runs` timed
@@ -472,19 +474,12 @@ impl Drop for ScratchDir {
 
 /// The PyTorch peer as a child process in `--serve` mode: it takes the exported first step, checks
 /// it, and then times one step per `step` line it reads, answering each with that step's phases.
-struct PeerSession {
-    child: std::process::Child,
-    to: std::process::ChildStdin,
-    from: std::io::Lines<std::io::BufReader<std::process::ChildStdout>>,
-    report: PathBuf,
-}
+struct PeerSession(super::torch::ServedPeer);
 
 impl PeerSession {
     /// Starts the peer and waits for its parity check: an error (the peer's own words) when the
     /// check fails or the peer does not start.
     fn start(p: &Peer, dir: &Path) -> anyhow::Result<Self> {
-        use std::io::BufRead;
-        use std::process::Stdio;
         let report = dir.join("torch_train.json");
         eprintln!(
             "running {} {} --dir {} --check --serve ...",
@@ -492,31 +487,22 @@ impl PeerSession {
             p.script.display(),
             dir.display()
         );
-        let mut child = Command::new(p.python)
-            .arg(p.script)
+        let mut cmd = Command::new(p.python);
+        cmd.arg(p.script)
             .arg("--dir")
             .arg(dir)
             .arg("--check")
             .arg("--serve")
             .args(["--threads", &p.threads.to_string()])
             .arg("--json")
-            .arg(&report)
-            .stdin(Stdio::piped())
-            .stdout(Stdio::piped())
-            .spawn()
-            .with_context(|| format!("cannot run {}", p.python.display()))?;
-        let to = child.stdin.take().context("the peer's stdin")?;
-        let mut from = std::io::BufReader::new(child.stdout.take().context("the peer's stdout")?).lines();
-        let first = from.next().transpose()?;
-        if first.as_deref() == Some("ready") {
-            return Ok(Self {
-                child,
-                to,
-                from,
-                report,
-            });
+            .arg(&report);
+        if let Some(cpu) = p.cpu {
+            cmd.args(["--cpu", &cpu.to_string()]);
         }
-        let status = child.wait()?;
+        let (status, first) = match super::torch::ServedPeer::start(cmd, report.clone())? {
+            Ok(peer) => return Ok(Self(peer)),
+            Err(stopped) => stopped,
+        };
         let parity = read_peer_report(&report, status).map(|t| t["parity"].clone());
         match parity {
             Ok(parity) if parity["ok"].as_bool() == Some(false) => anyhow::bail!(
@@ -536,27 +522,15 @@ impl PeerSession {
 
     /// One timed PyTorch step; its whole time in seconds.
     fn step(&mut self) -> anyhow::Result<f64> {
-        use std::io::Write;
-        writeln!(self.to, "step")?;
-        self.to.flush()?;
-        let line = self
-            .from
-            .next()
-            .transpose()?
-            .context("the PyTorch peer stopped mid-run")?;
-        let v: Value = serde_json::from_str(&line).with_context(|| format!("the PyTorch peer said {line:?}"))?;
+        let v = self.0.ask("step")?;
         v["step_s"]
             .as_f64()
-            .with_context(|| format!("the PyTorch peer said {line:?}"))
+            .with_context(|| format!("the PyTorch peer said {v}"))
     }
 
     /// Ends the peer and returns its report (parity, and the medians of the steps it timed).
-    fn finish(mut self) -> anyhow::Result<Value> {
-        use std::io::Write;
-        writeln!(self.to, "done")?;
-        drop(self.to);
-        let status = self.child.wait()?;
-        read_peer_report(&self.report, status)
+    fn finish(self) -> anyhow::Result<Value> {
+        self.0.finish()
     }
 }
 
