@@ -106,6 +106,8 @@ pub(crate) fn bench(
         product(s.kind, a, b, s.m, s.n, s.k)
     };
     let dir = std::env::temp_dir().join(format!("surgwam-bench-gemm-{}", std::process::id()));
+    // Removed however the item ends, an error mid-run included.
+    let _scratch = peer.is_some().then(|| super::train::ScratchDir(dir.clone()));
     let mut session = match peer {
         Some(peer) => {
             // candle's products (also its warm-up) for the peer's parity check.
@@ -117,11 +119,7 @@ pub(crate) fn bench(
                     ))
                 })
                 .collect::<anyhow::Result<Vec<_>>>()?;
-            let started = start_peer(&peer, &dir, &shapes, &outputs);
-            if started.is_err() {
-                std::fs::remove_dir_all(&dir).ok();
-            }
-            Some(started?)
+            Some(start_peer(&peer, &dir, &shapes, &outputs)?)
         }
         None => None,
     };
@@ -178,9 +176,7 @@ pub(crate) fn bench(
     }
     let mut report = json!({ "batch": batch, "runs": runs.max(5), "items": items });
     if let Some(p) = session {
-        let t = p.finish();
-        std::fs::remove_dir_all(&dir).ok();
-        report["torch"] = t?;
+        report["torch"] = p.finish()?;
         // The summed best times of all shapes, candle over PyTorch.
         report["ratio_of_sums"] = json!(candle_sum / torch_sum);
     }

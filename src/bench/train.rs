@@ -463,8 +463,9 @@ pub(crate) fn bench(
     Ok(v)
 }
 
-/// The directory of an exported step, removed however the bench ends.
-struct ScratchDir(PathBuf);
+/// The directory of an exported step (or of the gemm item's operands), removed however the bench
+/// ends.
+pub(super) struct ScratchDir(pub(super) PathBuf);
 
 impl Drop for ScratchDir {
     fn drop(&mut self) {
