@@ -3,9 +3,7 @@
 one shape at a time, on the operands candle used.
 
     python tools/torch_gemm_reference.py --shapes shapes.json --check candle_products.safetensors \
-        --runs 5 --threads 1 --json out.json
-    python tools/torch_gemm_reference.py --shapes ... --check ... --threads 1 --serve --json out.json
-
+        --threads 1 [--cpu C] [--serve] --json out.json
 
 shapes.json is the list `surgwam bench` writes (name, kind, m, n, k per product). Each operand is
 made by the formula of `src/bench/gemm.rs` (value i of operand w: ((i + 7 w) 2654435761 mod 1009)
@@ -13,11 +11,11 @@ made by the formula of `src/bench/gemm.rs` (value i of operand w: ((i + 7 w) 265
 linear forward (kind x_wt, W [n, k]), g @ W for its input gradient (g_w), g.t() @ x for its weight
 gradient (gt_x, g [k, m]). Before timing, every product is compared with candle's
 (||torch - candle|| / ||candle|| in the L2 norm, at most 1e-4); the report says which, and
-`parity.ok` is false if any differs, in which case nothing is timed and it exits 1. Timings are the
-best of --runs after one warm-up; with --serve (how `surgwam bench` runs it, so that the two sides
+`parity.ok` is false if any differs, in which case nothing is timed and it exits 1. Without
+--serve that check is all it does. With --serve (how `surgwam bench` runs it, so that the two sides
 take turns) it prints `ready` after the check and then times one product per `time I` line read
 from stdin, answering each with a JSON line {"s": seconds}, until `done`; the report then holds the
-best of the served timings and goes to --json only.
+best of the served timings.
 """
 import argparse
 import json
@@ -58,7 +56,6 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--shapes", required=True)
     ap.add_argument("--check", required=True, help="candle's products (out0, out1, ...)")
-    ap.add_argument("--runs", type=int, default=5)
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--cpu", type=int, help="pin this process to this CPU (surgwam bench passes the one it pinned itself to)")
     ap.add_argument("--serve", action="store_true", help="after the check, time one product per 'time I' line on stdin")
@@ -109,10 +106,6 @@ def main() -> int:
                     print(f"unknown command {line.strip()!r}", file=sys.stderr)
                     return 2
                 print(json.dumps({"s": timed(int(words[1]))}), flush=True)
-        else:
-            for i in range(len(fns)):
-                for _ in range(max(1, args.runs)):
-                    timed(i)
     items = []
     for s, b, rel in zip(shapes, best, rels):
         m, n, k = int(s["m"]), int(s["n"]), int(s["k"])

@@ -5,14 +5,13 @@
 //! the GEMMs or by everything around them.
 
 use std::path::Path;
-use std::process::Command;
 
 use anyhow::Context;
 use candle_core::{Device, Tensor};
 use serde_json::{json, Value};
 
 use super::harness::median;
-use super::torch::{read_peer_report, ServedPeer};
+use super::torch::{candle_goes_first, read_peer_report, Peer, ScratchDir, ServedPeer};
 use crate::model::kernels::autograd::{product, Product};
 use crate::model::ModelConfig;
 
@@ -83,13 +82,13 @@ pub(crate) fn operand(len: usize, which: u64) -> Vec<f32> {
 
 /// Times every shape (best of `runs`, at least 5, after `WARM_UP_RUNS` of every shape) and, with
 /// `peer`, the PyTorch products of the same operands, once they are checked against
-/// candle's. The two sides take turns run by run (candle first in runs 0 and 3 of every 4, as the
-/// train item does), so a slow spell of the machine falls on both.
+/// candle's. The two sides take turns run by run (`candle_goes_first`, as in the train item), so a
+/// slow spell of the machine falls on both.
 pub(crate) fn bench(
     cfg: &ModelConfig,
     batch: usize,
     runs: usize,
-    peer: Option<super::train::Peer>,
+    peer: Option<Peer>,
     dev: &Device,
 ) -> anyhow::Result<Value> {
     anyhow::ensure!(
@@ -107,7 +106,7 @@ pub(crate) fn bench(
     };
     let dir = std::env::temp_dir().join(format!("surgwam-bench-gemm-{}", std::process::id()));
     // Removed however the item ends, an error mid-run included.
-    let _scratch = peer.is_some().then(|| super::train::ScratchDir(dir.clone()));
+    let _scratch = peer.is_some().then(|| ScratchDir(dir.clone()));
     let mut session = match peer {
         Some(peer) => {
             // candle's products (also its warm-up) for the peer's parity check.
@@ -138,7 +137,7 @@ pub(crate) fn bench(
     for (i, s) in shapes.iter().enumerate() {
         let (mut candle, mut torch, mut paired) = (Vec::new(), Vec::new(), Vec::new());
         for r in 0..runs.max(5) {
-            let candle_first = r % 4 == 0 || r % 4 == 3;
+            let candle_first = candle_goes_first(r);
             let mut torch_s = None;
             if let (Some(p), false) = (session.as_mut(), candle_first) {
                 torch_s = Some(ask_time(p, i)?);
@@ -159,9 +158,8 @@ pub(crate) fn bench(
         let best_candle = best(&candle);
         let mut item = json!({
             "name": s.name, "kind": s.kind_name(), "m": s.m, "n": s.n, "k": s.k,
-            "best_s": best_candle, "gflops": s.flops() / best_candle / 1e9,
+            "best_s": best_candle, "gflops": s.flops() / best_candle / 1e9, "runs_s": candle,
         });
-        item["runs_s"] = json!(candle);
         if !torch.is_empty() {
             let best_torch = best(&torch);
             item["torch_runs_s"] = json!(torch);
@@ -185,12 +183,7 @@ pub(crate) fn bench(
 
 /// Starts tools/torch_gemm_reference.py in `--serve` mode on the shapes and candle's products in
 /// `dir`; an error, with the peer's measured difference, when its parity check fails.
-fn start_peer(
-    peer: &super::train::Peer,
-    dir: &Path,
-    shapes: &[Shape],
-    outputs: &[(String, Tensor)],
-) -> anyhow::Result<ServedPeer> {
+fn start_peer(peer: &Peer, dir: &Path, shapes: &[Shape], outputs: &[(String, Tensor)]) -> anyhow::Result<ServedPeer> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
     let listed: Vec<Value> = shapes
         .iter()
@@ -206,19 +199,14 @@ fn start_peer(
         peer.python.display(),
         peer.script.display()
     );
-    let mut cmd = Command::new(peer.python);
-    cmd.arg(peer.script)
-        .arg("--shapes")
+    let mut cmd = peer.command();
+    cmd.arg("--shapes")
         .arg(&shapes_file)
         .arg("--check")
         .arg(&expected)
-        .args(["--threads", &peer.threads.to_string()])
         .arg("--serve")
         .arg("--json")
         .arg(&report);
-    if let Some(cpu) = peer.cpu {
-        cmd.args(["--cpu", &cpu.to_string()]);
-    }
     match ServedPeer::start(cmd, report.clone())? {
         Ok(peer) => Ok(peer),
         Err((status, first)) => {
@@ -289,5 +277,25 @@ mod tests {
         let b = operand(1, 1);
         assert_eq!(b[0], ((7 * 2_654_435_761u64) % 1009) as f32 / 1009.0 - 0.5);
         assert!(a.iter().chain(&b).all(|v| (-0.5..0.5).contains(v)));
+        // The same values as tools/torch_gemm_reference.py's numpy makes them (printed from it once,
+        // float32 `repr`), up to the largest ViT-L operand's length: the two sides agree on every
+        // operand without one being written out.
+        let long = operand(2_000_001, 0);
+        let want = [
+            (0, -0.5),
+            (1, 0.430_624_365_806_579_6),
+            (2, 0.361_248_731_613_159_2),
+            (1_999_999, 0.330_525_279_045_105),
+            (2_000_000, 0.261_149_644_851_684_57),
+        ];
+        for (i, v) in want {
+            assert_eq!(long[i], v as f32, "value {i} of operand 0");
+        }
+        let peer_b = [
+            0.014_370_679_855_346_68,
+            -0.055_004_954_338_073_73,
+            -0.124_380_588_531_494_14,
+        ];
+        assert_eq!(operand(3, 1), peer_b.map(|v: f64| v as f32));
     }
 }

@@ -218,7 +218,7 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
             "matrix products of the {} training step (batch {batch}) ...",
             cfg.preset
         );
-        let peer = o.torch.as_deref().map(|python| train::Peer {
+        let peer = o.torch.as_deref().map(|python| torch::Peer {
             python,
             script: &o.torch_gemm_script,
             threads,
@@ -228,7 +228,7 @@ pub fn bench(mut o: BenchSettings, device: &Device) -> anyhow::Result<()> {
     }
     if on("train") {
         eprintln!("training step of the chunked predictor ({}) ...", cfg.preset);
-        let peer = o.torch.as_deref().map(|python| train::Peer {
+        let peer = o.torch.as_deref().map(|python| torch::Peer {
             python,
             script: &o.torch_train_script,
             threads,

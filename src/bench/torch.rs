@@ -70,6 +70,42 @@ pub(super) fn read_peer_report(report: &std::path::Path, status: std::process::E
     serde_json::from_str(&text).with_context(|| format!("the PyTorch peer's report {}", report.display()))
 }
 
+/// A PyTorch peer of the train or gemm item: a Python with torch, its script, and where it runs.
+pub(crate) struct Peer<'a> {
+    pub(crate) python: &'a Path,
+    pub(crate) script: &'a Path,
+    pub(crate) threads: usize,
+    /// The CPU the bench pinned itself to, where the peer pins itself too.
+    pub(crate) cpu: Option<usize>,
+}
+
+impl Peer<'_> {
+    /// `python script --threads N [--cpu C]`; each item adds its own arguments.
+    pub(super) fn command(&self) -> Command {
+        let mut cmd = Command::new(self.python);
+        cmd.arg(self.script).args(["--threads", &self.threads.to_string()]);
+        if let Some(cpu) = self.cpu {
+            cmd.args(["--cpu", &cpu.to_string()]);
+        }
+        cmd
+    }
+}
+
+/// Whether candle times its side first in run `i` when the sides alternate: runs 0 and 3 of every
+/// 4 (candle, PyTorch, PyTorch, candle, ...), so neither side always follows the other.
+pub(super) fn candle_goes_first(i: usize) -> bool {
+    matches!(i % 4, 0 | 3)
+}
+
+/// A directory the peer reads its inputs from, removed however the bench ends.
+pub(super) struct ScratchDir(pub(super) std::path::PathBuf);
+
+impl Drop for ScratchDir {
+    fn drop(&mut self) {
+        std::fs::remove_dir_all(&self.0).ok();
+    }
+}
+
 /// A PyTorch peer in `--serve` mode, so that the two sides can take turns: after its parity check
 /// it prints `ready`, then answers each request line with one JSON line, until `done`; its report
 /// goes to the file `report` (the train and gemm items' peers).

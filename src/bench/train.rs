@@ -19,8 +19,7 @@
 //!   what the step did (the generator states agree afterwards), and exports them so that PyTorch
 //!   feeds back the same states and decodes the same run.
 
-use std::path::{Path, PathBuf};
-use std::process::Command;
+use std::path::Path;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -30,7 +29,7 @@ use serde_json::{json, Value};
 
 use super::harness::median;
 use super::reference::{randomise_constants, save_tensors};
-use super::torch::read_peer_report;
+use super::torch::{candle_goes_first, read_peer_report, Peer, ScratchDir, ServedPeer};
 use crate::model::init::{frozen_var_builder, seeded_var_builder};
 use crate::model::{bundle, Decoder, Encoder, LatentState, ModelConfig, Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
@@ -377,15 +376,6 @@ pub(crate) fn export_all(
     export_step(dir, &s, &draws, &out, &opt)
 }
 
-/// The PyTorch peer: a Python with torch and the script.
-pub(crate) struct Peer<'a> {
-    pub(crate) python: &'a Path,
-    pub(crate) script: &'a Path,
-    pub(crate) threads: usize,
-    /// The CPU the bench pinned itself to, where the peer pins itself too.
-    pub(crate) cpu: Option<usize>,
-}
-
 /// The bench item: the first step (warm-up, and the one PyTorch must reproduce), then `runs` timed
 /// steps; per phase the median. With a peer, PyTorch runs the same first step and checks it against
 /// candle's (failing the bench when it disagrees, before anything is timed); then the two sides'
@@ -425,7 +415,7 @@ pub(crate) fn bench(
     let mut steps = Vec::new();
     let mut paired = Vec::new();
     for i in 0..runs.max(1) {
-        let candle_first = i % 4 == 0 || i % 4 == 3;
+        let candle_first = candle_goes_first(i);
         let mut torch_step = None;
         if let (Some(p), false) = (session.as_mut(), candle_first) {
             torch_step = Some(p.step()?);
@@ -463,19 +453,9 @@ pub(crate) fn bench(
     Ok(v)
 }
 
-/// The directory of an exported step (or of the gemm item's operands), removed however the bench
-/// ends.
-pub(super) struct ScratchDir(pub(super) PathBuf);
-
-impl Drop for ScratchDir {
-    fn drop(&mut self) {
-        std::fs::remove_dir_all(&self.0).ok();
-    }
-}
-
 /// The PyTorch peer as a child process in `--serve` mode: it takes the exported first step, checks
 /// it, and then times one step per `step` line it reads, answering each with that step's phases.
-struct PeerSession(super::torch::ServedPeer);
+struct PeerSession(ServedPeer);
 
 impl PeerSession {
     /// Starts the peer and waits for its parity check: an error (the peer's own words) when the
@@ -488,19 +468,14 @@ impl PeerSession {
             p.script.display(),
             dir.display()
         );
-        let mut cmd = Command::new(p.python);
-        cmd.arg(p.script)
-            .arg("--dir")
+        let mut cmd = p.command();
+        cmd.arg("--dir")
             .arg(dir)
             .arg("--check")
             .arg("--serve")
-            .args(["--threads", &p.threads.to_string()])
             .arg("--json")
             .arg(&report);
-        if let Some(cpu) = p.cpu {
-            cmd.args(["--cpu", &cpu.to_string()]);
-        }
-        let (status, first) = match super::torch::ServedPeer::start(cmd, report.clone())? {
+        let (status, first) = match ServedPeer::start(cmd, report.clone())? {
             Ok(peer) => return Ok(Self(peer)),
             Err(stopped) => stopped,
         };

@@ -647,40 +647,18 @@ impl TrainLinear {
         let (n, k) = w.dims2()?;
         let rows = x.elem_count() / k.max(1);
         with_contiguous_f32(grad, "linear grad", |g| {
-            let g_ref = MatRef::row_major(g, n);
             let dx = if x.track_op() {
                 let (storage, layout) = w.storage_and_layout();
                 let candle_core::Storage::Cpu(s) = &*storage else {
                     candle_core::bail!("linear: weight not on the CPU")
                 };
-                let WeightView { data, rs, cs } = weight_view(s, layout)?;
-                // W [n, k] is W^T read with swapped strides.
-                let w_ref = MatRef {
-                    ptr: data.as_ptr(),
-                    rs: cs,
-                    cs: rs,
-                };
-                let mut dx = GemmOutput::new(rows * k);
-                // SAFETY: g is rows x n, W n x k, dx rows x k.
-                unsafe { par_gemm(rows, k, n, dx.ptr().0, g_ref, w_ref) };
-                // SAFETY: the GEMMs wrote every row.
-                Some(Tensor::from_vec(unsafe { dx.assume_init() }, x.shape(), x.device())?)
+                let dx = linear_input_grad(g, &weight_view(s, layout)?, rows, n, k);
+                Some(Tensor::from_vec(dx, x.shape(), x.device())?)
             } else {
                 None
             };
             let dw = if w.track_op() {
-                let g_t = MatRef {
-                    ptr: g.as_ptr(),
-                    rs: 1,
-                    cs: n as isize,
-                };
-                let dw = with_cpu_f32(x, "linear x", |x| {
-                    let mut dw = GemmOutput::new(n * k);
-                    // SAFETY: g^T is n x rows, x rows x k, dW n x k.
-                    unsafe { par_gemm(n, k, rows, dw.ptr().0, g_t, MatRef::row_major(x, k)) };
-                    // SAFETY: the GEMMs wrote every row.
-                    Ok(unsafe { dw.assume_init() })
-                })?;
+                let dw = with_cpu_f32(x, "linear x", |x| Ok(linear_weight_grad(g, x, rows, n, k)))?;
                 Some(Tensor::from_vec(dw, (n, k), w.device())?)
             } else {
                 None
@@ -707,8 +685,38 @@ pub(crate) enum Product {
     GtX,
 }
 
-/// `product` of row-major `a` and `b` (shapes as `Product` says) through the same GEMM calls the
-/// training step makes, on candle's thread count.
+/// dX [rows, k] = g [rows, n] W [n, k], W read through its view (stored [out, in] or transposed).
+fn linear_input_grad(g: &[f32], w: &WeightView, rows: usize, n: usize, k: usize) -> Vec<f32> {
+    // The view holds the strides of W^T [k, n]; W [n, k] is the same data with them swapped.
+    let w_ref = MatRef {
+        ptr: w.data.as_ptr(),
+        rs: w.cs,
+        cs: w.rs,
+    };
+    let mut dx = GemmOutput::new(rows * k);
+    // SAFETY: g is rows x n (the caller's slice), W n x k (its view), dx rows x k.
+    unsafe { par_gemm(rows, k, n, dx.ptr().0, MatRef::row_major(g, n), w_ref) };
+    // SAFETY: the GEMMs wrote every row.
+    unsafe { dx.assume_init() }
+}
+
+/// dW [n, k] = g [rows, n]^T x [rows, k], g read by columns.
+fn linear_weight_grad(g: &[f32], x: &[f32], rows: usize, n: usize, k: usize) -> Vec<f32> {
+    let g_t = MatRef {
+        ptr: g.as_ptr(),
+        rs: 1,
+        cs: n as isize,
+    };
+    let mut dw = GemmOutput::new(n * k);
+    // SAFETY: g^T is n x rows, x rows x k, dW n x k.
+    unsafe { par_gemm(n, k, rows, dw.ptr().0, g_t, MatRef::row_major(x, k)) };
+    // SAFETY: the GEMMs wrote every row.
+    unsafe { dw.assume_init() }
+}
+
+/// `product` of row-major `a` and `b` (shapes as `Product` says) through the functions the
+/// training step's linear layers call (`gemm_onto` forward, `linear_input_grad` and
+/// `linear_weight_grad` backward), on candle's thread count.
 pub(crate) fn product(kind: Product, a: &[f32], b: &[f32], m: usize, n: usize, k: usize) -> Result<Vec<f32>> {
     if a.len() != m * k || b.len() != n * k {
         candle_core::bail!(
@@ -717,32 +725,16 @@ pub(crate) fn product(kind: Product, a: &[f32], b: &[f32], m: usize, n: usize, k
             b.len()
         );
     }
+    // A trained weight [out, in], row-major, as `weight_view` sees it: the strides of its transpose.
+    let weight = |data, inputs: usize| WeightView {
+        data,
+        rs: 1,
+        cs: inputs as isize,
+    };
     match kind {
-        Product::XWt => {
-            // The strides of W^T [k, n] over row-major W [n, k], as `weight_view` gives them.
-            let w = WeightView {
-                data: b,
-                rs: 1,
-                cs: k as isize,
-            };
-            gemm_onto(None, a, &w, m, k, n)
-        }
-        Product::GW | Product::GtX => {
-            let a_ref = if kind == Product::GW {
-                MatRef::row_major(a, k)
-            } else {
-                MatRef {
-                    ptr: a.as_ptr(),
-                    rs: 1,
-                    cs: m as isize,
-                }
-            };
-            let mut out = GemmOutput::new(m * n);
-            // SAFETY: a covers m x k with its strides, b k x n, out m x n (checked above).
-            unsafe { par_gemm(m, n, k, out.ptr().0, a_ref, MatRef::row_major(b, n)) };
-            // SAFETY: the GEMMs wrote every row.
-            Ok(unsafe { out.assume_init() })
-        }
+        Product::XWt => gemm_onto(None, a, &weight(b, k), m, k, n),
+        Product::GW => Ok(linear_input_grad(a, &weight(b, n), m, k, n)),
+        Product::GtX => Ok(linear_weight_grad(a, b, k, m, n)),
     }
 }
 
@@ -846,7 +838,6 @@ impl LayerNormOp {
         b: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let grad = grad.contiguous()?;
         let cols = w.elem_count();
         let rows = x.elem_count() / cols.max(1);
         let per_task = rows_per_task(cols);
@@ -856,7 +847,7 @@ impl LayerNormOp {
         // Per task: the partial sums of g xhat and g over its rows.
         let mut partial = vec![0f32; tasks * 2 * cols];
         let partial_ptr = OutPtr(partial.as_mut_ptr());
-        with_cpu_f32(&grad, "layer_norm grad", |g| {
+        with_contiguous_f32(grad, "layer_norm grad", |g| {
             with_cpu_f32(x, "layer_norm x", |x| {
                 if x.len() != g.len() {
                     candle_core::bail!("layer_norm: gradient of {} for {} inputs", g.len(), x.len());
@@ -900,7 +891,6 @@ impl FusedAttention {
     /// the RoPE rotation's transpose applied to dQ and dK.
     pub(super) fn backward(&self, qkv: &Tensor, grad: &Tensor, rope: Option<(&Tensor, &Tensor)>) -> Result<Tensor> {
         let (b, n, three_c) = qkv.dims3()?;
-        let grad = grad.contiguous()?;
         let tables = match rope {
             Some((cos, sin)) => Some((grad_vec(cos, "rope cos")?, grad_vec(sin, "rope sin")?)),
             None => None,
@@ -909,7 +899,7 @@ impl FusedAttention {
         let (heads, hd, scale) = (self.heads, self.head_dim, self.scale);
         let mut dqkv = GemmOutput::new(b * n * three_c);
         let dst = dqkv.ptr();
-        with_cpu_f32(&grad, "attention grad", |g| {
+        with_contiguous_f32(grad, "attention grad", |g| {
             with_cpu_f32(qkv, "attention qkv", |qkv| {
                 for_each_range(b * heads, |tasks| {
                     BACKWARD_SCRATCH.with_borrow_mut(|s| {
