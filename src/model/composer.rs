@@ -102,6 +102,8 @@ pub struct Composer {
     pivot_layers: usize,
     /// `ComposerConfig::layer_temperature`.
     layer_temperature: f64,
+    /// `ComposerConfig::motion_layers_until`.
+    motion_layers_until: usize,
 }
 
 impl Composer {
@@ -137,6 +139,12 @@ impl Composer {
             candle_core::bail!(
                 "decoder.composer: warp_layers warps by the motion_layers' weights, so it needs motion_layers > 0, \
                  hard_layers = false and pivot_layers = 0"
+            );
+        }
+        if cfg.motion_layers_until > 0 && (cfg.motion_layers == 0 || cfg.pivot_layers == 0 || cfg.warp_layers) {
+            candle_core::bail!(
+                "decoder.composer: motion_layers_until hands the later steps from the motion_layers to the \
+                 pivot_layers, so it needs both above 0 and warp_layers = false"
             );
         }
         if layered && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
@@ -186,6 +194,7 @@ impl Composer {
             warp_layers: cfg.warp_layers,
             pivot_layers: cfg.pivot_layers,
             layer_temperature: cfg.layer_temperature,
+            motion_layers_until: cfg.motion_layers_until,
         })
     }
 
@@ -254,7 +263,7 @@ impl Composer {
         let patches = self.to_maps.forward(&self.norm.forward(&x)?)?; // [bs, n, maps L L]
         let mut logits = blend_patches(&patches, self.grid, maps, &self.blend)?.reshape((b, s, maps, 1, side, side))?;
         if self.motion_layers + self.pivot_layers > 0 {
-            return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp);
+            return self.compose_layers(&logits, last_frame, decoded, &fut, &lastp, first_step);
         }
         let still = last_frame.unsqueeze(1)?;
         // The last frame moved by each step's tip displacement (what the tool map lays over).
@@ -316,6 +325,7 @@ impl Composer {
         decoded: &Tensor,
         fut: &[Vec<Vec<f32>>],
         lastp: &[Vec<f32>],
+        first_step: usize,
     ) -> Result<Tensor> {
         let &[b, s, maps, _, h, w] = logits.dims() else {
             candle_core::bail!(
@@ -329,7 +339,23 @@ impl Composer {
             .map(|k| if k == 1 { (19.0 * (maps - 1) as f32).ln() } else { 0.0 })
             .collect();
         let offset = Tensor::from_vec(offset, (1, 1, maps, 1, 1, 1), logits.device())?;
-        let logits = logits.broadcast_add(&offset)?;
+        let mut logits = logits.broadcast_add(&offset)?;
+        // Steps past `motion_layers_until` give the motion layers no weight (exp(-1e4) is 0 in f32).
+        let handed_over = |j: usize| self.motion_layers_until > 0 && first_step + j + 1 > self.motion_layers_until;
+        if (0..s).any(handed_over) {
+            let mask: Vec<f32> = (0..s)
+                .flat_map(|j| {
+                    (0..maps).map(move |k| {
+                        if handed_over(j) && (2..m + 2).contains(&k) {
+                            -1e4
+                        } else {
+                            0.0
+                        }
+                    })
+                })
+                .collect();
+            logits = logits.broadcast_add(&Tensor::from_vec(mask, (1, s, maps, 1, 1, 1), logits.device())?)?;
+        }
         // A temperature of exactly 1 leaves the trained softmax bit for bit.
         let logits = if self.layer_temperature == 1.0 {
             logits
@@ -388,7 +414,11 @@ impl Composer {
                 layers.push(frame.clone());
                 for k in 1..=m {
                     let a = k as f64 / m as f64;
-                    layers.push(translate(&frame, a * dx, a * dy)?);
+                    // A handed-over step weighs its motion layers by 0: any frame will do.
+                    layers.push(match handed_over(j) {
+                        true => frame.clone(),
+                        false => translate(&frame, a * dx, a * dy)?,
+                    });
                 }
                 // The turns are independent per pivot: one task each.
                 let turned: Vec<Vec<f32>> = pivots
@@ -1079,5 +1109,63 @@ mod tests {
         cfg.decoder.composer.warp_layers = true;
         let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a warp of pivot layers was built");
         assert!(err.to_string().contains("pivot_layers"), "{err}");
+    }
+
+    #[test]
+    fn past_motion_layers_until_a_frame_is_the_blend_without_the_motion_layers() {
+        use crate::model::ModelConfig;
+        let mut cfg = ModelConfig::tiny();
+        let (m, p) = (2, 2);
+        cfg.decoder.composer.motion_layers = m;
+        cfg.decoder.composer.pivot_layers = p;
+        let side = cfg.encoder.image_size;
+        let step = OneStep::new(&cfg, None, [0.5, 0.4], [0.58, 0.45]);
+        let compose = |cfg: &ModelConfig, first_step: usize| {
+            let comp = seeded_composer(cfg, &candle_nn::VarMap::new()).unwrap();
+            comp.forward(&step.frames(first_step))
+                .unwrap()
+                .get(0)
+                .unwrap()
+                .get(0)
+                .unwrap()
+        };
+        let (every_step_3, every_step_4) = (compose(&cfg, 2), compose(&cfg, 3));
+        cfg.decoder.composer.motion_layers_until = 3;
+        // Up to the step named, nothing changes, bit for bit.
+        assert_eq!(max_diff(&compose(&cfg, 2), &every_step_3), 0.0);
+        // After it, near-zero logits: the unmoved frame takes a / (a + P + 1) with a = 19 (M + P + 1)
+        // (its offset is the full composer's), the decoded frame and each turned one 1 / (a + P + 1).
+        let handed_over = compose(&cfg, 3);
+        let frame = step.last_frame.get(0).unwrap();
+        let pixels = frame.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let a = 19.0 * (m + p + 1) as f64;
+        let z = a + (p + 1) as f64;
+        let s = side as f64;
+        let mut want =
+            ((&frame * (a / z)).unwrap() + (step.decoded.get(0).unwrap().get(0).unwrap() / z).unwrap()).unwrap();
+        for pivot in pivot_candidates(p, side, side) {
+            let turned = pivot_turn(
+                &pixels,
+                (3, side, side),
+                pivot,
+                (0.5 * s, 0.4 * s),
+                (0.58 * s, 0.45 * s),
+            );
+            let turned = Tensor::from_vec(turned, (3, side, side), &Device::Cpu).unwrap();
+            want = (want + (turned / z).unwrap()).unwrap();
+        }
+        let err = max_diff(&handed_over, &want);
+        assert!(err < 0.01, "a handed-over step is not the documented blend: {err}");
+        assert!(
+            max_diff(&handed_over, &every_step_4) > 0.0,
+            "the option changed nothing at step 4"
+        );
+        // It hands over to pivot layers, so it needs both kinds, and no warp.
+        for (motion, pivots) in [(0, 2), (2, 0)] {
+            cfg.decoder.composer.motion_layers = motion;
+            cfg.decoder.composer.pivot_layers = pivots;
+            let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a hand-over without both kinds");
+            assert!(err.to_string().contains("motion_layers_until"), "{err}");
+        }
     }
 }

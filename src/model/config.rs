@@ -363,6 +363,18 @@ pub struct ComposerConfig {
     /// A serving-time knob: a bundle's composer can be sharpened without retraining. Must be finite
     /// and above 0.
     pub layer_temperature: f64,
+    /// With `motion_layers` and `pivot_layers`: the last future step (1-based) whose frame may use
+    /// the motion layers; later frames are composed from the decoded forecast, the unmoved last frame
+    /// and the pivot layers only. A softmax over translations by neighbouring fractions of a large
+    /// tip displacement hedges between them and draws the instrument as several faded copies; a pivot
+    /// layer moves the whole shaft rigidly. Early, where the displacement is a few pixels, the
+    /// fractions draw the small motions the pivots miss. 0 (the default): every step may use them.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub motion_layers_until: usize,
+}
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
 }
 
 impl Default for ComposerConfig {
@@ -380,6 +392,7 @@ impl Default for ComposerConfig {
             warp_layers: false,
             pivot_layers: 0,
             layer_temperature: 1.0,
+            motion_layers_until: 0,
         }
     }
 }
