@@ -30,6 +30,7 @@ open(path, "w").write(text)
 PY
   (cd "$1" && sha256sum config.toml *.safetensors > SHA256SUMS)
 }
+rm "$OUT/bR/composer.safetensors" # R starts from scratch: the shipped file has H's shape
 add_handover "$OUT/bR" direct
 add_handover "$OUT/bRQ" composer
 RAYON_NUM_THREADS=1 step train-rq "$BIN/surgwam-train" --config configs/tiny-composer-handover-from-q.toml \
