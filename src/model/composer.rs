@@ -26,7 +26,8 @@
 //! With `warp_layers` the moved layers are drawn as one warp instead, each pixel moved by its
 //! weights' mean fraction (`warp`); `pivot_layers` = P adds P layers of x_K turned and scaled about
 //! candidate pivots so that the last tip lands on the forecast one (`pivot_turn`), which moves a
-//! shaft rigidly about its port.
+//! shaft rigidly about its port; `motion_layers_until` = N leaves the frames after step N the
+//! pivot layers only, where a blend of fractions of a large displacement would draw faded copies.
 //!
 //! The maps come from a small ViT over the predicted grid, the last observed grid, the token's
 //! offsets to the last and the forecast tip and (`step_embedding`) which future step the frame is,

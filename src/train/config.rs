@@ -91,6 +91,10 @@ pub struct SamplingConfig {
     /// Beyond the paper: standard deviation, in normalised image units, of Gaussian noise on every
     /// point slid into the window during a chunked training rollout (0: none, the paper).
     pub(crate) point_noise: f64,
+    /// Beyond the paper, with `backprop_through_rollout`: gradients reach back through at most this
+    /// many chunks of the rollout (the window is detached after every this many chunks), a truncated
+    /// rollout loss: 2 is V-JEPA 2-AC's two-step rollout. 0 (the default): through all of them.
+    pub(crate) backprop_chunks: usize,
 }
 
 impl Default for SamplingConfig {
@@ -101,6 +105,7 @@ impl Default for SamplingConfig {
             max_prob: 0.75,
             backprop_through_rollout: false,
             point_noise: 0.0,
+            backprop_chunks: 0,
         }
     }
 }
@@ -286,6 +291,11 @@ impl TrainConfig {
         let cfg: Self = toml::from_str(text)?;
         anyhow::ensure!(cfg.batch_size >= 1, "batch_size must be at least 1");
         anyhow::ensure!(cfg.schedule.max_epochs >= 1, "schedule.max_epochs must be at least 1");
+        anyhow::ensure!(
+            cfg.sampling.backprop_chunks == 0 || cfg.sampling.backprop_through_rollout,
+            "sampling.backprop_chunks truncates the gradient through the rollout, so it needs \
+             sampling.backprop_through_rollout = true"
+        );
         Ok(cfg)
     }
 }
@@ -293,6 +303,15 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_truncated_rollout_loss_needs_the_rollout_loss() {
+        let c =
+            TrainConfig::from_toml_str("[sampling]\nbackprop_through_rollout = true\nbackprop_chunks = 2\n").unwrap();
+        assert_eq!(c.sampling.backprop_chunks, 2);
+        let err = TrainConfig::from_toml_str("[sampling]\nbackprop_chunks = 2\n").unwrap_err();
+        assert!(err.to_string().contains("backprop_through_rollout"), "{err}");
+    }
 
     #[test]
     fn the_composers_tool_motion_parses_and_unknown_motions_are_refused() {

@@ -109,6 +109,9 @@ pub(crate) struct TrainFeedback {
     /// Standard deviation (normalised units) of Gaussian noise added to every point slid into the
     /// window, true or predicted: the model learns to correct a perturbed track.
     pub(crate) point_noise: f64,
+    /// With `backprop`: the window is detached after every this many chunks (0: never), so the
+    /// gradient reaches back through at most this many (`SamplingConfig::backprop_chunks`).
+    pub(crate) backprop_chunks: usize,
 }
 
 impl TrainFeedback {
@@ -119,6 +122,7 @@ impl TrainFeedback {
             rho,
             backprop: sampling.backprop_through_rollout,
             point_noise: sampling.point_noise,
+            backprop_chunks: sampling.backprop_chunks,
         }
     }
 }
@@ -186,6 +190,9 @@ pub(crate) fn training_rollout(
                 let gt = truth.narrow_steps(next, chunk)?;
                 window = slide_window(&window, &mix_states(&pred, &gt, feed, rng)?)?;
                 preds.push(pred);
+                if feed.backprop_chunks > 0 && preds.len() % feed.backprop_chunks == 0 {
+                    window = window.detach();
+                }
                 next += chunk;
             }
             let refs: Vec<&LatentState> = preds.iter().collect();
@@ -480,7 +487,7 @@ mod tests {
 
     /// The last chunk's points as a function of the history: with rho = 1 its window holds only
     /// predictions, so the history reaches it only through fed-back predictions.
-    fn last_chunk_grad_norm(backprop: bool) -> f32 {
+    fn last_chunk_grad_norm(backprop: bool, backprop_chunks: usize) -> f32 {
         let cfg = ModelConfig::tiny();
         let predictor = chunked_predictor(&cfg);
         let (truth, points) = truth(&cfg);
@@ -488,6 +495,7 @@ mod tests {
             rho: 1.0,
             backprop,
             point_noise: 0.0,
+            backprop_chunks,
         };
         let pred = training_rollout(&predictor, 5, &truth, &feed, &mut Rng::new(1)).unwrap();
         let last_chunk = pred.points.narrow(1, 12, 3).unwrap().sum_all().unwrap();
@@ -525,12 +533,20 @@ mod tests {
     #[test]
     fn gradients_flow_through_the_rollout_only_when_asked() {
         assert_eq!(
-            last_chunk_grad_norm(false),
+            last_chunk_grad_norm(false, 0),
             0.0,
             "the paper's rollout detaches fed-back states"
         );
-        let g = last_chunk_grad_norm(true);
+        let g = last_chunk_grad_norm(true, 0);
         assert!(g.is_finite() && g > 0.0, "gradient norm through the rollout: {g}");
+        // Truncated to two chunks (detached after chunks 2 and 4), the fifth chunk's window holds
+        // nothing the history reaches it through; truncated to five, it is the whole rollout.
+        assert_eq!(
+            last_chunk_grad_norm(true, 2),
+            0.0,
+            "the truncation let the gradient through"
+        );
+        assert_eq!(last_chunk_grad_norm(true, 5), g);
     }
 
     #[test]
@@ -579,6 +595,7 @@ mod tests {
             rho: 1.0,
             backprop: false,
             point_noise: 0.0,
+            backprop_chunks: 0,
         };
         let pred = training_rollout(&predictor, 5, &truth, &feed, &mut Rng::new(1)).unwrap();
         let got = pred.points.squeeze(0).unwrap().to_vec2::<f32>().unwrap();
@@ -604,6 +621,7 @@ mod tests {
                 rho: 0.0,
                 backprop: false,
                 point_noise: noise,
+                backprop_chunks: 0,
             };
             let mixed = mix_states(&pred, &gt, &feed, &mut Rng::new(5)).unwrap();
             (mixed.points - &gt.points)
