@@ -105,6 +105,8 @@ pub struct Composer {
     layer_temperature: f64,
     /// `ComposerConfig::motion_layers_until`.
     motion_layers_until: usize,
+    /// `ComposerConfig::single_pivot`.
+    single_pivot: bool,
 }
 
 impl Composer {
@@ -146,6 +148,12 @@ impl Composer {
             candle_core::bail!(
                 "decoder.composer: motion_layers_until hands the later steps from the motion_layers to the \
                  pivot_layers, so it needs both above 0 and warp_layers = false"
+            );
+        }
+        if cfg.single_pivot && (cfg.pivot_layers == 0 || cfg.hard_layers) {
+            candle_core::bail!(
+                "decoder.composer: single_pivot chooses among the pivot_layers, so it needs pivot_layers > 0 and \
+                 hard_layers = false (which chooses per pixel already)"
             );
         }
         if layered && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
@@ -196,6 +204,7 @@ impl Composer {
             pivot_layers: cfg.pivot_layers,
             layer_temperature: cfg.layer_temperature,
             motion_layers_until: cfg.motion_layers_until,
+            single_pivot: cfg.single_pivot,
         })
     }
 
@@ -375,6 +384,9 @@ impl Composer {
                 .to_dtype(weights.dtype())?;
             weights = (hard + (&weights - weights.detach())?)?;
         }
+        if self.single_pivot {
+            weights = single_pivot(&weights, m + 2)?;
+        }
         if self.warp_layers {
             // W_D D + (1 - W_D) x_K(x - f(x) d_j), f the moved layers' weighted mean fraction.
             let fractions: Vec<f32> = (0..maps)
@@ -434,6 +446,28 @@ impl Composer {
         let layers = Tensor::stack(&layers, 0)?.reshape((b, s, maps, ch, h, w))?;
         weights.broadcast_mul(&layers)?.sum(2)
     }
+}
+
+/// `ComposerConfig::single_pivot`: of the layer weights [b, s, maps, 1, H, W] whose pivot layers
+/// start at `first`, each frame's pivot layers collapse onto the one with the largest weight summed
+/// over the frame, which takes per pixel the sum of them all; the other layers keep theirs.
+fn single_pivot(weights: &Tensor, first: usize) -> Result<Tensor> {
+    let (b, s, maps) = (weights.dim(0)?, weights.dim(1)?, weights.dim(2)?);
+    let pivots = weights.narrow(2, first, maps - first)?;
+    let totals = pivots.flatten_from(3)?.sum(3)?.to_vec3::<f32>()?; // [b, s, P]
+    let mut one_hot = vec![0f32; b * s * (maps - first)];
+    for (i, frame) in totals.iter().flatten().enumerate() {
+        let best = frame
+            .iter()
+            .enumerate()
+            .max_by(|x, y| x.1.total_cmp(y.1))
+            .map_or(0, |(k, _)| k);
+        one_hot[i * (maps - first) + best] = 1.0;
+    }
+    let one_hot =
+        Tensor::from_vec(one_hot, (b, s, maps - first, 1, 1, 1), weights.device())?.to_dtype(weights.dtype())?;
+    let chosen = one_hot.broadcast_mul(&pivots.sum_keepdim(2)?)?;
+    Tensor::cat(&[&weights.narrow(2, 0, first)?, &chosen], 2)
 }
 
 /// Maps (or layers) the composer paints per pixel.
@@ -1110,6 +1144,36 @@ mod tests {
         cfg.decoder.composer.warp_layers = true;
         let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a warp of pivot layers was built");
         assert!(err.to_string().contains("pivot_layers"), "{err}");
+    }
+
+    #[test]
+    fn single_pivot_gives_each_frames_pivot_weight_to_its_most_weighted_candidate() {
+        // One clip, two frames, of 1 x 2 pixels; layers [decoded, unmoved, pivot 0, 1, 2].
+        let w: Vec<f32> = vec![
+            // frame 0: pivot 1 has the most weight over the frame (0.5 against 0.3 and 0.3)
+            0.1, 0.2, 0.3, 0.3, 0.3, 0.0, 0.1, 0.4, 0.2, 0.1, //
+            // frame 1: pivot 2 (0.8 against 0.2 and 0.2)
+            0.2, 0.2, 0.2, 0.2, 0.1, 0.1, 0.1, 0.1, 0.4, 0.4,
+        ];
+        let weights = Tensor::from_vec(w, (1, 2, 5, 1, 1, 2), &Device::Cpu).unwrap();
+        let out = single_pivot(&weights, 2).unwrap();
+        let got: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
+        let want = [
+            0.1, 0.2, 0.3, 0.3, 0.0, 0.0, 0.6, 0.5, 0.0, 0.0, //
+            0.2, 0.2, 0.2, 0.2, 0.0, 0.0, 0.0, 0.0, 0.6, 0.6,
+        ];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{got:?}");
+        }
+        // Every pixel's weights still sum to one.
+        let sums: Vec<f32> = out.sum(2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-6), "{sums:?}");
+        // A composer without pivot layers has nothing to choose from.
+        let mut cfg = crate::model::ModelConfig::tiny();
+        cfg.decoder.composer.motion_layers = 2;
+        cfg.decoder.composer.single_pivot = true;
+        let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("single_pivot without pivots");
+        assert!(err.to_string().contains("single_pivot"), "{err}");
     }
 
     #[test]

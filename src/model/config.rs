@@ -371,6 +371,13 @@ pub struct ComposerConfig {
     /// fractions draw the small motions the pivots miss. 0 (the default): every step may use them.
     #[serde(skip_serializing_if = "is_zero")]
     pub motion_layers_until: usize,
+    /// With `pivot_layers`: each frame's pivot weight goes to one candidate, the one whose weight
+    /// summed over the frame is the largest, which takes per pixel the sum of all the pivot layers'
+    /// weights. The forecast moves one instrument, which has one port; a softmax spread over
+    /// neighbouring candidates draws its shaft as a fan of faint turned copies. A serving-time
+    /// switch (the arg max passes no gradient to the choice); false (the default) blends them all.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub single_pivot: bool,
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -393,6 +400,7 @@ impl Default for ComposerConfig {
             pivot_layers: 0,
             layer_temperature: 1.0,
             motion_layers_until: 0,
+            single_pivot: false,
         }
     }
 }
