@@ -822,6 +822,24 @@ mod tests {
             }
         }
 
+        /// The last frame turned about each of `pivots` candidates so that its last tip lands on
+        /// the forecast one: the pivot layers as `compose_layers` draws them.
+        fn turned(&self, pivots: usize) -> Vec<Tensor> {
+            let frame = self.last_frame.get(0).unwrap();
+            let (c, h, w) = frame.dims3().unwrap();
+            let pixels = frame.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+            let last = self.last_tip.to_vec2::<f32>().unwrap()[0].clone();
+            let tip = self.tip.to_vec3::<f32>().unwrap()[0][0].clone();
+            let at = |p: &[f32]| (p[0] as f64 * w as f64, p[1] as f64 * h as f64);
+            pivot_candidates(pivots, w, h)
+                .into_iter()
+                .map(|pivot| {
+                    let turned = pivot_turn(&pixels, (c, h, w), pivot, at(&last), at(&tip));
+                    Tensor::from_vec(turned, (c, h, w), &Device::Cpu).unwrap()
+                })
+                .collect()
+        }
+
         fn frames(&self, first_step: usize) -> Frames<'_> {
             Frames {
                 future: &self.future,
@@ -1113,9 +1131,7 @@ mod tests {
         let mut cfg = ModelConfig::tiny();
         let p = 3;
         cfg.decoder.composer.pivot_layers = p;
-        let dev = Device::Cpu;
         let comp = seeded_composer(&cfg, &candle_nn::VarMap::new()).unwrap();
-        let side = cfg.encoder.image_size;
         let step = OneStep::new(&cfg, None, [0.5, 0.4], [0.58, 0.45]);
         let (last_frame, decoded) = (&step.last_frame, &step.decoded);
         let input = step.frames(0);
@@ -1123,18 +1139,8 @@ mod tests {
         // 0.95 of the unmoved frame and 1 / (20 (P + 1)) of the decoded frame and of each turned one.
         let rest = 1.0 / (20.0 * (p + 1) as f64);
         let frame = last_frame.get(0).unwrap();
-        let pixels = frame.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let s = side as f64;
         let mut want = ((&frame * 0.95).unwrap() + (decoded.get(0).unwrap().get(0).unwrap() * rest).unwrap()).unwrap();
-        for pivot in pivot_candidates(p, side, side) {
-            let turned = pivot_turn(
-                &pixels,
-                (3, side, side),
-                pivot,
-                (0.5 * s, 0.4 * s),
-                (0.58 * s, 0.45 * s),
-            );
-            let turned = Tensor::from_vec(turned, (3, side, side), &dev).unwrap();
+        for turned in step.turned(p) {
             want = (want + (turned * rest).unwrap()).unwrap();
         }
         let err = max_diff(&out.get(0).unwrap().get(0).unwrap(), &want);
@@ -1183,7 +1189,6 @@ mod tests {
         let (m, p) = (2, 2);
         cfg.decoder.composer.motion_layers = m;
         cfg.decoder.composer.pivot_layers = p;
-        let side = cfg.encoder.image_size;
         let step = OneStep::new(&cfg, None, [0.5, 0.4], [0.58, 0.45]);
         let compose = |cfg: &ModelConfig, first_step: usize| {
             let comp = seeded_composer(cfg, &candle_nn::VarMap::new()).unwrap();
@@ -1202,21 +1207,11 @@ mod tests {
         // (its offset is the full composer's), the decoded frame and each turned one 1 / (a + P + 1).
         let handed_over = compose(&cfg, 3);
         let frame = step.last_frame.get(0).unwrap();
-        let pixels = frame.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         let a = 19.0 * (m + p + 1) as f64;
         let z = a + (p + 1) as f64;
-        let s = side as f64;
         let mut want =
             ((&frame * (a / z)).unwrap() + (step.decoded.get(0).unwrap().get(0).unwrap() / z).unwrap()).unwrap();
-        for pivot in pivot_candidates(p, side, side) {
-            let turned = pivot_turn(
-                &pixels,
-                (3, side, side),
-                pivot,
-                (0.5 * s, 0.4 * s),
-                (0.58 * s, 0.45 * s),
-            );
-            let turned = Tensor::from_vec(turned, (3, side, side), &Device::Cpu).unwrap();
+        for turned in step.turned(p) {
             want = (want + (turned / z).unwrap()).unwrap();
         }
         let err = max_diff(&handed_over, &want);

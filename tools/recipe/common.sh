@@ -1,10 +1,12 @@
+# shellcheck shell=bash
 # Shared by the stage scripts of tools/recipe (sourced, not run): `step` runs one command of a stage
 # under GNU time, logging its start, end, wall time and peak RSS to $log; `synth` makes a synthetic
 # set once, keeping one that is already complete; `caches` builds a set's train and val latent caches;
-# `fresh_data` does both for a stage's 3,000 clips of a new seed; `train_pair` trains both predictors
-# side by side and merges them into one bundle. A stage script sources this file, then calls
-# `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release binaries, overridable), OUT
-# (overridable), the log $OUT/NAME.log and two compute threads unless set.
+# `fresh_data` does both for a stage's 3,000 clips of a new seed; `train_side_by_side` trains two
+# configs at once, each from its own copy of a bundle; `train_pair` does that for both predictors
+# and merges them into one bundle; `to_f16` converts bundles as they would ship. A stage script
+# sources this file, then calls `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release
+# binaries, overridable), OUT (overridable), the log $OUT/NAME.log and two compute threads unless set.
 recipe_start() { # recipe_start NAME DEFAULT_OUT
   BIN=${BIN:-target/release}
   OUT=${OUT:-$2}
@@ -35,18 +37,31 @@ fresh_data() { # fresh_data SEED BUNDLE: 3,000 clips of SEED in data/synth-sSEED
   synth "data/synth-s$1" 3000 "$1"
   caches "data/synth-s$1" "$2" "runs/cache-s$1"
 }
+train_side_by_side() { # train_side_by_side BASE CONFIG_A RUN_A BUNDLE_A CONFIG_B RUN_B BUNDLE_B
+  # Two trainings at once, one thread each, each from its own copy of the bundle BASE (the trainer
+  # writes what it trains into --bundle: BUNDLE_A and BUNDLE_B); each step is named by its run.
+  local base=$1 pid
+  rm -rf "$4" "$7"
+  cp -r "$base" "$4"
+  cp -r "$base" "$7"
+  RAYON_NUM_THREADS=1 step "train-$(basename "$3")" "$BIN/surgwam-train" --config "$2" --out "$3" --bundle "$4" --no-progress &
+  pid=$!
+  RAYON_NUM_THREADS=1 step "train-$(basename "$6")" "$BIN/surgwam-train" --config "$5" --out "$6" --bundle "$7" --no-progress
+  wait "$pid"
+}
+to_f16() { # to_f16 BUNDLE...: each BUNDLE converted to f16 as it would ship, in BUNDLE-16
+  local b
+  for b in "$@"; do
+    rm -rf "$b-16"
+    step "convert-$(basename "$b")" "$BIN/surgwam" convert --weights "$b" --out "$b-16" --dtype f16
+  done
+}
 train_pair() { # train_pair BASE CHUNKED_CONFIG CHUNKED_RUN ONESHOT_CONFIG ONESHOT_RUN MERGED
-  # Both predictors at once, one thread each, each from its own copy of the bundle BASE (the trainer
-  # writes the trained predictor into --bundle: BASE-c and BASE-o); then MERGED, BASE-c with BASE-o's
-  # one-shot predictor and fresh hashes.
-  local base=$1 merged=$6 pc
-  rm -rf "$base-c" "$base-o" "$merged"
-  cp -r "$base" "$base-c"
-  cp -r "$base" "$base-o"
-  RAYON_NUM_THREADS=1 step train-chunked "$BIN/surgwam-train" --config "$2" --out "$3" --bundle "$base-c" --no-progress &
-  pc=$!
-  RAYON_NUM_THREADS=1 step train-oneshot "$BIN/surgwam-train" --config "$4" --out "$5" --bundle "$base-o" --no-progress
-  wait "$pc"
+  # Both predictors side by side (BASE-c and BASE-o), then MERGED, BASE-c with BASE-o's one-shot
+  # predictor and fresh hashes.
+  local base=$1 merged=$6
+  train_side_by_side "$base" "$2" "$3" "$base-c" "$4" "$5" "$base-o"
+  rm -rf "$merged"
   cp -r "$base-c" "$merged"
   cp "$base-o/predictor_oneshot.safetensors" "$merged/"
   (cd "$merged" && sha256sum config.toml *.safetensors > SHA256SUMS)

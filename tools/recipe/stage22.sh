@@ -11,16 +11,7 @@ source "$(dirname "$0")/common.sh"
 recipe_start stage22 runs/stage22
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 [[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-rm -rf "$OUT/b01" "$OUT/b02"
-cp -r "$OUT/b0" "$OUT/b01"
-cp -r "$OUT/b0" "$OUT/b02"
-RAYON_NUM_THREADS=1 step train-noise-01 "$BIN/surgwam-train" --config configs/tiny-predictor-noise-01-chunked.toml \
-  --out runs/noise-01-chunked --bundle "$OUT/b01" --no-progress &
-pid=$!
-RAYON_NUM_THREADS=1 step train-noise-02 "$BIN/surgwam-train" --config configs/tiny-predictor-noise-02-chunked.toml \
-  --out runs/noise-02-chunked --bundle "$OUT/b02" --no-progress
-wait "$pid"
-for b in b01 b02; do
-  step "convert-$b" "$BIN/surgwam" convert --weights "$OUT/$b" --out "$OUT/$b-16" --dtype f16
-done
+train_side_by_side "$OUT/b0" configs/tiny-predictor-noise-01-chunked.toml runs/noise-01-chunked "$OUT/b01" \
+  configs/tiny-predictor-noise-02-chunked.toml runs/noise-02-chunked "$OUT/b02"
+to_f16 "$OUT/b01" "$OUT/b02"
 echo "== $(date -u +%FT%TZ) stage 22 done: $OUT/b01-16 $OUT/b02-16" | tee -a "$log"

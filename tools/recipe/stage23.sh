@@ -39,7 +39,5 @@ pid=$!
 step train-r "$BIN/surgwam-train" --config configs/tiny-composer-handover.toml --out "$OUT/r" --bundle "$OUT/bR" --no-progress
 wait "$pid"
 add_handover "$OUT/bR" composer
-for b in bR bRQ; do
-  step "convert-$b" "$BIN/surgwam" convert --weights "$OUT/$b" --out "$OUT/$b-16" --dtype f16
-done
+to_f16 "$OUT/bR" "$OUT/bRQ"
 echo "== $(date -u +%FT%TZ) stage 23 done: $OUT/bR-16 $OUT/bRQ-16" | tee -a "$log"

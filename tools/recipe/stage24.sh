@@ -11,16 +11,7 @@ source "$(dirname "$0")/common.sh"
 recipe_start stage24 runs/stage24
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
 [[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-rm -rf "$OUT/b1" "$OUT/b2"
-cp -r "$OUT/b0" "$OUT/b1"
-cp -r "$OUT/b0" "$OUT/b2"
-RAYON_NUM_THREADS=1 step train-truncated-1 "$BIN/surgwam-train" --config configs/tiny-predictor-truncated-1-chunked.toml \
-  --out runs/truncated-1-chunked --bundle "$OUT/b1" --no-progress &
-pid=$!
-RAYON_NUM_THREADS=1 step train-truncated-2 "$BIN/surgwam-train" --config configs/tiny-predictor-truncated-2-chunked.toml \
-  --out runs/truncated-2-chunked --bundle "$OUT/b2" --no-progress
-wait "$pid"
-for b in b1 b2; do
-  step "convert-$b" "$BIN/surgwam" convert --weights "$OUT/$b" --out "$OUT/$b-16" --dtype f16
-done
+train_side_by_side "$OUT/b0" configs/tiny-predictor-truncated-1-chunked.toml runs/truncated-1-chunked "$OUT/b1" \
+  configs/tiny-predictor-truncated-2-chunked.toml runs/truncated-2-chunked "$OUT/b2"
+to_f16 "$OUT/b1" "$OUT/b2"
 echo "== $(date -u +%FT%TZ) stage 24 done: $OUT/b1-16 $OUT/b2-16" | tee -a "$log"
