@@ -107,6 +107,8 @@ pub struct Composer {
     motion_layers_until: usize,
     /// `ComposerConfig::single_pivot`.
     single_pivot: bool,
+    /// `ComposerConfig::pivot_opacity`.
+    pivot_opacity: f64,
 }
 
 impl Composer {
@@ -154,6 +156,18 @@ impl Composer {
             candle_core::bail!(
                 "decoder.composer: single_pivot chooses among the pivot_layers, so it needs pivot_layers > 0 and \
                  hard_layers = false (which chooses per pixel already)"
+            );
+        }
+        if !(cfg.pivot_opacity > 0.0 && cfg.pivot_opacity <= 1.0) {
+            candle_core::bail!(
+                "decoder.composer: pivot_opacity must lie in (0, 1], not {}",
+                cfg.pivot_opacity
+            );
+        }
+        if cfg.pivot_opacity != 1.0 && !cfg.single_pivot {
+            candle_core::bail!(
+                "decoder.composer: pivot_opacity raises the weight of the one chosen pivot layer, so it needs \
+                 single_pivot = true"
             );
         }
         if layered && (cfg.pixel_hidden > 0 || !cfg.moves_tool) {
@@ -205,6 +219,7 @@ impl Composer {
             layer_temperature: cfg.layer_temperature,
             motion_layers_until: cfg.motion_layers_until,
             single_pivot: cfg.single_pivot,
+            pivot_opacity: cfg.pivot_opacity,
         })
     }
 
@@ -386,6 +401,9 @@ impl Composer {
         }
         if self.single_pivot {
             weights = single_pivot(&weights, m + 2)?;
+            if self.pivot_opacity != 1.0 {
+                weights = raise_pivot_opacity(&weights, m + 2, self.pivot_opacity)?;
+            }
         }
         if self.warp_layers {
             // W_D D + (1 - W_D) x_K(x - f(x) d_j), f the moved layers' weighted mean fraction.
@@ -468,6 +486,24 @@ fn single_pivot(weights: &Tensor, first: usize) -> Result<Tensor> {
         Tensor::from_vec(one_hot, (b, s, maps - first, 1, 1, 1), weights.device())?.to_dtype(weights.dtype())?;
     let chosen = one_hot.broadcast_mul(&pivots.sum_keepdim(2)?)?;
     Tensor::cat(&[&weights.narrow(2, 0, first)?, &chosen], 2)
+}
+
+/// `ComposerConfig::pivot_opacity`: of the layer weights [b, s, maps, 1, H, W] whose pivot layers
+/// start at `first`, the pivot layers' summed weight P becomes min(1, P / opacity) per pixel, each
+/// pivot layer scaled alike, and the layers before `first` share 1 - that in their proportions (a
+/// pixel they hold no weight at keeps theirs at 0).
+fn raise_pivot_opacity(weights: &Tensor, first: usize, opacity: f64) -> Result<Tensor> {
+    let maps = weights.dim(2)?;
+    let (rest, pivots) = (weights.narrow(2, 0, first)?, weights.narrow(2, first, maps - first)?);
+    let held = pivots.sum_keepdim(2)?;
+    let raised = (&held / opacity)?.clamp(0f32, 1f32)?;
+    // P' / P for the pivots and (1 - P') / (1 - P) for the rest, guarded where P is 0 or 1.
+    let pivot_scale = raised.broadcast_div(&held.maximum(1e-12)?)?;
+    let rest_scale = raised.affine(-1.0, 1.0)?.broadcast_div(&held.affine(-1.0, 1.0)?.maximum(1e-12)?)?;
+    Tensor::cat(
+        &[&rest.broadcast_mul(&rest_scale)?, &pivots.broadcast_mul(&pivot_scale)?],
+        2,
+    )
 }
 
 /// Maps (or layers) the composer paints per pixel.
@@ -1180,6 +1216,57 @@ mod tests {
         cfg.decoder.composer.single_pivot = true;
         let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("single_pivot without pivots");
         assert!(err.to_string().contains("single_pivot"), "{err}");
+    }
+
+    #[test]
+    fn pivot_opacity_raises_the_chosen_pivot_and_shares_the_rest_in_proportion() {
+        // One frame of four pixels; layers [decoded, unmoved, pivot 0, pivot 1] after single_pivot.
+        let w: Vec<f32> = vec![
+            0.3, 0.1, 0.0, 0.0, // decoded
+            0.3, 0.5, 0.2, 0.0, // unmoved
+            0.0, 0.0, 0.0, 0.0, // pivot 0 (not chosen)
+            0.4, 0.4, 0.8, 1.0, // pivot 1
+        ];
+        let weights = Tensor::from_vec(w, (1, 1, 4, 1, 1, 4), &Device::Cpu).unwrap();
+        let out = raise_pivot_opacity(&weights, 2, 0.5).unwrap();
+        let got: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
+        // P = 0.4 -> 0.8, the rest (0.6) -> 0.2 in proportion; P >= 0.5 -> 1 and the rest 0.
+        let want = [
+            0.1, 0.2 / 6.0, 0.0, 0.0, //
+            0.1, 1.0 / 6.0, 0.0, 0.0, //
+            0.0, 0.0, 0.0, 0.0, //
+            0.8, 0.8, 1.0, 1.0,
+        ];
+        for (g, w) in got.iter().zip(want) {
+            assert!((g - w).abs() < 1e-6, "{got:?}");
+        }
+        let sums: Vec<f32> = out.sum(2).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(sums.iter().all(|s| (s - 1.0).abs() < 1e-6), "{sums:?}");
+        // An opacity of 1 changes nothing.
+        let same = raise_pivot_opacity(&weights, 2, 1.0).unwrap();
+        assert!(max_diff(&same, &weights) < 1e-7);
+        // Refused outside (0, 1] and without single_pivot, by name.
+        let mut cfg = crate::model::ModelConfig::tiny();
+        cfg.decoder.composer.pivot_layers = 2;
+        for (bad, single) in [(0.0, true), (1.5, true), (f64::NAN, true), (0.5, false)] {
+            cfg.decoder.composer.single_pivot = single;
+            cfg.decoder.composer.pivot_opacity = bad;
+            let err = seeded_composer(&cfg, &candle_nn::VarMap::new()).expect_err("a bad pivot_opacity was accepted");
+            assert!(err.to_string().contains("pivot_opacity"), "{bad}: {err}");
+        }
+        // With single_pivot it composes, and moves the frame away from the trained blend.
+        cfg.decoder.composer.single_pivot = true;
+        let step = OneStep::new(&cfg, None, [0.5, 0.4], [0.58, 0.45]);
+        let compose = |cfg: &crate::model::ModelConfig| {
+            seeded_composer(cfg, &candle_nn::VarMap::new())
+                .unwrap()
+                .forward(&step.frames(0))
+                .unwrap()
+        };
+        cfg.decoder.composer.pivot_opacity = 1.0;
+        let trained = compose(&cfg);
+        cfg.decoder.composer.pivot_opacity = 0.05;
+        assert!(max_diff(&compose(&cfg), &trained) > 1e-3, "pivot_opacity changed nothing");
     }
 
     #[test]

@@ -378,6 +378,19 @@ pub struct ComposerConfig {
     /// switch (the arg max passes no gradient to the choice); false (the default) blends them all.
     #[serde(skip_serializing_if = "std::ops::Not::not")]
     pub single_pivot: bool,
+    /// With `single_pivot`: the opacity threshold a of the chosen pivot layer. Its weight P(x) becomes
+    /// min(1, P(x) / a) per pixel and the other layers share the rest in their trained proportions,
+    /// so an instrument the composer drew at weight a or more is drawn opaque and a fainter one
+    /// 1 / a times as strong. The composer hedges between "the instrument moved" and "the
+    /// instrument where it was", which draws even one turned copy translucent; this commits to the
+    /// move without the dither of a per-pixel arg max. A serving-time knob in (0, 1]; 1 (the
+    /// default) leaves the weights as trained.
+    #[serde(skip_serializing_if = "is_one")]
+    pub pivot_opacity: f64,
+}
+
+fn is_one(v: &f64) -> bool {
+    *v == 1.0
 }
 
 fn is_zero(v: &usize) -> bool {
@@ -401,6 +414,7 @@ impl Default for ComposerConfig {
             layer_temperature: 1.0,
             motion_layers_until: 0,
             single_pivot: false,
+            pivot_opacity: 1.0,
         }
     }
 }
