@@ -499,7 +499,9 @@ fn raise_pivot_opacity(weights: &Tensor, first: usize, opacity: f64) -> Result<T
     let raised = (&held / opacity)?.clamp(0f32, 1f32)?;
     // P' / P for the pivots and (1 - P') / (1 - P) for the rest, guarded where P is 0 or 1.
     let pivot_scale = raised.broadcast_div(&held.maximum(1e-12)?)?;
-    let rest_scale = raised.affine(-1.0, 1.0)?.broadcast_div(&held.affine(-1.0, 1.0)?.maximum(1e-12)?)?;
+    let rest_scale = raised
+        .affine(-1.0, 1.0)?
+        .broadcast_div(&held.affine(-1.0, 1.0)?.maximum(1e-12)?)?;
     Tensor::cat(
         &[&rest.broadcast_mul(&rest_scale)?, &pivots.broadcast_mul(&pivot_scale)?],
         2,
@@ -1232,10 +1234,22 @@ mod tests {
         let got: Vec<f32> = out.flatten_all().unwrap().to_vec1().unwrap();
         // P = 0.4 -> 0.8, the rest (0.6) -> 0.2 in proportion; P >= 0.5 -> 1 and the rest 0.
         let want = [
-            0.1, 0.2 / 6.0, 0.0, 0.0, //
-            0.1, 1.0 / 6.0, 0.0, 0.0, //
-            0.0, 0.0, 0.0, 0.0, //
-            0.8, 0.8, 1.0, 1.0,
+            0.1,
+            0.2 / 6.0,
+            0.0,
+            0.0, //
+            0.1,
+            1.0 / 6.0,
+            0.0,
+            0.0, //
+            0.0,
+            0.0,
+            0.0,
+            0.0, //
+            0.8,
+            0.8,
+            1.0,
+            1.0,
         ];
         for (g, w) in got.iter().zip(want) {
             assert!((g - w).abs() < 1e-6, "{got:?}");
@@ -1266,7 +1280,10 @@ mod tests {
         cfg.decoder.composer.pivot_opacity = 1.0;
         let trained = compose(&cfg);
         cfg.decoder.composer.pivot_opacity = 0.05;
-        assert!(max_diff(&compose(&cfg), &trained) > 1e-3, "pivot_opacity changed nothing");
+        assert!(
+            max_diff(&compose(&cfg), &trained) > 1e-3,
+            "pivot_opacity changed nothing"
+        );
     }
 
     #[test]
