@@ -278,3 +278,49 @@ fn a_bundle_given_a_depth_embedding_forecasts_the_same_until_trained() {
     let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
     assert!(format!("{err:#}").contains("already have a depth embedding"), "{err:#}");
 }
+
+#[test]
+fn a_bundle_given_the_observed_context_forecasts_the_same_until_trained() {
+    let dir = random_bundle("bundle-observed-src");
+    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 3, &Device::Cpu).unwrap();
+    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    let opts = ConvertOptions {
+        observed_context: true,
+        ..ConvertOptions::default()
+    };
+    let dst = converted(&dir, "bundle-observed-dst", &opts);
+    let text = std::fs::read_to_string(dst.join(bundle::CONFIG)).unwrap();
+    assert!(text.contains("observed_context = true"), "{text}");
+    // The chunked predictor gets the layer, as zeros; one-shot has one forward and none.
+    let d = ModelConfig::tiny().predictor.hidden_size;
+    let chunked = candle_core::safetensors::load(dst.join("predictor_chunked.safetensors"), &Device::Cpu).unwrap();
+    let layer = &chunked["observed_context.weight"];
+    assert_eq!(layer.dims(), [d, d]);
+    assert_eq!(layer.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap(), 0.0);
+    let oneshot = candle_core::safetensors::load(dst.join("predictor_oneshot.safetensors"), &Device::Cpu).unwrap();
+    assert!(!oneshot.contains_key("observed_context.weight"));
+    let (src, anchored) = (load(&dir).unwrap(), load(&dst).unwrap());
+    assert!(anchored.verified.is_some());
+    let (frames, points) = example_inputs();
+    for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
+        let a = src.forecast(&frames, &points, mode, 15, false).unwrap();
+        let b = anchored.forecast(&frames, &points, mode, 15, false).unwrap();
+        let gap: f32 = a
+            .points()
+            .sub(b.points())
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap();
+        assert_eq!(gap, 0.0, "{mode:?}");
+    }
+    let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-observed-again");
+    let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
+    assert!(
+        format!("{err:#}").contains("already reads the observed context"),
+        "{err:#}"
+    );
+}

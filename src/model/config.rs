@@ -169,6 +169,18 @@ pub struct PredictorConfig {
     /// trained). One-shot prediction has one chunk, so it gets one constant vector.
     #[serde(default)]
     pub(crate) depth_embedding: bool,
+    /// Whether a chunked rollout's later forwards also read the observed window (an option beyond
+    /// the paper). `false` (the paper): from the third chunk on the window holds only the rollout's
+    /// own forecasts, so what the observed frames and points said reaches those forwards only
+    /// through what earlier chunks made of it, where a one-shot forward reads it directly for every
+    /// step. `true`: the first forward's context (the latest step's token grid after the
+    /// temporal-spatial blocks, [b, 1, n, hidden]) is kept for the rollout and, through a hidden x
+    /// hidden layer (`observed_context.weight`), added to every later forward's step
+    /// representations, which both heads read. The first forward, and one-shot prediction, are
+    /// unchanged. `surgwam convert --observed-context` adds the layer as zeros (the same forecast
+    /// until trained).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub(crate) observed_context: bool,
     pub(crate) layer_norm_eps: f64,
     /// Standard deviation of the output layers of both heads at initialisation. Small, so training
     /// starts at the residual priors (latest latent, constant velocity), but not zero, so gradients
@@ -605,6 +617,7 @@ impl ModelConfig {
                 visual_residual_base: VisualBase::Latest,
                 traj_residual_base: TrajBase::Chained,
                 depth_embedding: false,
+                observed_context: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 traj_prior_y_scale: default_traj_prior_y_scale(),
@@ -665,6 +678,7 @@ impl ModelConfig {
                 visual_residual_base: VisualBase::Latest,
                 traj_residual_base: TrajBase::Chained,
                 depth_embedding: false,
+                observed_context: false,
                 traj_prior: TrajPrior::ConstantVelocity,
                 traj_prior_k: default_traj_prior_k(),
                 traj_prior_y_scale: default_traj_prior_y_scale(),

@@ -109,6 +109,9 @@ pub struct Predictor {
     time_embed: Tensor,
     /// `depth_embedding`: [chunks of a rollout, hidden], which chunk of the rollout a forward is.
     depth_embed: Option<Tensor>,
+    /// `observed_context`: the layer from the first forward's context to a later forward's step
+    /// representations (chunked predictors only).
+    observed_layer: Option<Linear>,
     /// [tokens, hidden]: where on the grid a token sits.
     space_embed: Tensor,
     blocks: Vec<TemporalSpatialBlock>,
@@ -148,6 +151,9 @@ pub(crate) struct RolloutPlan {
     /// `traj_residual_base = "observed"`: every future step's trajectory base from the observed
     /// history, absolute, [b, horizon, 2].
     points_base: Option<Tensor>,
+    /// `observed_context`: the rollout's first forward's context [b, 1, n, hidden], which that
+    /// forward leaves here for the later ones.
+    observed_context: std::cell::OnceCell<Tensor>,
 }
 
 impl Predictor {
@@ -177,6 +183,11 @@ impl Predictor {
                     DEPTH_EMBED,
                     &vb,
                 )?),
+            },
+            observed_layer: match (cfg.observed_context, mode) {
+                // Zero at the start, so a bundle trained without it forecasts the same points.
+                (true, RolloutMode::Chunked) => Some(Linear::with_std(d, d, false, 0.0, vb.pp(OBSERVED_CONTEXT))?),
+                _ => None,
             },
             space_embed: embedding_param(&[n, d], "space_embed", &vb)?,
             blocks: (0..cfg.num_layers)
@@ -254,6 +265,7 @@ impl Predictor {
             prior,
             anchor,
             points_base,
+            observed_context: Default::default(),
         })
     }
 
@@ -349,7 +361,14 @@ impl Predictor {
             }
             None => None,
         };
-        self.forward_with_prior(window, first, prior.as_ref(), points_base.as_ref(), anchor)
+        self.forward_with_prior(
+            window,
+            first,
+            prior.as_ref(),
+            points_base.as_ref(),
+            anchor,
+            &plan.observed_context,
+        )
     }
 
     /// `forward` with this forward's slice of the rollout's trajectory prior ([b, steps, 2]
@@ -364,6 +383,7 @@ impl Predictor {
         prior: Option<&Tensor>,
         points_base: Option<&Tensor>,
         anchor: Option<&Tensor>,
+        observed_context: &std::cell::OnceCell<Tensor>,
     ) -> Result<LatentState> {
         let (b, k, n, _) = window.mid.dims4()?;
         if k != self.history {
@@ -404,7 +424,27 @@ impl Predictor {
 
         // Context at the latest step, made step-specific by the future-step embeddings.
         let context = x.narrow(1, k - 1, 1)?; // [b, 1, n, d]
-        let steps_repr = broadcast_add(&context, &self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
+        let mut steps_repr = broadcast_add(&context, &self.future_embed.unsqueeze(1)?)?; // [b, s, n, d]
+        if let Some(layer) = &self.observed_layer {
+            if first == 0 {
+                // The first forward's window is the observed one; a plan serves one rollout.
+                if observed_context.set(context.clone()).is_err() {
+                    candle_core::bail!("this rollout plan's first forward ran twice");
+                }
+            } else {
+                let observed = observed_context
+                    .get()
+                    .ok_or_else(|| candle_core::Error::Msg("a later forward ran before the rollout's first".into()))?;
+                if observed.dims() != context.dims() {
+                    candle_core::bail!(
+                        "the observed context is {:?}, this forward's {:?}",
+                        observed.dims(),
+                        context.dims()
+                    );
+                }
+                steps_repr = broadcast_add(&steps_repr, &layer.forward(observed)?)?;
+            }
+        }
 
         // (5)-(7): residual on the constant-velocity estimate (or on the neighbour prior).
         let p_last = window.points.narrow(1, k - 1, 1)?; // [b, 1, 2]
@@ -478,6 +518,9 @@ pub(crate) const VISUAL_ACTION: [&str; 2] = ["visual_head.action.weight", "visua
 
 /// The `depth_embedding` parameter's name in a predictor's weights file.
 pub(crate) const DEPTH_EMBED: &str = "depth_embed";
+
+/// The `observed_context` layer's name in a chunked predictor's weights file (`.weight`, no bias).
+pub(crate) const OBSERVED_CONTEXT: &str = "observed_context";
 
 /// Centres of a side x side token grid, row-major, as (x, y) in [0, 1]: [side * side, 2]. Frames
 /// are resized to the model's square without a crop, so normalised points map onto them directly.
@@ -926,6 +969,54 @@ mod tests {
         }
         let err = deep.forward_at(&history, &plan_d, 15).unwrap_err().to_string();
         assert!(err.contains("depth embedding covers 5 chunks"), "{err}");
+    }
+
+    /// `observed_context`: the first forward is unchanged and leaves its context in the plan; a later
+    /// forward adds the layer's image of that context, whatever its own window holds, and the layer
+    /// gets a gradient from it; a plan serves one rollout, in order.
+    #[test]
+    fn later_chunks_read_the_first_forwards_context_through_the_observed_layer() {
+        let (plain, mut anchored, history, _) = predictor_pair(|cfg| cfg.predictor.observed_context = true);
+        let d = plain.time_embed.dim(1).unwrap();
+        let weight = candle_core::Var::from_tensor(&Tensor::randn(0f32, 0.1, (d, d), &Device::Cpu).unwrap()).unwrap();
+        anchored.observed_layer = Some(Linear::from_tensors(weight.as_tensor().clone(), None).unwrap());
+        let (plan_p, plan_a) = (
+            plain.rollout_plan(&history, false).unwrap(),
+            anchored.rollout_plan(&history, false).unwrap(),
+        );
+        let err = anchored.forward_at(&history, &plan_a, 3).unwrap_err().to_string();
+        assert!(err.contains("before the rollout's first"), "{err}");
+        let a = plain.forward_at(&history, &plan_p, 0).unwrap();
+        let b = anchored.forward_at(&history, &plan_a, 0).unwrap();
+        assert_eq!(max_diff(&a.points, &b.points), 0.0);
+        assert_eq!(max_diff(&a.grids().unwrap(), &b.grids().unwrap()), 0.0);
+        // The second chunk's window: the history slid by the first chunk's forecast.
+        let window = crate::model::state::slide_window(&history, &b).unwrap();
+        let a2 = plain.forward_at(&window, &plan_p, 3).unwrap();
+        let b2 = anchored.forward_at(&window, &plan_a, 3).unwrap();
+        assert!(max_diff(&a2.points, &b2.points) > 1e-6);
+        assert!(max_diff(&a2.grids().unwrap(), &b2.grids().unwrap()) > 1e-6);
+        let loss = b2.points.sum_all().unwrap().add(&b2.last.sum_all().unwrap()).unwrap();
+        let grads = loss.backward().unwrap();
+        let g = grads
+            .get(weight.as_tensor())
+            .expect("the observed layer gets a gradient");
+        assert!(g.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+        let err = anchored.forward_at(&history, &plan_a, 0).unwrap_err().to_string();
+        assert!(err.contains("first forward ran twice"), "{err}");
+        // One-shot prediction has one forward: no layer.
+        let mut cfg = crate::model::ModelConfig::tiny();
+        cfg.predictor.observed_context = true;
+        let vars = candle_nn::VarMap::new();
+        let oneshot = Predictor::new(
+            &cfg.predictor,
+            &cfg.encoder,
+            &cfg.rollout,
+            RolloutMode::Oneshot,
+            crate::model::init::seeded_var_builder(&vars, 7, &Device::Cpu),
+        )
+        .unwrap();
+        assert!(oneshot.observed_layer.is_none());
     }
 
     #[test]

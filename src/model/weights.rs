@@ -306,6 +306,9 @@ pub struct ConvertOptions<'a> {
     /// Tell the predictors which chunk of a rollout a forward is (`predictor.depth_embedding`),
     /// starting at zero.
     pub depth_embedding: bool,
+    /// Let a chunked rollout's later forwards read the first forward's context
+    /// (`predictor.observed_context`), through a layer starting at zero.
+    pub observed_context: bool,
 }
 
 impl Default for ConvertOptions<'_> {
@@ -317,6 +320,7 @@ impl Default for ConvertOptions<'_> {
             prior: None,
             tip_action: false,
             depth_embedding: false,
+            observed_context: false,
         }
     }
 }
@@ -331,7 +335,9 @@ impl Default for ConvertOptions<'_> {
 /// With `tip_action`, the predictors' visual heads get the tip features
 /// (`predictor.visual_head_action = "tip"`) through a layer of zeros, so the forecast is unchanged
 /// until the predictor is trained. With `depth_embedding`, the predictors get a depth embedding of
-/// zeros (`predictor.depth_embedding`), the same forecast until trained. Returns the files written.
+/// zeros (`predictor.depth_embedding`), the same forecast until trained. With `observed_context`, the
+/// chunked predictor gets its observed-context layer as zeros (`predictor.observed_context`), the
+/// same forecast until trained. Returns the files written.
 pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::Result<Vec<std::path::PathBuf>> {
     let ConvertOptions {
         dtype,
@@ -339,10 +345,11 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
         prior,
         tip_action,
         depth_embedding,
+        observed_context,
     } = *opts;
     // A damaged source must not be converted into a bundle whose fresh list vouches for it.
     super::bundle::verify_checksums(src).with_context(|| format!("refusing to convert {}", src.display()))?;
-    let cfg = if widen_traj_head || prior.is_some() || tip_action || depth_embedding {
+    let cfg = if widen_traj_head || prior.is_some() || tip_action || depth_embedding || observed_context {
         let mut c = super::bundle::read_config(src)?;
         if widen_traj_head && c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
             bail!(
@@ -379,6 +386,14 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 src.display()
             );
             c.predictor.depth_embedding = true;
+        }
+        if observed_context {
+            anyhow::ensure!(
+                !c.predictor.observed_context,
+                "{}'s chunked predictor already reads the observed context",
+                src.display()
+            );
+            c.predictor.observed_context = true;
         }
         Some(c)
     } else {
@@ -441,6 +456,14 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
                 tensors.insert(
                     super::predictor::DEPTH_EMBED.to_string(),
                     Tensor::zeros(&[chunks, c.predictor.hidden_size], DType::F32, &Device::Cpu)?,
+                );
+            }
+            if let (Some(c), Some(super::RolloutMode::Chunked)) = (cfg.as_ref().filter(|_| observed_context), mode) {
+                // Zero: every later chunk runs the function it ran before until the predictor is trained.
+                let d = c.predictor.hidden_size;
+                tensors.insert(
+                    format!("{}.weight", super::predictor::OBSERVED_CONTEXT),
+                    Tensor::zeros(&[d, d], DType::F32, &Device::Cpu)?,
                 );
             }
             let cast: HashMap<String, Tensor> = tensors

@@ -140,6 +140,10 @@ enum Command {
         /// option beyond the paper), through a depth embedding that starts at zero, to train on from there.
         #[arg(long)]
         depth_embedding: bool,
+        /// Let the chunked predictor's later forwards read the first forward's context
+        /// (`observed_context = true`, an option beyond the paper), through a layer that starts at zero.
+        #[arg(long)]
+        observed_context: bool,
     },
     /// Write a synthetic surgical benchmark in the SurgWMBench layout.
     Synth(data::SynthArgs),
@@ -236,6 +240,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             prior_k,
             tip_action,
             depth_embedding,
+            observed_context,
         } => {
             let dtype = match dtype.as_str() {
                 "f16" => candle_core::DType::F16,
@@ -263,6 +268,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 prior: bank.as_ref(),
                 tip_action,
                 depth_embedding,
+                observed_context,
             };
             for p in surgwam::model::weights::convert_bundle(&weights, &out, &opts)? {
                 println!("wrote {} (sha256 {})", p.display(), surgwam::model::sha256_file(&p)?);
