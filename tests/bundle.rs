@@ -41,6 +41,24 @@ fn example_inputs() -> (candle_core::Tensor, candle_core::Tensor) {
     (frames, points)
 }
 
+/// The largest difference between two bundles' 15-step forecasts of `example_inputs` in `mode`
+/// (points, and frames when `frames`), to tell a conversion that changes nothing until trained.
+fn forecast_gap(a: &WorldModel, b: &WorldModel, mode: RolloutMode, frames: bool) -> f32 {
+    let (x, points) = example_inputs();
+    let (fa, fb) = (
+        a.forecast(&x, &points, mode, 15, frames).unwrap(),
+        b.forecast(&x, &points, mode, 15, frames).unwrap(),
+    );
+    let max_abs = |p: &candle_core::Tensor, q: &candle_core::Tensor| -> f32 {
+        p.sub(q).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
+    };
+    let mut gap = max_abs(fa.points(), fb.points());
+    if frames {
+        gap = gap.max(max_abs(fa.frames.as_ref().unwrap(), fb.frames.as_ref().unwrap()));
+    }
+    gap
+}
+
 #[test]
 fn a_flipped_bit_an_unlisted_file_or_a_missing_file_is_refused() {
     let dir = random_bundle("bundle-checksums");
@@ -206,14 +224,7 @@ fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
     assert!(text.contains("visual_head_action = \"tip\""), "{text}");
     let (src, tip) = (load(&dir).unwrap(), load(&dst).unwrap());
     assert!(tip.verified.is_some());
-    let (frames, points) = example_inputs();
-    let a = src.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
-    let b = tip.forecast(&frames, &points, RolloutMode::Chunked, 15, true).unwrap();
-    let max_abs = |x: &candle_core::Tensor, y: &candle_core::Tensor| -> f32 {
-        x.sub(y).unwrap().abs().unwrap().max_all().unwrap().to_scalar().unwrap()
-    };
-    assert!(max_abs(a.points(), b.points()) < 1e-6);
-    assert!(max_abs(a.frames.as_ref().unwrap(), b.frames.as_ref().unwrap()) < 1e-6);
+    assert!(forecast_gap(&src, &tip, RolloutMode::Chunked, true) < 1e-6);
 
     // A source whose files no longer match its list is refused, not converted and vouched for.
     let damaged = random_bundle("bundle-tip-damaged");
@@ -258,21 +269,8 @@ fn a_bundle_given_a_depth_embedding_forecasts_the_same_until_trained() {
     }
     let (src, deep) = (load(&dir).unwrap(), load(&dst).unwrap());
     assert!(deep.verified.is_some());
-    let (frames, points) = example_inputs();
     for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
-        let a = src.forecast(&frames, &points, mode, 15, false).unwrap();
-        let b = deep.forecast(&frames, &points, mode, 15, false).unwrap();
-        let gap: f32 = a
-            .points()
-            .sub(b.points())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
-        assert_eq!(gap, 0.0, "{mode:?}");
+        assert_eq!(forecast_gap(&src, &deep, mode, false), 0.0, "{mode:?}");
     }
     let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-depth-again");
     let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
@@ -301,21 +299,8 @@ fn a_bundle_given_the_observed_context_forecasts_the_same_until_trained() {
     assert!(!oneshot.contains_key("observed_context.weight"));
     let (src, anchored) = (load(&dir).unwrap(), load(&dst).unwrap());
     assert!(anchored.verified.is_some());
-    let (frames, points) = example_inputs();
     for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
-        let a = src.forecast(&frames, &points, mode, 15, false).unwrap();
-        let b = anchored.forecast(&frames, &points, mode, 15, false).unwrap();
-        let gap: f32 = a
-            .points()
-            .sub(b.points())
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap();
-        assert_eq!(gap, 0.0, "{mode:?}");
+        assert_eq!(forecast_gap(&src, &anchored, mode, false), 0.0, "{mode:?}");
     }
     let again = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-observed-again");
     let err = surgwam::model::weights::convert_bundle(&dst, &again, &opts).unwrap_err();
