@@ -19,6 +19,14 @@ fn random_bundle(name: &str) -> PathBuf {
     dir
 }
 
+/// `random_bundle` with a one-shot predictor too (of another seed), for conversions that touch both.
+fn random_bundle_with_oneshot(name: &str) -> PathBuf {
+    let dir = random_bundle(name);
+    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 3, &Device::Cpu).unwrap();
+    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    dir
+}
+
 fn load(dir: &Path) -> anyhow::Result<WorldModel> {
     WorldModel::load(dir, None, &Device::Cpu)
 }
@@ -246,9 +254,7 @@ fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
 
 #[test]
 fn a_bundle_given_a_depth_embedding_forecasts_the_same_until_trained() {
-    let dir = random_bundle("bundle-depth-src");
-    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 3, &Device::Cpu).unwrap();
-    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    let dir = random_bundle_with_oneshot("bundle-depth-src");
     let opts = ConvertOptions {
         depth_embedding: true,
         ..ConvertOptions::default()
@@ -279,9 +285,7 @@ fn a_bundle_given_a_depth_embedding_forecasts_the_same_until_trained() {
 
 #[test]
 fn a_bundle_given_the_observed_context_forecasts_the_same_until_trained() {
-    let dir = random_bundle("bundle-observed-src");
-    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 3, &Device::Cpu).unwrap();
-    vars.oneshot.save(dir.join("predictor_oneshot.safetensors")).unwrap();
+    let dir = random_bundle_with_oneshot("bundle-observed-src");
     let opts = ConvertOptions {
         observed_context: true,
         ..ConvertOptions::default()

@@ -4,7 +4,8 @@
 # set once, keeping one that is already complete; `caches` builds a set's train and val latent caches;
 # `fresh_data` does both for a stage's 3,000 clips of a new seed; `train_side_by_side` trains two
 # configs at once, each from its own copy of a bundle; `train_pair` does that for both predictors
-# and merges them into one bundle; `to_f16` converts bundles as they would ship. A stage script
+# and merges them into one bundle; `to_f16` converts bundles as they would ship; `seed44_pair` is the
+# fine-tuning experiment of stages 22-28 (two configs from one bundle on stage 19's clips). A stage script
 # sources this file, then calls `recipe_start NAME DEFAULT_OUT`, which sets BIN (the release
 # binaries, overridable), OUT (overridable), the log $OUT/NAME.log and two compute threads unless set.
 recipe_start() { # recipe_start NAME DEFAULT_OUT
@@ -56,6 +57,15 @@ to_f16() { # to_f16 BUNDLE...: each BUNDLE converted to f16 as it would ship, in
     step "convert-$(basename "$b")" "$BIN/surgwam" convert --weights "$b" --out "$b-16" --dtype f16
   done
 }
+seed44_pair() { # seed44_pair STAGE BASE CONFIG_A RUN_A BUNDLE_A CONFIG_B RUN_B BUNDLE_B
+  # Stage 19's fine-tuning clips (seed 44; made, with their caches by BASE's encoder, when the caches
+  # are missing), the two configs trained side by side from BASE (train_side_by_side), both bundles
+  # converted to f16 as they would ship (BUNDLE_A-16, BUNDLE_B-16).
+  [[ -d runs/cache-s44 ]] || fresh_data 44 "$2"
+  train_side_by_side "${@:2}"
+  to_f16 "$5" "$8"
+  echo "== $(date -u +%FT%TZ) $1 done: $5-16 $8-16" | tee -a "$log"
+}
 train_pair() { # train_pair BASE CHUNKED_CONFIG CHUNKED_RUN ONESHOT_CONFIG ONESHOT_RUN MERGED
   # Both predictors side by side (BASE-c and BASE-o), then MERGED, BASE-c with BASE-o's one-shot
   # predictor and fresh hashes.
@@ -64,5 +74,5 @@ train_pair() { # train_pair BASE CHUNKED_CONFIG CHUNKED_RUN ONESHOT_CONFIG ONESH
   rm -rf "$merged"
   cp -r "$base-c" "$merged"
   cp "$base-o/predictor_oneshot.safetensors" "$merged/"
-  (cd "$merged" && sha256sum config.toml *.safetensors > SHA256SUMS)
+  (cd "$merged" && sha256sum -- config.toml *.safetensors > SHA256SUMS)
 }

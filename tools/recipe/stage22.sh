@@ -10,8 +10,5 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage22 runs/stage22
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
-[[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-train_side_by_side "$OUT/b0" configs/tiny-predictor-noise-01-chunked.toml runs/noise-01-chunked "$OUT/b01" \
+seed44_pair "stage 22" "$OUT/b0" configs/tiny-predictor-noise-01-chunked.toml runs/noise-01-chunked "$OUT/b01" \
   configs/tiny-predictor-noise-02-chunked.toml runs/noise-02-chunked "$OUT/b02"
-to_f16 "$OUT/b01" "$OUT/b02"
-echo "== $(date -u +%FT%TZ) stage 22 done: $OUT/b01-16 $OUT/b02-16" | tee -a "$log"

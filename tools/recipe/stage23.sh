@@ -28,7 +28,7 @@ if not re.search(r"^motion_layers_until = ", text, flags=re.M):
 assert "motion_layers_until = 3" in text and f'composition = "{composition}"' in text, text
 open(path, "w").write(text)
 PY
-  (cd "$1" && sha256sum config.toml *.safetensors > SHA256SUMS)
+  (cd "$1" && sha256sum -- config.toml *.safetensors > SHA256SUMS)
 }
 rm "$OUT/bR/composer.safetensors" # R starts from scratch: the shipped file has H's shape
 add_handover "$OUT/bR" direct

@@ -10,8 +10,5 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage24 runs/stage24
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32
-[[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-train_side_by_side "$OUT/b0" configs/tiny-predictor-truncated-1-chunked.toml runs/truncated-1-chunked "$OUT/b1" \
+seed44_pair "stage 24" "$OUT/b0" configs/tiny-predictor-truncated-1-chunked.toml runs/truncated-1-chunked "$OUT/b1" \
   configs/tiny-predictor-truncated-2-chunked.toml runs/truncated-2-chunked "$OUT/b2"
-to_f16 "$OUT/b1" "$OUT/b2"
-echo "== $(date -u +%FT%TZ) stage 24 done: $OUT/b1-16 $OUT/b2-16" | tee -a "$log"

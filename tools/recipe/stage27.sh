@@ -11,8 +11,5 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage27 runs/stage27
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32 --observed-context
-[[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-train_side_by_side "$OUT/b0" configs/tiny-predictor-observed-context-chunked.toml runs/observed-context-chunked "$OUT/b1" \
+seed44_pair "stage 27" "$OUT/b0" configs/tiny-predictor-observed-context-chunked.toml runs/observed-context-chunked "$OUT/b1" \
   configs/tiny-predictor-observed-context-fast-chunked.toml runs/observed-context-fast-chunked "$OUT/b10"
-to_f16 "$OUT/b1" "$OUT/b10"
-echo "== $(date -u +%FT%TZ) stage 27 done: $OUT/b1-16 $OUT/b10-16" | tee -a "$log"

@@ -11,8 +11,5 @@ set -euo pipefail
 source "$(dirname "$0")/common.sh"
 recipe_start stage28 runs/stage28
 step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b0" --dtype f32 --observed-context
-[[ -d runs/cache-s44 ]] || fresh_data 44 "$OUT/b0"
-train_side_by_side "$OUT/b0" configs/tiny-predictor-observed-context-only-10-chunked.toml runs/observed-context-only-10-chunked "$OUT/b10" \
+seed44_pair "stage 28" "$OUT/b0" configs/tiny-predictor-observed-context-only-10-chunked.toml runs/observed-context-only-10-chunked "$OUT/b10" \
   configs/tiny-predictor-observed-context-only-40-chunked.toml runs/observed-context-only-40-chunked "$OUT/b40"
-to_f16 "$OUT/b10" "$OUT/b40"
-echo "== $(date -u +%FT%TZ) stage 28 done: $OUT/b10-16 $OUT/b40-16" | tee -a "$log"
