@@ -142,10 +142,10 @@ impl Linear {
         args.extend(residual);
         if tracked(&args) && autograd_kernels(&args) {
             // Training: the differentiable kernels take x as it is shaped, so no reshape nodes.
-            let mut out = kernels::autograd::linear(x, &self.weight, self.bias.as_ref())?;
-            if gelu {
-                out = kernels::autograd::gelu(&out)?;
-            }
+            let out = match gelu {
+                true => kernels::autograd::linear_gelu(x, &self.weight, self.bias.as_ref())?,
+                false => kernels::autograd::linear(x, &self.weight, self.bias.as_ref())?,
+            };
             return match residual {
                 Some(r) => out.add(r),
                 None => Ok(out),
@@ -294,6 +294,14 @@ impl Attention {
         rope: Option<&RopeTables>,
         residual: Option<&Tensor>,
     ) -> Result<Tensor> {
+        let mut args = vec![x, &self.qkv.weight];
+        args.extend(self.qkv.bias.as_ref());
+        if rope.is_none() && x.rank() == 3 && tracked(&args) && autograd_kernels(&args) {
+            // Training: the qkv product and the attention as one graph node.
+            let (weight, bias) = (&self.qkv.weight, self.qkv.bias.as_ref());
+            let out = kernels::autograd::linear_attention(x, weight, bias, self.num_heads, self.scale as f32)?;
+            return self.proj.forward_residual(&out, residual);
+        }
         let qkv = self.qkv.forward(x)?;
         let out = if kernels::enabled(kernels::Kernel::Attention)
             && kernels::applies(&qkv)

@@ -15,6 +15,7 @@ use super::config::{
     EncoderConfig, PointFeatures, PredictorConfig, RolloutConfig, RolloutMode, TrajBase, TrajPool, TrajPrior,
     VisualAction, VisualBase,
 };
+use super::kernels;
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
 use super::neighbours::NeighbourBaseline;
@@ -49,6 +50,13 @@ impl TemporalSpatialBlock {
     /// x: [batch, steps, tokens, hidden]
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, k, n, d) = x.dims4()?;
+        if x.track_op() && kernels::enabled(kernels::Kernel::Backward) && kernels::autograd::applies(x) {
+            // Training: each regrouping is one graph node (`swap_middle_axes`), not two.
+            let t = kernels::autograd::swap_middle_axes(x, [b, k, n, d], (b * n, k, d))?;
+            let t = self.temporal.forward(&t, None)?;
+            let s = kernels::autograd::swap_middle_axes(&t, [b, n, k, d], (b * k, n, d))?;
+            return self.spatial.forward(&s, None)?.reshape((b, k, n, d));
+        }
         let t = x.transpose(1, 2)?.reshape((b * n, k, d))?;
         let t = self
             .temporal

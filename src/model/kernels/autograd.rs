@@ -1,6 +1,6 @@
-//! The kernels with backward passes, for training: linear (with bias), GELU, LayerNorm and multi-head
-//! attention as candle custom ops whose `bwd` computes the input (and, where tracked, parameter)
-//! gradients in one fused pass each.
+//! The kernels with backward passes, for training: linear (with bias, and with an exact GELU on its
+//! output as one op), LayerNorm and multi-head attention as candle custom ops whose `bwd` computes
+//! the input (and, where tracked, parameter) gradients in one fused pass each.
 //!
 //! Composed from candle's ops, these layers record a dozen or more graph nodes each (LayerNorm: mean,
 //! subtract, square, mean, add, sqrt, divide, multiply, add; attention: copies, a batched matmul that
@@ -35,9 +35,73 @@ pub(crate) fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Resu
     }
 }
 
-/// Exact (erf) GELU, differentiable.
-pub(crate) fn gelu(x: &Tensor) -> Result<Tensor> {
-    x.contiguous()?.apply_op1(Gelu)
+/// gelu_erf(x W^T + bias), differentiable in all three, as one graph node. `linear` then `gelu`
+/// would be two: the GELU's node costs candle's backward a zeroed gradient buffer and an addition
+/// over the MLP's widest activation (4 x hidden per token), per block and forward. The op keeps the
+/// pre-activation for its backward, as the GELU node's input was kept before: the same memory.
+pub(crate) fn linear_gelu(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    linear_then(x, weight, bias, Gelu)
+}
+
+/// `attention(linear(x, weight, bias))` without RoPE as one graph node: x [batch, tokens, dim],
+/// weight [3 c, dim], c = heads x head dim; returns [batch, tokens, c]. Two nodes would give the
+/// fused qkv (3 c per token, the block's widest activation after the MLP's) a gradient buffer that
+/// candle's backward zero-fills and adds into; here the op keeps qkv for its backward, as the
+/// attention node kept its input before, and hands d qkv straight to the linear's backward.
+pub(crate) fn linear_attention(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    heads: usize,
+    scale: f32,
+) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    x.dims3()?;
+    let (three_c, _) = weight.dims2()?;
+    if heads == 0 || three_c % (3 * heads) != 0 {
+        candle_core::bail!("linear_attention: {three_c} outputs are not 3 x {heads} heads");
+    }
+    let attention = FusedAttention {
+        heads,
+        head_dim: three_c / (3 * heads),
+        scale,
+    };
+    linear_then(&x, weight, bias, attention)
+}
+
+/// `after` applied to x W^T + bias, as one op (`LinearThen`).
+fn linear_then<A: AfterLinear + 'static>(
+    x: &Tensor,
+    weight: &Tensor,
+    bias: Option<&Tensor>,
+    after: A,
+) -> Result<Tensor> {
+    let x = x.contiguous()?;
+    let op = LinearThen {
+        after,
+        kept: Default::default(),
+    };
+    match bias {
+        Some(b) => x.apply_op3(weight, b, op),
+        None => x.apply_op2(weight, op),
+    }
+}
+
+/// `x`, whose data is [a, b, c, d] (`dims`), with its two middle axes swapped and shaped `shape` (any
+/// shape of a b c d values, such as [a c, b, d]): `transpose(1, 2)` and a reshape as one graph node.
+/// Composed they are two, each with a gradient buffer of its own, and the transpose's backward adds
+/// a transposed view into x's gradient element by element; this op's backward swaps the gradient
+/// back into a contiguous buffer, one pass.
+pub(crate) fn swap_middle_axes(x: &Tensor, dims: [usize; 4], shape: impl Into<Shape>) -> Result<Tensor> {
+    let shape = shape.into();
+    let count: usize = dims.iter().product();
+    if x.elem_count() != count || shape.elem_count() != count {
+        candle_core::bail!(
+            "swap_middle_axes: {:?} and {shape:?} are not {count} values ({dims:?})",
+            x.shape()
+        );
+    }
+    x.contiguous()?.apply_op1(SwapMiddleAxes { dims, shape })
 }
 
 /// LayerNorm over the last dim (biased variance), differentiable in x, weight and bias.
@@ -801,30 +865,184 @@ impl CustomOp3 for TrainLinear {
     }
 }
 
-struct Gelu;
+/// The op of `swap_middle_axes`.
+struct SwapMiddleAxes {
+    dims: [usize; 4],
+    shape: Shape,
+}
 
-impl CustomOp1 for Gelu {
+impl CustomOp1 for SwapMiddleAxes {
     fn name(&self) -> &'static str {
-        "gelu-train"
+        "swap-middle-axes"
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l, "gelu")?;
-        let mut out = x.to_vec();
-        for_each_chunk_mut(&mut out, 65_536, |_, o| simd::gelu_in_place(o));
-        Ok((CpuStorage::F32(out), l.shape().clone()))
+        let x = contiguous_f32(s, l, "swap_middle_axes")?;
+        let [_, b, c, d] = self.dims;
+        let mut out = vec![0f32; x.len()];
+        // Output piece (i, j) is [b, d]: row k of it is input row ((i b + k) c + j).
+        for_each_chunk_mut(&mut out, (b * d).max(1), |piece, o| {
+            let (i, j) = (piece / c.max(1), piece % c.max(1));
+            for (k, row) in o.chunks_exact_mut(d.max(1)).enumerate() {
+                let from = ((i * b + k) * c + j) * d;
+                row.copy_from_slice(&x[from..from + d]);
+            }
+        });
+        Ok((CpuStorage::F32(out), self.shape.clone()))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let mut g = grad_vec(grad, "gelu grad")?;
-        with_cpu_f32(x, "gelu x", |x| {
-            if x.len() != g.len() {
-                candle_core::bail!("gelu: gradient of {} for {} inputs", g.len(), x.len());
+        let [a, b, c, d] = self.dims;
+        Ok(Some(swap_middle_axes(grad, [a, c, b, d], x.shape())?))
+    }
+}
+
+/// What a `LinearThen` op does after its linear: the forward from the linear's output, and the
+/// linear output's gradient from the op's, given the linear's output back (the op keeps it between
+/// the two, so the graph holds no node for it).
+trait AfterLinear: Send + Sync {
+    /// The op's names without and with a bias (`CustomOp2` and `CustomOp3`).
+    const NAMES: [&'static str; 2];
+    fn forward(&self, linear: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)>;
+    /// Consumes the kept linear output (its buffer may become the gradient).
+    fn backward(&self, linear: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor>;
+}
+
+/// The exact GELU: the backward turns the kept pre-activation in place into its gradient,
+/// g Phi'(h), with the same erf as the forward.
+struct Gelu;
+
+impl AfterLinear for Gelu {
+    const NAMES: [&'static str; 2] = ["linear-gelu-train", "linear-bias-gelu-train"];
+
+    fn forward(&self, linear: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)> {
+        let mut out = linear.as_slice::<f32>()?.to_vec();
+        for_each_chunk_mut(&mut out, 65_536, |_, o| simd::gelu_in_place(o));
+        Ok((CpuStorage::F32(out), shape.clone()))
+    }
+
+    fn backward(&self, mut pre: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+        with_contiguous_f32(grad, "linear-gelu grad", |g| {
+            if g.len() != pre.len() {
+                candle_core::bail!("linear-gelu: gradient of {} for {} outputs", g.len(), pre.len());
             }
-            for_each_chunk_mut(&mut g, 65_536, |i, g| simd::gelu_grad_in_place(g, &x[i * 65_536..]));
+            for_each_chunk_mut(&mut pre, 65_536, |i, p| simd::gelu_grad_into_input(p, &g[i * 65_536..]));
             Ok(())
         })?;
-        Ok(Some(Tensor::from_vec(g, x.shape(), x.device())?))
+        Tensor::from_vec(pre, shape, grad.device())
+    }
+}
+
+/// The fused attention over the kept qkv (`FusedAttention::backward` recomputes the probabilities).
+impl AfterLinear for FusedAttention {
+    const NAMES: [&'static str; 2] = ["linear-attention-train", "linear-bias-attention-train"];
+
+    fn forward(&self, qkv: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)> {
+        self.run(qkv, &Layout::contiguous(shape), None)
+    }
+
+    fn backward(&self, qkv: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+        let qkv = Tensor::from_vec(qkv, shape, grad.device())?;
+        FusedAttention::backward(self, &qkv, grad, None)
+    }
+}
+
+/// The op of `linear_gelu` and `linear_attention`: the linear, then `after`, with the linear's
+/// output kept for the backward, which takes it, so it runs once per forward.
+struct LinearThen<A> {
+    after: A,
+    kept: std::sync::Mutex<Option<(Vec<f32>, Shape)>>,
+}
+
+impl<A: AfterLinear> LinearThen<A> {
+    fn forward(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        bias: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (linear, shape) = TrainLinear::forward(x, xl, w, wl, bias)?;
+        let out = self.after.forward(&linear, &shape)?;
+        let CpuStorage::F32(linear) = linear else {
+            candle_core::bail!("{}: the linear's output is not f32", A::NAMES[0])
+        };
+        let mut kept = self
+            .kept
+            .lock()
+            .map_err(|_| candle_core::Error::msg("linear op: poisoned"))?;
+        if kept.replace((linear, shape)).is_some() {
+            candle_core::bail!("{}: one op applied twice", A::NAMES[0]);
+        }
+        Ok(out)
+    }
+
+    fn backward(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: Option<&Tensor>,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let taken = self
+            .kept
+            .lock()
+            .map_err(|_| candle_core::Error::msg("linear op: poisoned"))?
+            .take();
+        let Some((linear, shape)) = taken else {
+            candle_core::bail!(
+                "{}: a second backward through one forward (its kept linear output is spent)",
+                A::NAMES[0]
+            )
+        };
+        let d_linear = self.after.backward(linear, &shape, grad)?;
+        TrainLinear::backward(x, w, bias, &d_linear)
+    }
+}
+
+impl<A: AfterLinear> CustomOp2 for LinearThen<A> {
+    fn name(&self) -> &'static str {
+        A::NAMES[0]
+    }
+
+    fn cpu_fwd(&self, x: &CpuStorage, xl: &Layout, w: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
+        self.forward(x, xl, w, wl, None)
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw, _) = self.backward(x, w, None, grad)?;
+        Ok((dx, dw))
+    }
+}
+
+impl<A: AfterLinear> CustomOp3 for LinearThen<A> {
+    fn name(&self) -> &'static str {
+        A::NAMES[1]
+    }
+
+    fn cpu_fwd(
+        &self,
+        x: &CpuStorage,
+        xl: &Layout,
+        w: &CpuStorage,
+        wl: &Layout,
+        b: &CpuStorage,
+        bl: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let b = contiguous_f32(b, bl, "linear bias")?;
+        self.forward(x, xl, w, wl, Some(b))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        self.backward(x, w, Some(b), grad)
     }
 }
 
@@ -1170,9 +1388,76 @@ mod tests {
     }
 
     #[test]
-    fn gelu_and_layer_norm_gradients_match_candles() {
-        let x = var(&[3, 70_000 / 3 + 1], 2.5, 4); // more than one parallel chunk
-        check("gelu", &gelu(x.as_tensor()).unwrap(), &x.gelu_erf().unwrap(), &[&x]);
+    fn linear_gelu_gradients_match_candles() {
+        // Enough outputs for more than one parallel chunk of the GELU passes.
+        let (x, w, b) = (var(&[700, 24], 1.0, 21), var(&[200, 24], 0.3, 22), var(&[200], 0.5, 23));
+        let composed = |x: &Tensor, w: &Tensor, b: Option<&Var>| {
+            let h = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+            match b {
+                Some(b) => h.broadcast_add(b).unwrap(),
+                None => h,
+            }
+            .gelu_erf()
+            .unwrap()
+        };
+        let fused = linear_gelu(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        check(
+            "linear + bias + gelu",
+            &fused,
+            &composed(&x, &w, Some(&b)),
+            &[&x, &w, &b],
+        );
+        let fused = linear_gelu(x.as_tensor(), w.as_tensor(), None).unwrap();
+        check("linear + gelu", &fused, &composed(&x, &w, None), &[&x, &w]);
+        let frozen = super::super::transpose_2d(&w.as_tensor().detach())
+            .unwrap()
+            .t()
+            .unwrap();
+        let fused = linear_gelu(x.as_tensor(), &frozen, Some(b.as_tensor())).unwrap();
+        check(
+            "linear + gelu, frozen weight",
+            &fused,
+            &composed(&x, &frozen, Some(&b)),
+            &[&x, &b],
+        );
+        let x3 = var(&[3, 5, 24], 1.0, 24);
+        let fused = linear_gelu(x3.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        check(
+            "linear + gelu, 3-D input",
+            &fused,
+            &composed(&x3, &w, Some(&b)),
+            &[&x3, &w, &b],
+        );
+        // One forward, one backward: a second backward through the same graph is refused, not wrong.
+        let out = linear_gelu(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        let loss = out.sum_all().unwrap();
+        loss.backward().unwrap();
+        let err = loss.backward().unwrap_err().to_string();
+        assert!(err.contains("second backward"), "{err}");
+    }
+
+    #[test]
+    fn swapped_middle_axes_match_candles_transpose_and_their_gradients() {
+        let x = var(&[2, 5, 7, 3], 1.0, 31);
+        let fused = swap_middle_axes(x.as_tensor(), [2, 5, 7, 3], (14, 5, 3)).unwrap();
+        let composed = x.transpose(1, 2).unwrap().reshape((14, 5, 3)).unwrap();
+        assert_eq!(rel(&fused, &composed), 0.0, "the same values in the same order");
+        // A weighted sum, so a gradient routed to the wrong element shows.
+        let w = Tensor::randn(0f32, 1.0, (14, 5, 3), &candle_core::Device::Cpu).unwrap();
+        check(
+            "swap middle axes",
+            &(&fused * &w).unwrap(),
+            &(&composed * &w).unwrap(),
+            &[&x],
+        );
+        let err = swap_middle_axes(x.as_tensor(), [2, 5, 7, 4], (14, 5, 3))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not 280 values"), "{err}");
+    }
+
+    #[test]
+    fn layer_norm_gradients_match_candles() {
         let (x, w, b) = (var(&[2, 150, 48], 1.0, 5), var(&[48], 0.3, 6), var(&[48], 0.3, 7));
         let shifted = (x.as_tensor() + 20.0).unwrap(); // a large mean: the variance must not cancel
         let w1 = (w.as_tensor() + 1.0).unwrap();
@@ -1299,6 +1584,49 @@ mod tests {
         let composed = x.unsqueeze(1).unwrap().conv2d(&kernels, 0, 1, 1, 1).unwrap();
         check("sobel", &sobel(x.as_tensor()).unwrap(), &composed, &[&x]);
         assert!(sobel(&Tensor::zeros((1, 2, 9), candle_core::DType::F32, &Device::Cpu).unwrap()).is_err());
+    }
+
+    #[test]
+    fn linear_attention_gradients_match_candles() {
+        let (dim, heads) = (48, 3);
+        let scale = 1.0 / ((dim / heads) as f64).sqrt();
+        let (w, b) = (var(&[3 * dim, 24], 0.3, 41), var(&[3 * dim], 0.2, 42));
+        for n in [21, 5] {
+            let x = var(&[2, n, 24], 1.0, 43 + n as u64);
+            let composed = |bias: Option<&Var>| {
+                let qkv = x.broadcast_matmul(&w.t().unwrap()).unwrap();
+                let qkv = match bias {
+                    Some(b) => qkv.broadcast_add(b).unwrap(),
+                    None => qkv,
+                };
+                crate::model::layers::attention_composed(&qkv, heads, scale, None).unwrap()
+            };
+            let fused =
+                linear_attention(x.as_tensor(), w.as_tensor(), Some(b.as_tensor()), heads, scale as f32).unwrap();
+            check(
+                &format!("linear + attention, {n} tokens"),
+                &fused,
+                &composed(Some(&b)),
+                &[&x, &w, &b],
+            );
+            let fused = linear_attention(x.as_tensor(), w.as_tensor(), None, heads, scale as f32).unwrap();
+            check(
+                &format!("linear + attention, {n} tokens, no bias"),
+                &fused,
+                &composed(None),
+                &[&x, &w],
+            );
+        }
+        let x = var(&[2, 5, 24], 1.0, 50);
+        let err = linear_attention(x.as_tensor(), w.as_tensor(), None, 5, 1.0)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("not 3 x 5 heads"), "{err}");
+        let out = linear_attention(x.as_tensor(), w.as_tensor(), None, heads, scale as f32).unwrap();
+        let loss = out.sum_all().unwrap();
+        loss.backward().unwrap();
+        let err = loss.backward().unwrap_err().to_string();
+        assert!(err.contains("second backward"), "{err}");
     }
 
     #[test]

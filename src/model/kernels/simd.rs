@@ -113,14 +113,15 @@ fn gelu_in_place_body(x: &mut [f32]) {
 }
 
 dispatched!(
-    /// g = g * gelu_erf'(x), element by element (x at least as long as g).
-    gelu_grad_in_place(g: &mut [f32], x: &[f32]) -> () = gelu_grad_in_place_body
+    /// x = g * gelu_erf'(x), element by element (g at least as long as x): the input's buffer takes
+    /// the pre-activation gradient, for a backward that owns the input and needs it no more.
+    gelu_grad_into_input(x: &mut [f32], g: &[f32]) -> () = gelu_grad_into_input_body
 );
 
 #[inline(always)]
-fn gelu_grad_in_place_body(g: &mut [f32], x: &[f32]) {
-    for (g, &x) in g.iter_mut().zip(x) {
-        *g *= gelu_erf_grad(x);
+fn gelu_grad_into_input_body(x: &mut [f32], g: &[f32]) {
+    for (x, &g) in x.iter_mut().zip(g) {
+        *x = g * gelu_erf_grad(*x);
     }
 }
 
