@@ -19,18 +19,22 @@ for bin in "$a" "$b"; do
   [ -x "$bin" ] || { echo "not an executable: $bin" >&2; exit 2; }
 done
 log=$(mktemp)
-trap 'rm -f "$log"' EXIT
+report=$(mktemp)
+trap 'rm -f "$log" "$report"' EXIT
 for p in $(seq 1 "$pairs"); do
   if [ $((p % 2)) = 1 ]; then order="A B"; else order="B A"; fi
   for side in $order; do
     if [ "$side" = A ]; then bin=$a; else bin=$b; fi
-    # The report's "train step" and "train: backward" rows: the candle column is the third from last.
-    read -r step backward < <(taskset -c "$cpu" "$bin" bench --preset "$preset" --what train --runs "$runs" --threads 1 2>&1 |
-      awk '/^train step/ {s = $(NF - 2)} /^  train: backward/ {b = $(NF - 2)} END {print s, b}')
-    if [ -z "$step" ] || [ -z "$backward" ]; then
-      echo "no train step from $bin" >&2
+    rm -f "$report"
+    if ! taskset -c "$cpu" "$bin" bench --preset "$preset" --what train --runs "$runs" --threads 1 \
+      --json "$report" > /dev/null 2>&1; then
+      echo "the bench failed: $bin" >&2
       exit 1
     fi
+    # The JSON report's candle train item: step and backward medians in seconds.
+    read -r step backward < <(python3 -c 'import json, sys
+t = json.load(open(sys.argv[1]))["candle"]["train"]
+print(t["step_s"], t["backward_s"])' "$report")
     echo "$p $side $step $backward" | tee -a "$log"
   done
 done

@@ -13,12 +13,12 @@ use super::kernels;
 /// Standard deviation of weight initialisation for trainable layers (ViT convention).
 pub(crate) const INIT_STD: f64 = 0.02;
 
-fn tracked(ts: &[&Tensor]) -> bool {
+pub(crate) fn tracked(ts: &[&Tensor]) -> bool {
     ts.iter().any(|t| t.track_op())
 }
 
 /// Whether tracked tensors take the differentiable kernels (`kernels::autograd`).
-fn autograd_kernels(ts: &[&Tensor]) -> bool {
+pub(crate) fn autograd_kernels(ts: &[&Tensor]) -> bool {
     kernels::enabled(kernels::Kernel::Backward) && ts.iter().all(|t| kernels::autograd::applies(t))
 }
 

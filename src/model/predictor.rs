@@ -17,7 +17,7 @@ use super::config::{
 };
 use super::kernels;
 use super::kernels::autograd::broadcast_add;
-use super::layers::{embedding_param, softmax_last_dim, Block, LayerNorm, Linear, Mlp};
+use super::layers::{autograd_kernels, embedding_param, softmax_last_dim, tracked, Block, LayerNorm, Linear, Mlp};
 use super::neighbours::NeighbourBaseline;
 use super::state::LatentState;
 
@@ -50,7 +50,7 @@ impl TemporalSpatialBlock {
     /// x: [batch, steps, tokens, hidden]
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let (b, k, n, d) = x.dims4()?;
-        if x.track_op() && kernels::enabled(kernels::Kernel::Backward) && kernels::autograd::applies(x) {
+        if tracked(&[x]) && autograd_kernels(&[x]) {
             // Training: each regrouping is one graph node (`swap_middle_axes`), not two.
             let t = kernels::autograd::swap_middle_axes(x, [b, k, n, d], (b * n, k, d))?;
             let t = self.temporal.forward(&t, None)?;

@@ -25,17 +25,22 @@ pub(super) struct FusedAttention {
 }
 
 impl FusedAttention {
-    /// The op for qkv [batch, tokens, 3 * heads * head_dim] and optional [tokens, head_dim] tables.
-    pub(super) fn checked(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Self> {
-        let (_, n, three_c) = qkv.dims3()?;
-        if heads == 0 || three_c % (3 * heads) != 0 {
+    /// The op for a fused qkv of `three_c` values per token (3 x heads x head dim).
+    pub(super) fn for_width(three_c: usize, heads: usize, scale: f32) -> Result<Self> {
+        if heads == 0 || !three_c.is_multiple_of(3 * heads) {
             candle_core::bail!("attention: last dim {three_c} is not 3 x {heads} heads");
         }
-        let op = FusedAttention {
+        Ok(FusedAttention {
             heads,
             head_dim: three_c / (3 * heads),
             scale,
-        };
+        })
+    }
+
+    /// The op for qkv [batch, tokens, 3 * heads * head_dim] and optional [tokens, head_dim] tables.
+    pub(super) fn checked(qkv: &Tensor, heads: usize, scale: f32, rope: Option<(&Tensor, &Tensor)>) -> Result<Self> {
+        let (_, n, three_c) = qkv.dims3()?;
+        let op = Self::for_width(three_c, heads, scale)?;
         if let Some((cos, sin)) = rope {
             if cos.dims() != [n, op.head_dim] || sin.dims() != [n, op.head_dim] || !op.head_dim.is_multiple_of(2) {
                 candle_core::bail!(

@@ -28,11 +28,7 @@ pub(crate) fn applies(t: &Tensor) -> bool {
 /// would cost a graph node and two passes over its gradient), weight: [out, in], bias: `[out]`;
 /// returns [..., out].
 pub(crate) fn linear(x: &Tensor, weight: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
-    let x = x.contiguous()?;
-    match bias {
-        Some(b) => x.apply_op3(weight, b, TrainLinear),
-        None => x.apply_op2(weight, TrainLinear),
-    }
+    linear_then(x, weight, bias, Nothing)
 }
 
 /// gelu_erf(x W^T + bias), differentiable in all three, as one graph node. `linear` then `gelu`
@@ -55,18 +51,9 @@ pub(crate) fn linear_attention(
     heads: usize,
     scale: f32,
 ) -> Result<Tensor> {
-    let x = x.contiguous()?;
     x.dims3()?;
-    let (three_c, _) = weight.dims2()?;
-    if heads == 0 || three_c % (3 * heads) != 0 {
-        candle_core::bail!("linear_attention: {three_c} outputs are not 3 x {heads} heads");
-    }
-    let attention = FusedAttention {
-        heads,
-        head_dim: three_c / (3 * heads),
-        scale,
-    };
-    linear_then(&x, weight, bias, attention)
+    let attention = FusedAttention::for_width(weight.dims2()?.0, heads, scale)?;
+    linear_then(x, weight, bias, attention)
 }
 
 /// `after` applied to x W^T + bias, as one op (`LinearThen`).
@@ -673,70 +660,66 @@ impl SendPtr {
     }
 }
 
-/// The linear op of `linear`: its CustomOp2 form has no bias.
-struct TrainLinear;
-
-impl TrainLinear {
-    fn forward(
-        x: &CpuStorage,
-        xl: &Layout,
-        w: &CpuStorage,
-        wl: &Layout,
-        bias: Option<&[f32]>,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, w) = (contiguous_f32(x, xl, "linear x")?, weight_view(w, wl)?);
-        let k = xl.shape().dims().last().copied().unwrap_or(0);
-        let rows = xl.shape().elem_count() / k.max(1);
-        let (n, k2) = wl.shape().dims2()?;
-        if k != k2 || bias.is_some_and(|b| b.len() != n) {
-            candle_core::bail!(
-                "linear: x {:?} does not fit weight {:?} and its bias",
-                xl.shape(),
-                wl.shape()
-            );
-        }
-        let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
-        let mut dims = xl.shape().dims().to_vec();
-        *dims.last_mut().expect("k matched the weight") = n;
-        Ok((CpuStorage::F32(out), Shape::from(dims)))
+/// x W^T + bias of the training ops (`LinearThen`): the split-row GEMM with the bias as its prefill.
+fn linear_forward(
+    x: &CpuStorage,
+    xl: &Layout,
+    w: &CpuStorage,
+    wl: &Layout,
+    bias: Option<&[f32]>,
+) -> Result<(CpuStorage, Shape)> {
+    let (x, w) = (contiguous_f32(x, xl, "linear x")?, weight_view(w, wl)?);
+    let k = xl.shape().dims().last().copied().unwrap_or(0);
+    let rows = xl.shape().elem_count() / k.max(1);
+    let (n, k2) = wl.shape().dims2()?;
+    if k != k2 || bias.is_some_and(|b| b.len() != n) {
+        candle_core::bail!(
+            "linear: x {:?} does not fit weight {:?} and its bias",
+            xl.shape(),
+            wl.shape()
+        );
     }
-
-    /// (dx, dW, db), each only when its input is tracked.
-    fn backward(
-        x: &Tensor,
-        w: &Tensor,
-        bias: Option<&Tensor>,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (n, k) = w.dims2()?;
-        let rows = x.elem_count() / k.max(1);
-        with_contiguous_f32(grad, "linear grad", |g| {
-            let dx = if x.track_op() {
-                let (storage, layout) = w.storage_and_layout();
-                let candle_core::Storage::Cpu(s) = &*storage else {
-                    candle_core::bail!("linear: weight not on the CPU")
-                };
-                let dx = linear_input_grad(g, &weight_view(s, layout)?, rows, n, k);
-                Some(Tensor::from_vec(dx, x.shape(), x.device())?)
-            } else {
-                None
-            };
-            let dw = if w.track_op() {
-                let dw = with_cpu_f32(x, "linear x", |x| Ok(linear_weight_grad(g, x, rows, n, k)))?;
-                Some(Tensor::from_vec(dw, (n, k), w.device())?)
-            } else {
-                None
-            };
-            let db = match bias {
-                Some(b) if b.track_op() => Some(Tensor::from_vec(column_sums(g, n), n, b.device())?),
-                _ => None,
-            };
-            Ok((dx, dw, db))
-        })
-    }
+    let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
+    let mut dims = xl.shape().dims().to_vec();
+    *dims.last_mut().expect("k matched the weight") = n;
+    Ok((CpuStorage::F32(out), Shape::from(dims)))
 }
 
-/// The three products of a linear layer's training step, as `TrainLinear` computes them: the
+/// The linear's (dx, dW, db) from its output gradient, each only when its input is tracked.
+fn linear_backward(
+    x: &Tensor,
+    w: &Tensor,
+    bias: Option<&Tensor>,
+    grad: &Tensor,
+) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+    let (n, k) = w.dims2()?;
+    let rows = x.elem_count() / k.max(1);
+    with_contiguous_f32(grad, "linear grad", |g| {
+        let dx = if x.track_op() {
+            let (storage, layout) = w.storage_and_layout();
+            let candle_core::Storage::Cpu(s) = &*storage else {
+                candle_core::bail!("linear: weight not on the CPU")
+            };
+            let dx = linear_input_grad(g, &weight_view(s, layout)?, rows, n, k);
+            Some(Tensor::from_vec(dx, x.shape(), x.device())?)
+        } else {
+            None
+        };
+        let dw = if w.track_op() {
+            let dw = with_cpu_f32(x, "linear x", |x| Ok(linear_weight_grad(g, x, rows, n, k)))?;
+            Some(Tensor::from_vec(dw, (n, k), w.device())?)
+        } else {
+            None
+        };
+        let db = match bias {
+            Some(b) if b.track_op() => Some(Tensor::from_vec(column_sums(g, n), n, b.device())?),
+            _ => None,
+        };
+        Ok((dx, dw, db))
+    })
+}
+
+/// The three products of a linear layer's training step, as `linear_forward` and `linear_backward` compute them: the
 /// forward x W^T, the input gradient g W and the weight gradient g^T x. `surgwam bench --what gemm`
 /// times each at the step's shapes against PyTorch's.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -820,51 +803,6 @@ fn column_sums(g: &[f32], n: usize) -> Vec<f32> {
     sums
 }
 
-impl CustomOp2 for TrainLinear {
-    fn name(&self) -> &'static str {
-        "linear-train"
-    }
-
-    fn cpu_fwd(&self, x: &CpuStorage, xl: &Layout, w: &CpuStorage, wl: &Layout) -> Result<(CpuStorage, Shape)> {
-        Self::forward(x, xl, w, wl, None)
-    }
-
-    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw, _) = Self::backward(x, w, None, grad)?;
-        Ok((dx, dw))
-    }
-}
-
-impl CustomOp3 for TrainLinear {
-    fn name(&self) -> &'static str {
-        "linear-bias-train"
-    }
-
-    fn cpu_fwd(
-        &self,
-        x: &CpuStorage,
-        xl: &Layout,
-        w: &CpuStorage,
-        wl: &Layout,
-        b: &CpuStorage,
-        bl: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let b = contiguous_f32(b, bl, "linear bias")?;
-        Self::forward(x, xl, w, wl, Some(b))
-    }
-
-    fn bwd(
-        &self,
-        x: &Tensor,
-        w: &Tensor,
-        b: &Tensor,
-        _res: &Tensor,
-        grad: &Tensor,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        Self::backward(x, w, Some(b), grad)
-    }
-}
-
 /// The op of `swap_middle_axes`.
 struct SwapMiddleAxes {
     dims: [usize; 4],
@@ -879,16 +817,25 @@ impl CustomOp1 for SwapMiddleAxes {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "swap_middle_axes")?;
         let [_, b, c, d] = self.dims;
-        let mut out = vec![0f32; x.len()];
+        let piece_len = b * d;
+        let pieces = x.len().checked_div(piece_len).unwrap_or(0);
+        // Every value is written once, so the output is not zero-filled first.
+        let mut out = GemmOutput::new(x.len());
+        let out_ptr = out.ptr();
         // Output piece (i, j) is [b, d]: row k of it is input row ((i b + k) c + j).
-        for_each_chunk_mut(&mut out, (b * d).max(1), |piece, o| {
-            let (i, j) = (piece / c.max(1), piece % c.max(1));
-            for (k, row) in o.chunks_exact_mut(d.max(1)).enumerate() {
-                let from = ((i * b + k) * c + j) * d;
-                row.copy_from_slice(&x[from..from + d]);
+        for_each_range(pieces, |range| {
+            for piece in range {
+                let (i, j) = (piece / c, piece % c);
+                // SAFETY: the pieces are disjoint and inside `out`.
+                let o = unsafe { std::slice::from_raw_parts_mut(out_ptr.at(piece * piece_len), piece_len) };
+                for (k, row) in o.chunks_exact_mut(d).enumerate() {
+                    let from = ((i * b + k) * c + j) * d;
+                    row.copy_from_slice(&x[from..from + d]);
+                }
             }
         });
-        Ok((CpuStorage::F32(out), self.shape.clone()))
+        // SAFETY: the pieces cover the output (a c of them, b d values each).
+        Ok((CpuStorage::F32(unsafe { out.assume_init() }), self.shape.clone()))
     }
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
@@ -897,15 +844,41 @@ impl CustomOp1 for SwapMiddleAxes {
     }
 }
 
-/// What a `LinearThen` op does after its linear: the forward from the linear's output, and the
-/// linear output's gradient from the op's, given the linear's output back (the op keeps it between
-/// the two, so the graph holds no node for it).
+/// What a `LinearThen` op does after its linear: the op's output from the linear's output, with
+/// what of it the backward needs (kept by the op, so the graph holds no node for it), and the linear
+/// output's gradient from the op's.
 trait AfterLinear: Send + Sync {
     /// The op's names without and with a bias (`CustomOp2` and `CustomOp3`).
     const NAMES: [&'static str; 2];
-    fn forward(&self, linear: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)>;
-    /// Consumes the kept linear output (its buffer may become the gradient).
-    fn backward(&self, linear: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor>;
+    /// The output and, when the backward needs it, the linear's output to keep.
+    fn forward(&self, linear: Vec<f32>, shape: &Shape) -> Result<(CpuStorage, Shape, Option<Vec<f32>>)>;
+    /// `kept` is what `forward` kept, taken by the first backward (`None` after it, or when nothing
+    /// was kept); its buffer may become the gradient.
+    fn backward(&self, kept: Option<Vec<f32>>, shape: &Shape, grad: &Tensor) -> Result<Tensor>;
+}
+
+/// The kept linear output, or the error of a second backward through one forward.
+fn spent(kept: Option<Vec<f32>>, name: &str) -> Result<Vec<f32>> {
+    kept.ok_or_else(|| {
+        candle_core::Error::msg(format!(
+            "{name}: a second backward through one forward (its kept linear output is spent)"
+        ))
+    })
+}
+
+/// The plain linear (`linear`): nothing after it, nothing kept.
+struct Nothing;
+
+impl AfterLinear for Nothing {
+    const NAMES: [&'static str; 2] = ["linear-train", "linear-bias-train"];
+
+    fn forward(&self, linear: Vec<f32>, shape: &Shape) -> Result<(CpuStorage, Shape, Option<Vec<f32>>)> {
+        Ok((CpuStorage::F32(linear), shape.clone(), None))
+    }
+
+    fn backward(&self, _kept: Option<Vec<f32>>, _shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+        Ok(grad.clone())
+    }
 }
 
 /// The exact GELU: the backward turns the kept pre-activation in place into its gradient,
@@ -915,13 +888,14 @@ struct Gelu;
 impl AfterLinear for Gelu {
     const NAMES: [&'static str; 2] = ["linear-gelu-train", "linear-bias-gelu-train"];
 
-    fn forward(&self, linear: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)> {
-        let mut out = linear.as_slice::<f32>()?.to_vec();
+    fn forward(&self, linear: Vec<f32>, shape: &Shape) -> Result<(CpuStorage, Shape, Option<Vec<f32>>)> {
+        let mut out = linear.clone();
         for_each_chunk_mut(&mut out, 65_536, |_, o| simd::gelu_in_place(o));
-        Ok((CpuStorage::F32(out), shape.clone()))
+        Ok((CpuStorage::F32(out), shape.clone(), Some(linear)))
     }
 
-    fn backward(&self, mut pre: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+    fn backward(&self, kept: Option<Vec<f32>>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+        let mut pre = spent(kept, Self::NAMES[0])?;
         with_contiguous_f32(grad, "linear-gelu grad", |g| {
             if g.len() != pre.len() {
                 candle_core::bail!("linear-gelu: gradient of {} for {} outputs", g.len(), pre.len());
@@ -937,21 +911,27 @@ impl AfterLinear for Gelu {
 impl AfterLinear for FusedAttention {
     const NAMES: [&'static str; 2] = ["linear-attention-train", "linear-bias-attention-train"];
 
-    fn forward(&self, qkv: &CpuStorage, shape: &Shape) -> Result<(CpuStorage, Shape)> {
-        self.run(qkv, &Layout::contiguous(shape), None)
+    fn forward(&self, qkv: Vec<f32>, shape: &Shape) -> Result<(CpuStorage, Shape, Option<Vec<f32>>)> {
+        let qkv = CpuStorage::F32(qkv);
+        let (out, out_shape) = self.run(&qkv, &Layout::contiguous(shape), None)?;
+        let CpuStorage::F32(qkv) = qkv else {
+            unreachable!("made as f32 above")
+        };
+        Ok((out, out_shape, Some(qkv)))
     }
 
-    fn backward(&self, qkv: Vec<f32>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
-        let qkv = Tensor::from_vec(qkv, shape, grad.device())?;
+    fn backward(&self, kept: Option<Vec<f32>>, shape: &Shape, grad: &Tensor) -> Result<Tensor> {
+        let qkv = Tensor::from_vec(spent(kept, Self::NAMES[0])?, shape, grad.device())?;
         FusedAttention::backward(self, &qkv, grad, None)
     }
 }
 
-/// The op of `linear_gelu` and `linear_attention`: the linear, then `after`, with the linear's
-/// output kept for the backward, which takes it, so it runs once per forward.
+/// The training linear op (`linear`, `linear_gelu`, `linear_attention`): the linear, then `after`,
+/// with what `after` keeps of the linear's output held until the backward takes it.
 struct LinearThen<A> {
     after: A,
-    kept: std::sync::Mutex<Option<(Vec<f32>, Shape)>>,
+    /// The kept linear output and the linear output's shape (set by the forward).
+    kept: std::sync::Mutex<(Option<Vec<f32>>, Option<Shape>)>,
 }
 
 impl<A: AfterLinear> LinearThen<A> {
@@ -963,19 +943,20 @@ impl<A: AfterLinear> LinearThen<A> {
         wl: &Layout,
         bias: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
-        let (linear, shape) = TrainLinear::forward(x, xl, w, wl, bias)?;
-        let out = self.after.forward(&linear, &shape)?;
+        let (linear, shape) = linear_forward(x, xl, w, wl, bias)?;
         let CpuStorage::F32(linear) = linear else {
             candle_core::bail!("{}: the linear's output is not f32", A::NAMES[0])
         };
+        let (out, out_shape, keep) = self.after.forward(linear, &shape)?;
         let mut kept = self
             .kept
             .lock()
             .map_err(|_| candle_core::Error::msg("linear op: poisoned"))?;
-        if kept.replace((linear, shape)).is_some() {
+        if kept.1.replace(shape).is_some() {
             candle_core::bail!("{}: one op applied twice", A::NAMES[0]);
         }
-        Ok(out)
+        kept.0 = keep;
+        Ok((out, out_shape))
     }
 
     fn backward(
@@ -985,19 +966,17 @@ impl<A: AfterLinear> LinearThen<A> {
         bias: Option<&Tensor>,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let taken = self
-            .kept
-            .lock()
-            .map_err(|_| candle_core::Error::msg("linear op: poisoned"))?
-            .take();
-        let Some((linear, shape)) = taken else {
-            candle_core::bail!(
-                "{}: a second backward through one forward (its kept linear output is spent)",
-                A::NAMES[0]
-            )
+        let (keep, shape) = {
+            let mut kept = self
+                .kept
+                .lock()
+                .map_err(|_| candle_core::Error::msg("linear op: poisoned"))?;
+            (kept.0.take(), kept.1.clone())
         };
-        let d_linear = self.after.backward(linear, &shape, grad)?;
-        TrainLinear::backward(x, w, bias, &d_linear)
+        let shape =
+            shape.ok_or_else(|| candle_core::Error::msg(format!("{}: backward before forward", A::NAMES[0])))?;
+        let d_linear = self.after.backward(keep, &shape, grad)?;
+        linear_backward(x, w, bias, &d_linear)
     }
 }
 
