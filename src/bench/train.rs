@@ -219,7 +219,7 @@ pub(crate) fn step(s: &TrainSetup, opt: &mut AdamW, rng: &mut Rng) -> anyhow::Re
     let t0 = Instant::now();
     let pred = training_rollout(&s.predictor, k, &s.truth.state, &s.feedback(), rng)?;
     let t1 = Instant::now();
-    let loss = predictor_loss(&s.model, &pred, &s.truth, k, &s.tc.loss, rng)?;
+    let loss = predictor_loss(&s.model, &pred, &s.truth, k, &s.tc.loss, None, rng)?;
     let t2 = Instant::now();
     let grads = loss.total.backward()?;
     let t3 = Instant::now();

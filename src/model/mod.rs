@@ -284,27 +284,7 @@ impl WorldModel {
         );
         let mut model = Self::load_frozen_as(dir, encoder_override, device, matmul_dtype)?;
         for mode in [RolloutMode::Chunked, RolloutMode::Oneshot] {
-            let p = dir.join(bundle::predictor(mode));
-            if !p.exists() {
-                continue;
-            }
-            let cfg = &model.cfg;
-            let predictor = weights::load_component(
-                &format!("{} predictor", mode.as_str()),
-                &p,
-                weights::read_tensors(&p, None)?,
-                device,
-                matmul_dtype,
-                |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
-            )?
-            .with_prior(model.trajectory_prior.clone())
-            .with_context(|| format!("in {}", p.display()))?;
-            let hash = loaded_sha256(dir, &p, model.verified.as_ref())?;
-            model.weights_sha256.push((bundle::predictor(mode), hash));
-            match mode {
-                RolloutMode::Chunked => model.chunked = Some(predictor),
-                RolloutMode::Oneshot => model.oneshot = Some(predictor),
-            }
+            model.attach_predictor(dir, mode, device, matmul_dtype)?;
         }
         if model.chunked.is_none() && model.oneshot.is_none() {
             anyhow::bail!(
@@ -315,6 +295,42 @@ impl WorldModel {
             );
         }
         Ok(model)
+    }
+
+    /// Loads the bundle's predictor of `mode`, when its file exists, into `chunked` or `oneshot`
+    /// (replacing one there), with the model's trajectory prior, and lists its file's sha256 in
+    /// `weights_sha256`; whether the file was there. A model from `load_frozen` gains a frozen
+    /// predictor this way (the chunked stage's one-shot teacher).
+    pub(crate) fn attach_predictor(
+        &mut self,
+        dir: &Path,
+        mode: RolloutMode,
+        device: &Device,
+        matmul_dtype: candle_core::DType,
+    ) -> anyhow::Result<bool> {
+        let p = dir.join(bundle::predictor(mode));
+        if !p.exists() {
+            return Ok(false);
+        }
+        let cfg = &self.cfg;
+        let predictor = weights::load_component(
+            &format!("{} predictor", mode.as_str()),
+            &p,
+            weights::read_tensors(&p, None)?,
+            device,
+            matmul_dtype,
+            |vb| Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, mode, vb),
+        )?
+        .with_prior(self.trajectory_prior.clone())
+        .with_context(|| format!("in {}", p.display()))?;
+        let hash = loaded_sha256(dir, &p, self.verified.as_ref())?;
+        self.weights_sha256.retain(|(f, _)| *f != bundle::predictor(mode));
+        self.weights_sha256.push((bundle::predictor(mode), hash));
+        match mode {
+            RolloutMode::Chunked => self.chunked = Some(predictor),
+            RolloutMode::Oneshot => self.oneshot = Some(predictor),
+        }
+        Ok(true)
     }
 
     /// Loads the frozen parts of a bundle (config, encoder, decoder) without predictors: what the

@@ -125,6 +125,12 @@ pub struct LossConfig {
     pub(crate) traj_position: f64,
     pub(crate) velocity: f64,
     pub(crate) endpoint: f64,
+    /// Beyond the paper (stage 29, docs/ABLATION.md): weight of an L1 between the chunked rollout's
+    /// points and the bundle's frozen one-shot predictor's forecast from the same true history (a
+    /// teacher's targets, smoother than the true track's unforeseeable turns), in the trajectory
+    /// terms' units and step weights. 0 (the default) leaves it out; the chunked stage only, and the
+    /// bundle must hold a one-shot predictor. Validation scores leave it out, so scores compare.
+    pub(crate) oneshot_teacher: f64,
     /// The units the three trajectory terms measure point errors in (`TrajUnits`).
     pub(crate) traj_units: TrajUnits,
     /// Per-step weights rise linearly from `step_weight_first` (step 1) to `step_weight_last` (step H).
@@ -154,6 +160,7 @@ impl Default for LossConfig {
             traj_position: 5.0,
             velocity: 2.0,
             endpoint: 2.0,
+            oneshot_teacher: 0.0,
             traj_units: TrajUnits::Normalised,
             step_weight_first: 1.0,
             step_weight_last: 1.8,
@@ -296,6 +303,16 @@ impl TrainConfig {
             "sampling.backprop_chunks truncates the gradient through the rollout, so it needs \
              sampling.backprop_through_rollout = true"
         );
+        let teacher = cfg.loss.oneshot_teacher;
+        anyhow::ensure!(
+            teacher.is_finite() && teacher >= 0.0,
+            "loss.oneshot_teacher is {teacher}: a weight, finite and at least 0"
+        );
+        anyhow::ensure!(
+            teacher == 0.0 || (cfg.stage == Stage::Predictor && cfg.mode == RolloutMode::Chunked),
+            "loss.oneshot_teacher trains the chunked predictor towards the one-shot one's forecast: it \
+             needs stage = \"predictor\" and mode = \"chunked\""
+        );
         Ok(cfg)
     }
 }
@@ -311,6 +328,23 @@ mod tests {
         assert_eq!(c.sampling.backprop_chunks, 2);
         let err = TrainConfig::from_toml_str("[sampling]\nbackprop_chunks = 2\n").unwrap_err();
         assert!(err.to_string().contains("backprop_through_rollout"), "{err}");
+    }
+
+    #[test]
+    fn the_oneshot_teacher_is_a_weight_of_the_chunked_predictor_stage() {
+        let c = TrainConfig::from_toml_str("stage = \"predictor\"\nmode = \"chunked\"\n[loss]\noneshot_teacher = 2.0\n")
+            .unwrap();
+        assert_eq!(c.loss.oneshot_teacher, 2.0);
+        for bad in [
+            "stage = \"predictor\"\nmode = \"oneshot\"\n[loss]\noneshot_teacher = 1.0\n",
+            "stage = \"decoder\"\n[loss]\noneshot_teacher = 1.0\n",
+            "stage = \"predictor\"\nmode = \"chunked\"\n[loss]\noneshot_teacher = -1.0\n",
+            "stage = \"predictor\"\nmode = \"chunked\"\n[loss]\noneshot_teacher = nan\n",
+        ] {
+            let err = TrainConfig::from_toml_str(bad).unwrap_err();
+            assert!(err.to_string().contains("oneshot_teacher"), "{bad}: {err}");
+        }
+        assert_eq!(TrainConfig::default().loss.oneshot_teacher, 0.0, "off in the paper's recipe");
     }
 
     #[test]

@@ -25,6 +25,8 @@ pub struct LossTerms {
     pub(crate) traj_position: f64,
     pub(crate) velocity: f64,
     pub(crate) endpoint: f64,
+    /// The points' L1 to the one-shot teacher's forecast (`loss.oneshot_teacher`); 0 without one.
+    pub(crate) teacher: f64,
 }
 
 impl LossTerms {
@@ -38,7 +40,7 @@ impl LossTerms {
             *a *= k;
         }
     }
-    fn fields(&self) -> [f64; 10] {
+    fn fields(&self) -> [f64; 11] {
         [
             self.total,
             self.token_mse,
@@ -50,9 +52,10 @@ impl LossTerms {
             self.traj_position,
             self.velocity,
             self.endpoint,
+            self.teacher,
         ]
     }
-    fn fields_mut(&mut self) -> [&mut f64; 10] {
+    fn fields_mut(&mut self) -> [&mut f64; 11] {
         [
             &mut self.total,
             &mut self.token_mse,
@@ -64,6 +67,7 @@ impl LossTerms {
             &mut self.traj_position,
             &mut self.velocity,
             &mut self.endpoint,
+            &mut self.teacher,
         ]
     }
 }
@@ -201,6 +205,18 @@ pub(crate) fn training_rollout(
     }
 }
 
+/// The frozen one-shot predictor's forecast points [b, horizon, 2] (normalised) from the true
+/// history of `truth`, as it forecasts in service, but with each training clip's own entry left out
+/// of the neighbour prior as in training: the targets of `loss.oneshot_teacher`. Untracked.
+pub(crate) fn teacher_points(teacher: &Predictor, history: usize, truth: &LatentState) -> Result<Tensor> {
+    if teacher.mode() != RolloutMode::Oneshot {
+        candle_core::bail!("the teacher of loss.oneshot_teacher is a one-shot predictor");
+    }
+    let window = truth.narrow_steps(0, history)?;
+    let plan = teacher.rollout_plan(&window, true)?;
+    Ok(teacher.forward_at(&window, &plan, 0)?.points.detach())
+}
+
 /// The weighted loss of a batch, its terms, and the frames decoded for the image terms.
 pub(crate) struct PredictorLoss {
     pub(crate) total: Tensor,
@@ -209,13 +225,15 @@ pub(crate) struct PredictorLoss {
     pub(crate) decoded: Option<(usize, Tensor)>,
 }
 
-/// The paper's weighted loss of predicted future states against the truth.
+/// The paper's weighted loss of predicted future states against the truth, and with `teacher`
+/// (`teacher_points`) the `loss.oneshot_teacher` term beyond it.
 pub(crate) fn predictor_loss(
     model: &WorldModel,
     pred: &LatentState,
     truth: &Truth,
     history: usize,
     loss: &LossConfig,
+    teacher: Option<&Tensor>,
     rng: &mut Rng,
 ) -> anyhow::Result<PredictorLoss> {
     let dev = pred.points.device().clone();
@@ -262,6 +280,13 @@ pub(crate) fn predictor_loss(
         loss.endpoint,
         &mut terms.endpoint,
     )?;
+    if let Some(teacher) = teacher {
+        add(
+            losses::trajectory_position(&pred_points, &in_units(teacher)?, &w)?,
+            loss.oneshot_teacher,
+            &mut terms.teacher,
+        )?;
+    }
 
     let mut decoded_run = None;
     let image_terms = loss.has_image_terms();
@@ -454,7 +479,7 @@ mod tests {
                 traj_units: units,
                 ..LossConfig::default()
             };
-            predictor_loss(&model, pred, &truth, 5, &loss, &mut Rng::new(0))
+            predictor_loss(&model, pred, &truth, 5, &loss, None, &mut Rng::new(0))
                 .unwrap()
                 .terms
         };

@@ -70,6 +70,8 @@ fn latent_caches(
 pub(crate) struct PredictorTask<'a> {
     model: WorldModel,
     predictor: Predictor,
+    /// The frozen one-shot predictor whose forecasts `loss.oneshot_teacher` trains towards.
+    teacher: Option<Predictor>,
     train_cache: LatentCache,
     val_cache: LatentCache,
     /// Present when an image loss is on (`loss.rgb`, `sobel`, `temporal_diff`, `ssim`).
@@ -86,6 +88,7 @@ impl<'a> PredictorTask<'a> {
     pub(crate) fn open(
         model: WorldModel,
         predictor: Predictor,
+        teacher: Option<Predictor>,
         cfg: &'a TrainConfig,
         train: &Dataset,
         n_train: usize,
@@ -96,9 +99,14 @@ impl<'a> PredictorTask<'a> {
         let image_losses = cfg.loss.has_image_terms();
         let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, image_losses)?;
         let (train_cache, val_cache) = latent_caches(cfg, &model, train, val, device)?;
+        anyhow::ensure!(
+            teacher.is_some() == (cfg.loss.oneshot_teacher != 0.0),
+            "loss.oneshot_teacher needs the bundle's one-shot predictor, and only it does"
+        );
         Ok(Self {
             model,
             predictor,
+            teacher,
             train_cache,
             val_cache,
             train_frames,
@@ -136,7 +144,12 @@ impl StageTask for PredictorTask<'_> {
         let history = self.model.cfg.rollout.history;
         let feed = objective::TrainFeedback::at(rho, &self.cfg.sampling);
         let pred = objective::training_rollout(&self.predictor, history, &truth.state, &feed, rng)?;
-        let l = objective::predictor_loss(&self.model, &pred, &truth, history, &self.cfg.loss, rng)?;
+        let teacher = self
+            .teacher
+            .as_ref()
+            .map(|t| objective::teacher_points(t, history, &truth.state))
+            .transpose()?;
+        let l = objective::predictor_loss(&self.model, &pred, &truth, history, &self.cfg.loss, teacher.as_ref(), rng)?;
         Ok((l.total, l.terms))
     }
 

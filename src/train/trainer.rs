@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::{bail, Context};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use candle_nn::VarMap;
 use serde::Serialize;
 
@@ -21,7 +21,7 @@ use crate::files::write_atomic;
 use crate::model::composer::Composer;
 use crate::model::init::seeded_var_builder;
 use crate::model::weights::first_non_finite;
-use crate::model::{bundle, Decoder, ModelConfig, Predictor, WorldModel};
+use crate::model::{bundle, Decoder, ModelConfig, Predictor, RolloutMode, WorldModel};
 use crate::rng::Rng;
 
 /// Where a run writes and what it starts from, besides its config.
@@ -85,6 +85,8 @@ pub struct Outcome {
 struct Setup {
     model: WorldModel,
     predictor: Option<Predictor>,
+    /// The predictor stage's frozen one-shot teacher (`loss.oneshot_teacher`).
+    teacher: Option<Predictor>,
     composer: Option<Composer>,
     vars: VarMap,
 }
@@ -104,6 +106,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: None,
+                teacher: None,
                 composer: None,
                 vars,
             })
@@ -123,12 +126,26 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: None,
+                teacher: None,
                 composer: None,
                 vars,
             })
         }
         Stage::Predictor => {
-            let model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
+            let mut model = WorldModel::load_frozen(&args.bundle, args.encoder_weights.as_deref(), device)?;
+            let teacher = match cfg.loss.oneshot_teacher != 0.0 {
+                true => {
+                    let loaded = model.attach_predictor(&args.bundle, RolloutMode::Oneshot, device, DType::F32)?;
+                    anyhow::ensure!(
+                        loaded,
+                        "loss.oneshot_teacher: the bundle {} has no {}",
+                        args.bundle.display(),
+                        bundle::predictor(RolloutMode::Oneshot)
+                    );
+                    model.oneshot.take()
+                }
+                false => None,
+            };
             let c = &model.cfg;
             let predictor = Predictor::new(&c.predictor, &c.encoder, &c.rollout, cfg.mode, vb)?
                 .with_prior(model.trajectory_prior.clone())?;
@@ -144,6 +161,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: Some(predictor),
+                teacher,
                 composer: None,
                 vars,
             })
@@ -164,6 +182,7 @@ fn setup(cfg: &TrainConfig, args: &RunArgs, device: &Device) -> anyhow::Result<S
             Ok(Setup {
                 model,
                 predictor: None,
+                teacher: None,
                 composer: Some(composer),
                 vars,
             })
@@ -249,12 +268,18 @@ fn lock_run_dir(out: &Path) -> anyhow::Result<std::fs::File> {
 }
 
 /// The frozen weights a stage trains on, by file name and sha256 (the checkpoint keeps them):
-/// `load_frozen` lists the encoder first and the decoder second.
+/// `load_frozen` lists the encoder first and the decoder second; a predictor stage's one-shot
+/// teacher (`attach_predictor`) follows them.
 fn frozen_sha256(cfg: &TrainConfig, model: &WorldModel) -> Vec<(String, String)> {
     let frozen = match cfg.stage {
         Stage::Autoencoder => 0,
         Stage::Decoder => 1,
-        Stage::Predictor => 2,
+        Stage::Predictor => {
+            let teacher = bundle::predictor(RolloutMode::Oneshot);
+            let mut v: Vec<_> = model.weights_sha256.iter().take(2).cloned().collect();
+            v.extend(model.weights_sha256.iter().filter(|(f, _)| *f == teacher).cloned());
+            return v;
+        }
         // Everything it was loaded with but its own file.
         Stage::Composer => {
             return model
@@ -367,6 +392,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
     let Setup {
         model,
         predictor,
+        teacher,
         composer,
         vars,
     } = setup(cfg, args, &device)?;
@@ -463,7 +489,7 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         Stage::Predictor => {
             let predictor = predictor.context("the predictor stage builds a predictor")?;
             Box::new(PredictorTask::open(
-                model, predictor, cfg, &train_ds, n_train, &val_ds, n_val, &device,
+                model, predictor, teacher, cfg, &train_ds, n_train, &val_ds, n_val, &device,
             )?)
         }
         Stage::Autoencoder | Stage::Decoder => Box::new(ReconstructionTask::open(

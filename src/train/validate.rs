@@ -77,7 +77,7 @@ pub(crate) fn validate_predictor(
         // Detached: nothing is trained here, so the loss and the decode below keep no graph alive
         // (same values; the rollout's graph is freed at once instead of with the loss).
         let pred = crate::model::rollout::rollout(predictor, r, &history, r.horizon)?.detach();
-        let loss = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, &mut rng)?;
+        let loss = objective::predictor_loss(model, &pred, &truth, r.history, &loss_cfg, None, &mut rng)?;
         let mut t = loss.terms;
         t.scale(clips.len() as f64);
         terms.add(&t);
