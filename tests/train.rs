@@ -762,3 +762,85 @@ fn the_composer_stage_learns_on_the_predictors_forecasts_and_its_bundle_composes
     );
     assert!((0.0..=1.0).contains(&lo) && (0.0..=1.0).contains(&hi), "{lo} {hi}");
 }
+
+/// `loss.oneshot_teacher` on a config of this file (TOML, since the field is the crate's).
+fn with_teacher(c: &TrainConfig, weight: f64) -> TrainConfig {
+    let text = toml::to_string(c)
+        .unwrap()
+        .replace("oneshot_teacher = 0.0\n", &format!("oneshot_teacher = {weight:?}\n"));
+    assert!(text.contains(&format!("oneshot_teacher = {weight:?}")));
+    TrainConfig::from_toml_str(&text).unwrap()
+}
+
+#[test]
+fn the_chunked_stage_trains_towards_the_bundles_oneshot_forecast_and_keeps_its_teacher() {
+    let dir = tmp("teacher");
+    let bundle = autoencoder_bundle(&dir);
+    let chunked = config(Stage::Predictor, &dir, 2);
+    let taught = with_teacher(&chunked, 5.0);
+    // No one-shot predictor in the bundle: refused before a step, naming the file.
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&taught, &args(&dir.join("none"), &bundle))
+            .err()
+            .expect("a teacher the bundle lacks must be refused")
+    );
+    assert!(msg.contains("predictor_oneshot.safetensors"), "{msg}");
+    let mut oneshot = config(Stage::Predictor, &dir, 1);
+    oneshot.mode = surgwam::model::RolloutMode::Oneshot;
+    surgwam::train::run(&oneshot, &args(&dir.join("oneshot"), &bundle)).unwrap();
+
+    let run = dir.join("run");
+    let mut first = args(&run, &bundle);
+    first.stop_after_epochs = Some(1);
+    surgwam::train::run(&taught, &first).unwrap();
+    let line: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(run.join("metrics.jsonl"))
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert!(line["train"]["teacher"].as_f64().unwrap() > 0.0, "{line}");
+    assert_eq!(
+        line["val"]["terms"]["teacher"].as_f64().unwrap(),
+        0.0,
+        "validation scores leave it out"
+    );
+    // Without the teacher the same run trains another predictor.
+    let plain = dir.join("plain");
+    let mut plain_args = args(&plain, &bundle);
+    plain_args.stop_after_epochs = Some(1);
+    surgwam::train::run(&chunked, &plain_args).unwrap();
+    assert_ne!(train_losses(&plain), train_losses(&run));
+
+    // Another one-shot predictor in the bundle: the resume is refused, naming the teacher's file.
+    let mut other = oneshot.clone();
+    other.seed = 99;
+    let elsewhere = dir.join("elsewhere");
+    std::fs::create_dir_all(&elsewhere).unwrap();
+    for f in ["config.toml", "encoder.safetensors", "decoder.safetensors"] {
+        std::fs::copy(bundle.join(f), elsewhere.join(f)).unwrap();
+    }
+    surgwam::model::bundle::write_checksums(&elsewhere).unwrap();
+    surgwam::train::run(&other, &args(&dir.join("oneshot2"), &elsewhere)).unwrap();
+    std::fs::copy(
+        elsewhere.join("predictor_oneshot.safetensors"),
+        bundle.join("predictor_oneshot.safetensors"),
+    )
+    .unwrap();
+    surgwam::model::bundle::write_checksums(&bundle).unwrap();
+    let mut resumed = args(&run, &bundle);
+    resumed.resume = true;
+    let msg = format!(
+        "{:#}",
+        surgwam::train::run(&taught, &resumed)
+            .err()
+            .expect("another teacher must be refused")
+    );
+    assert!(
+        msg.contains("other frozen weights") && msg.contains("predictor_oneshot.safetensors"),
+        "{msg}"
+    );
+}

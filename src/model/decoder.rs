@@ -105,7 +105,8 @@ impl Decoder {
 /// Paints per-token patches into images: `patches` [f, grid * grid tokens, channels * L * L] (token-major,
 /// each token's channels of L x L pixels) through the placement `blend` [side, g * L]
 /// (`blend_matrix`), as image = S E S^T per channel, where E[(i, u), (j, v)] is pixel (u, v) of
-/// token (i, j)'s patch. Returns [f, channels, side, side]; two batched matmuls, forward and backward.
+/// token (i, j)'s patch. Returns [f, channels, side, side]; two batched matmuls, or in training
+/// `kernels::autograd::sandwich`, differentiable in the patches only.
 pub(crate) fn blend_patches(patches: &Tensor, grid: usize, channels: usize, blend: &Tensor) -> Result<Tensor> {
     let f = patches.dim(0)?;
     let (side, gl) = blend.dims2()?;
@@ -114,6 +115,12 @@ pub(crate) fn blend_patches(patches: &Tensor, grid: usize, channels: usize, blen
         .reshape(vec![f, g, g, channels, l, l])?
         .permute(vec![0, 3, 1, 4, 2, 5])?
         .reshape((f * channels, g * l, g * l))?;
+    if crate::model::layers::tracked(&[&e]) && crate::model::layers::autograd_kernels(&[&e, blend]) {
+        // Training: one op whose backward computes the patches' gradient alone (the blend is a
+        // constant), where candle's matmul backward would also compute the blend's.
+        let mix = blend.flatten_all()?.to_vec1::<f32>()?;
+        return crate::model::kernels::autograd::sandwich(&e, &mix, side)?.reshape((f, channels, side, side));
+    }
     let rows = blend.broadcast_left(f * channels)?.matmul(&e)?; // [f c, side, g l]
     rows.matmul(&blend.t()?.broadcast_left(f * channels)?)?
         .reshape((f, channels, side, side))

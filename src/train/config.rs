@@ -332,8 +332,9 @@ mod tests {
 
     #[test]
     fn the_oneshot_teacher_is_a_weight_of_the_chunked_predictor_stage() {
-        let c = TrainConfig::from_toml_str("stage = \"predictor\"\nmode = \"chunked\"\n[loss]\noneshot_teacher = 2.0\n")
-            .unwrap();
+        let c =
+            TrainConfig::from_toml_str("stage = \"predictor\"\nmode = \"chunked\"\n[loss]\noneshot_teacher = 2.0\n")
+                .unwrap();
         assert_eq!(c.loss.oneshot_teacher, 2.0);
         for bad in [
             "stage = \"predictor\"\nmode = \"oneshot\"\n[loss]\noneshot_teacher = 1.0\n",
@@ -344,7 +345,11 @@ mod tests {
             let err = TrainConfig::from_toml_str(bad).unwrap_err();
             assert!(err.to_string().contains("oneshot_teacher"), "{bad}: {err}");
         }
-        assert_eq!(TrainConfig::default().loss.oneshot_teacher, 0.0, "off in the paper's recipe");
+        assert_eq!(
+            TrainConfig::default().loss.oneshot_teacher,
+            0.0,
+            "off in the paper's recipe"
+        );
     }
 
     #[test]

@@ -510,6 +510,137 @@ mod tests {
             .is_none());
     }
 
+    #[test]
+    fn the_oneshot_teacher_term_is_the_position_term_against_the_teachers_forecast() {
+        let cfg = ModelConfig::tiny();
+        let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
+        let (state, _) = truth(&cfg);
+        let truth = Truth {
+            state,
+            frames: None,
+            sizes: vec![(480, 270)],
+        };
+        let future = truth.state.narrow_steps(5, 15).unwrap();
+        let shifted = |dx: f32| {
+            future
+                .points
+                .broadcast_add(&Tensor::from_vec(vec![dx / 480.0, 0.0], (1, 1, 2), &Device::Cpu).unwrap())
+                .unwrap()
+        };
+        let pred = LatentState {
+            points: shifted(12.0),
+            ..future.clone()
+        };
+        let loss = LossConfig {
+            traj_units: TrajUnits::Pixels,
+            oneshot_teacher: 3.0,
+            ..LossConfig::default()
+        };
+        let run = |teacher: Option<&Tensor>| {
+            predictor_loss(&model, &pred, &truth, 5, &loss, teacher, &mut Rng::new(0)).unwrap()
+        };
+        let alone = run(None);
+        assert_eq!(alone.terms.teacher, 0.0, "no teacher, no term");
+        // A teacher that forecasts what the rollout did costs nothing.
+        let agree = run(Some(&pred.points));
+        assert_eq!(agree.terms.teacher, 0.0);
+        assert!((agree.terms.total - alone.terms.total).abs() <= 1e-6 * alone.terms.total.abs());
+        // A teacher at the truth: the term is the position term against the truth, weighted 3.
+        let at_truth = run(Some(&future.points));
+        let close = |a: f64, b: f64| (a - b).abs() <= 1e-5 * b.abs().max(1e-12);
+        assert!(at_truth.terms.teacher > 0.0);
+        assert!(close(at_truth.terms.teacher, alone.terms.traj_position));
+        assert!(close(
+            at_truth.terms.total - alone.terms.total,
+            3.0 * alone.terms.traj_position
+        ));
+        // 24 px off where the rollout is 12 px off the truth: twice the cost.
+        let far = run(Some(&shifted(-12.0)));
+        assert!(close(far.terms.teacher, 2.0 * alone.terms.traj_position));
+        // The term trains the rollout: a gradient reaches its points.
+        let points = Var::from_tensor(&pred.points).unwrap();
+        let tracked = LatentState {
+            points: points.as_tensor().clone(),
+            ..future.clone()
+        };
+        let l = predictor_loss(
+            &model,
+            &tracked,
+            &truth,
+            5,
+            &loss,
+            Some(&future.points),
+            &mut Rng::new(0),
+        )
+        .unwrap();
+        let teacher_only = LossConfig {
+            token_mse: 0.0,
+            token_cosine: 0.0,
+            traj_position: 0.0,
+            velocity: 0.0,
+            endpoint: 0.0,
+            ..loss.clone()
+        };
+        let t = predictor_loss(
+            &model,
+            &tracked,
+            &truth,
+            5,
+            &teacher_only,
+            Some(&future.points),
+            &mut Rng::new(0),
+        )
+        .unwrap();
+        assert!(l.total.backward().unwrap().get(points.as_tensor()).is_some());
+        let g = t
+            .total
+            .backward()
+            .unwrap()
+            .get(points.as_tensor())
+            .unwrap()
+            .to_vec3::<f32>()
+            .unwrap();
+        // 12 px right of the teacher at every step: pulled left, the harder the later the step.
+        assert!(g[0].iter().all(|p| p[0] > 0.0), "pulled left: {g:?}");
+        assert!(g[0].windows(2).all(|w| w[1][0] > w[0][0]), "{g:?}");
+    }
+
+    #[test]
+    fn the_teachers_forecast_is_a_oneshot_predictors_untracked_horizon() {
+        let cfg = ModelConfig::tiny();
+        let (state, _) = truth(&cfg);
+        let err = teacher_points(&chunked_predictor(&cfg), 5, &state).unwrap_err();
+        assert!(err.to_string().contains("one-shot"), "{err}");
+        let vars = VarMap::new();
+        let vb = seeded_var_builder(&vars, 4, &Device::Cpu);
+        let oneshot = Predictor::new(&cfg.predictor, &cfg.encoder, &cfg.rollout, RolloutMode::Oneshot, vb).unwrap();
+        let p = teacher_points(&oneshot, 5, &state).unwrap();
+        assert_eq!(p.dims(), &[1, 15, 2]);
+        assert!(!p.track_op(), "the teacher's targets are constants of the step");
+        // The forecast of the history alone: the truth with another future gives the same.
+        let other = LatentState {
+            mid: Tensor::cat(
+                &[
+                    &state.mid.narrow(1, 0, 5).unwrap(),
+                    &state.mid.narrow(1, 5, 15).unwrap().zeros_like().unwrap(),
+                ],
+                1,
+            )
+            .unwrap(),
+            points: Tensor::cat(
+                &[
+                    &state.points.narrow(1, 0, 5).unwrap(),
+                    &Tensor::zeros((1, 15, 2), candle_core::DType::F32, &Device::Cpu).unwrap(),
+                ],
+                1,
+            )
+            .unwrap(),
+            ..state.clone()
+        };
+        let q = teacher_points(&oneshot, 5, &other).unwrap();
+        assert_eq!(p.to_vec3::<f32>().unwrap(), q.to_vec3::<f32>().unwrap());
+    }
+
     /// The last chunk's points as a function of the history: with rho = 1 its window holds only
     /// predictions, so the history reaches it only through fed-back predictions.
     fn last_chunk_grad_norm(backprop: bool, backprop_chunks: usize) -> f32 {

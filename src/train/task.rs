@@ -149,7 +149,15 @@ impl StageTask for PredictorTask<'_> {
             .as_ref()
             .map(|t| objective::teacher_points(t, history, &truth.state))
             .transpose()?;
-        let l = objective::predictor_loss(&self.model, &pred, &truth, history, &self.cfg.loss, teacher.as_ref(), rng)?;
+        let l = objective::predictor_loss(
+            &self.model,
+            &pred,
+            &truth,
+            history,
+            &self.cfg.loss,
+            teacher.as_ref(),
+            rng,
+        )?;
         Ok((l.total, l.terms))
     }
 

@@ -91,6 +91,133 @@ pub(crate) fn swap_middle_axes(x: &Tensor, dims: [usize; 4], shape: impl Into<Sh
     x.contiguous()?.apply_op1(SwapMiddleAxes { dims, shape })
 }
 
+/// `mix` x_f mix^T for every [q, q] matrix x_f of `x` ([f, q, q]), `mix` a constant [p, q]
+/// (row-major): [f, p, p]. The decoder's patch blend (`decoder::blend_patches`), differentiable in
+/// x only. Composed from two batched matmuls with the constant broadcast, candle's backward also
+/// computes the constant's gradient (two GEMMs of the four, and their buffers) and throws it away.
+pub(crate) fn sandwich(x: &Tensor, mix: &[f32], p: usize) -> Result<Tensor> {
+    let (f, q, q2) = x.dims3()?;
+    if q != q2 || mix.len() != p * q {
+        candle_core::bail!(
+            "sandwich: {:?} is not [f, q, q] for a [{p}, {}] mix",
+            x.shape(),
+            mix.len() / p.max(1)
+        );
+    }
+    x.contiguous()?.apply_op1(Sandwich {
+        mix: std::sync::Arc::new(mix.to_vec()),
+        p,
+        q,
+        transposed: false,
+        frames: f,
+    })
+}
+
+/// The op of `sandwich`: out_f = L x_f L^T, L = mix ([p, q]), or mix^T ([q, p]) when `transposed`
+/// (the backward's: d x_f = mix^T g_f mix).
+struct Sandwich {
+    mix: std::sync::Arc<Vec<f32>>,
+    p: usize,
+    q: usize,
+    transposed: bool,
+    frames: usize,
+}
+
+impl Sandwich {
+    /// (rows, cols) of L, and L as a strided matrix.
+    fn left(&self) -> (usize, usize, MatRef) {
+        let row_major = MatRef::row_major(&self.mix, self.q);
+        match self.transposed {
+            false => (self.p, self.q, row_major),
+            true => (
+                self.q,
+                self.p,
+                MatRef {
+                    ptr: row_major.ptr,
+                    rs: row_major.cs,
+                    cs: row_major.rs,
+                },
+            ),
+        }
+    }
+}
+
+impl CustomOp1 for Sandwich {
+    fn name(&self) -> &'static str {
+        "sandwich"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = contiguous_f32(s, l, "sandwich")?;
+        let (rows, cols, left) = self.left();
+        if x.len() != self.frames * cols * cols {
+            candle_core::bail!(
+                "sandwich: {} values are not {} [{cols}, {cols}] matrices",
+                x.len(),
+                self.frames
+            );
+        }
+        let mut out = GemmOutput::new(self.frames * rows * rows);
+        let out_ptr = out.ptr();
+        let left_ptr = SendPtr(left.ptr);
+        for_each_range(self.frames, |range| {
+            let mut t = vec![0f32; rows * cols];
+            let left = MatRef {
+                ptr: left_ptr.at(0),
+                rs: left.rs,
+                cs: left.cs,
+            };
+            let left_t = MatRef {
+                ptr: left_ptr.at(0),
+                rs: left.cs,
+                cs: left.rs,
+            };
+            for f in range {
+                let xf = MatRef::row_major(&x[f * cols * cols..(f + 1) * cols * cols], cols);
+                // SAFETY: t is rows x cols, L rows x cols, x_f cols x cols; out_f rows x rows lies
+                // inside out and is written by this task alone.
+                unsafe {
+                    gemm_f32(
+                        rows,
+                        cols,
+                        cols,
+                        t.as_mut_ptr(),
+                        cols,
+                        false,
+                        left,
+                        xf,
+                        gemm::Parallelism::None,
+                    );
+                    let tf = MatRef::row_major(&t, cols);
+                    gemm_f32(
+                        rows,
+                        rows,
+                        cols,
+                        out_ptr.at(f * rows * rows),
+                        rows,
+                        false,
+                        tf,
+                        left_t,
+                        gemm::Parallelism::None,
+                    );
+                }
+            }
+        });
+        // SAFETY: every frame's GEMM wrote its whole output matrix.
+        let out = unsafe { out.assume_init() };
+        Ok((CpuStorage::F32(out), Shape::from((self.frames, rows, rows))))
+    }
+
+    fn bwd(&self, _x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        let op = Sandwich {
+            mix: self.mix.clone(),
+            transposed: !self.transposed,
+            ..*self
+        };
+        Ok(Some(grad.contiguous()?.apply_op1(op)?))
+    }
+}
+
 /// LayerNorm over the last dim (biased variance), differentiable in x, weight and bias.
 pub(crate) fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f32) -> Result<Tensor> {
     x.contiguous()?.apply_op3(weight, bias, LayerNormOp { eps })
@@ -1433,6 +1560,31 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("not 280 values"), "{err}");
+    }
+
+    #[test]
+    fn the_sandwich_matches_candles_two_matmuls_and_their_gradient() {
+        // Frames not a multiple of the thread share; a mix wider than tall, as the decoder's blend.
+        let x = var(&[7, 12, 12], 1.0, 41);
+        let mix = var(&[9, 12], 0.5, 42);
+        let m = mix.as_tensor().detach();
+        let values = m.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let fused = sandwich(x.as_tensor(), &values, 9).unwrap();
+        let composed = m
+            .broadcast_left(7)
+            .unwrap()
+            .matmul(x.as_tensor())
+            .unwrap()
+            .matmul(&m.t().unwrap().broadcast_left(7).unwrap())
+            .unwrap();
+        assert_eq!(fused.dims(), &[7, 9, 9]);
+        let w = Tensor::randn(0f32, 1.0, (7, 9, 9), &candle_core::Device::Cpu).unwrap();
+        check("sandwich", &(&fused * &w).unwrap(), &(&composed * &w).unwrap(), &[&x]);
+        // The mix is a constant: no gradient reaches it.
+        let g = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(mix.as_tensor()).is_none());
+        let err = sandwich(x.as_tensor(), &values[1..], 9).unwrap_err().to_string();
+        assert!(err.contains("sandwich"), "{err}");
     }
 
     #[test]
