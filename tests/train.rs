@@ -529,20 +529,23 @@ fn a_predictor_resume_against_other_frozen_weights_is_refused() {
     let mut c2 = config(Stage::Autoencoder, &dir, 1);
     c2.seed = 99;
     surgwam::train::run(&c2, &args(&dir.join("ae2"), &other)).unwrap();
-    std::fs::copy(other.join("decoder.safetensors"), bundle.join("decoder.safetensors")).unwrap();
-    surgwam::model::bundle::write_checksums(&bundle).unwrap();
-    let mut resumed = args(&run, &bundle);
+    resume_is_refused_after_replacing(&c, &run, &bundle, &other, "decoder.safetensors");
+}
+
+/// Copies `file` from the bundle `from` into `bundle` (with fresh checksums) and checks that
+/// resuming `run` with `cfg` is then refused, naming the file.
+fn resume_is_refused_after_replacing(cfg: &TrainConfig, run: &Path, bundle: &Path, from: &Path, file: &str) {
+    std::fs::copy(from.join(file), bundle.join(file)).unwrap();
+    surgwam::model::bundle::write_checksums(bundle).unwrap();
+    let mut resumed = args(run, bundle);
     resumed.resume = true;
     let msg = format!(
         "{:#}",
-        surgwam::train::run(&c, &resumed)
+        surgwam::train::run(cfg, &resumed)
             .err()
             .expect("other frozen weights must be refused")
     );
-    assert!(
-        msg.contains("other frozen weights") && msg.contains("decoder.safetensors"),
-        "{msg}"
-    );
+    assert!(msg.contains("other frozen weights") && msg.contains(file), "{msg}");
 }
 
 #[test]
@@ -825,22 +828,5 @@ fn the_chunked_stage_trains_towards_the_bundles_oneshot_forecast_and_keeps_its_t
     }
     surgwam::model::bundle::write_checksums(&elsewhere).unwrap();
     surgwam::train::run(&other, &args(&dir.join("oneshot2"), &elsewhere)).unwrap();
-    std::fs::copy(
-        elsewhere.join("predictor_oneshot.safetensors"),
-        bundle.join("predictor_oneshot.safetensors"),
-    )
-    .unwrap();
-    surgwam::model::bundle::write_checksums(&bundle).unwrap();
-    let mut resumed = args(&run, &bundle);
-    resumed.resume = true;
-    let msg = format!(
-        "{:#}",
-        surgwam::train::run(&taught, &resumed)
-            .err()
-            .expect("another teacher must be refused")
-    );
-    assert!(
-        msg.contains("other frozen weights") && msg.contains("predictor_oneshot.safetensors"),
-        "{msg}"
-    );
+    resume_is_refused_after_replacing(&taught, &run, &bundle, &elsewhere, "predictor_oneshot.safetensors");
 }

@@ -455,8 +455,8 @@ mod tests {
         )
     }
 
-    #[test]
-    fn pixel_units_make_a_pixel_of_error_cost_the_same_in_x_and_in_y() {
+    /// A random tiny model and a truth of a 480 x 270 clip without frames, with its 15 future steps.
+    fn model_and_truth() -> (WorldModel, Truth, LatentState) {
         let cfg = ModelConfig::tiny();
         let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
         let (state, _) = truth(&cfg);
@@ -466,12 +466,22 @@ mod tests {
             sizes: vec![(480, 270)],
         };
         let future = truth.state.narrow_steps(5, 15).unwrap();
+        (model, truth, future)
+    }
+
+    /// Points normalised on a 480 x 270 frame, moved by (dx, dy) pixels at every step.
+    fn moved_px(points: &Tensor, dx: f32, dy: f32) -> Tensor {
+        points
+            .broadcast_add(&Tensor::from_vec(vec![dx / 480.0, dy / 270.0], (1, 1, 2), &Device::Cpu).unwrap())
+            .unwrap()
+    }
+
+    #[test]
+    fn pixel_units_make_a_pixel_of_error_cost_the_same_in_x_and_in_y() {
+        let (model, truth, future) = model_and_truth();
         // The truth's own future, its points moved 12 px right or 12 px down at every step.
         let moved = |dx: f32, dy: f32| LatentState {
-            points: future
-                .points
-                .broadcast_add(&Tensor::from_vec(vec![dx / 480.0, dy / 270.0], (1, 1, 2), &Device::Cpu).unwrap())
-                .unwrap(),
+            points: moved_px(&future.points, dx, dy),
             ..future.clone()
         };
         let terms = |pred: &LatentState, units: TrajUnits| {
@@ -512,21 +522,8 @@ mod tests {
 
     #[test]
     fn the_oneshot_teacher_term_is_the_position_term_against_the_teachers_forecast() {
-        let cfg = ModelConfig::tiny();
-        let (model, _vars) = WorldModel::random(&cfg, &Device::Cpu).unwrap();
-        let (state, _) = truth(&cfg);
-        let truth = Truth {
-            state,
-            frames: None,
-            sizes: vec![(480, 270)],
-        };
-        let future = truth.state.narrow_steps(5, 15).unwrap();
-        let shifted = |dx: f32| {
-            future
-                .points
-                .broadcast_add(&Tensor::from_vec(vec![dx / 480.0, 0.0], (1, 1, 2), &Device::Cpu).unwrap())
-                .unwrap()
-        };
+        let (model, truth, future) = model_and_truth();
+        let shifted = |dx: f32| moved_px(&future.points, dx, 0.0);
         let pred = LatentState {
             points: shifted(12.0),
             ..future.clone()
@@ -557,22 +554,12 @@ mod tests {
         // 24 px off where the rollout is 12 px off the truth: twice the cost.
         let far = run(Some(&shifted(-12.0)));
         assert!(close(far.terms.teacher, 2.0 * alone.terms.traj_position));
-        // The term trains the rollout: a gradient reaches its points.
+        // The term alone trains the rollout: its gradient reaches the points.
         let points = Var::from_tensor(&pred.points).unwrap();
         let tracked = LatentState {
             points: points.as_tensor().clone(),
             ..future.clone()
         };
-        let l = predictor_loss(
-            &model,
-            &tracked,
-            &truth,
-            5,
-            &loss,
-            Some(&future.points),
-            &mut Rng::new(0),
-        )
-        .unwrap();
         let teacher_only = LossConfig {
             token_mse: 0.0,
             token_cosine: 0.0,
@@ -591,7 +578,6 @@ mod tests {
             &mut Rng::new(0),
         )
         .unwrap();
-        assert!(l.total.backward().unwrap().get(points.as_tensor()).is_some());
         let g = t
             .total
             .backward()
