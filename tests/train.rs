@@ -811,12 +811,15 @@ fn the_chunked_stage_trains_towards_the_bundles_oneshot_forecast_and_keeps_its_t
         0.0,
         "validation scores leave it out"
     );
-    // Without the teacher the same run trains another predictor.
+    // Without the teacher the same run trains another predictor: its training totals differ (they
+    // hold the term), and so does its validation, which leaves the term out and sees only weights.
     let plain = dir.join("plain");
     let mut plain_args = args(&plain, &bundle);
     plain_args.stop_after_epochs = Some(1);
     surgwam::train::run(&chunked, &plain_args).unwrap();
     assert_ne!(train_losses(&plain), train_losses(&run));
+    let val = |run: &Path| scores(run)[0]["val"]["score"].as_f64().unwrap();
+    assert_ne!(val(&plain), val(&run), "the teacher's gradient moved the weights");
 
     // Another one-shot predictor in the bundle: the resume is refused, naming the teacher's file.
     let mut other = oneshot.clone();

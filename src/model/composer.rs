@@ -44,7 +44,7 @@ use candle_nn::{Module, VarBuilder};
 use rayon::prelude::*;
 
 use super::config::{ComposerConfig, DecoderConfig, EncoderConfig};
-use super::decoder::{blend_matrix, blend_patches};
+use super::decoder::{blend_patches, PatchBlend};
 use super::kernels::autograd::broadcast_add;
 use super::layers::{embedding_param, Block, LayerNorm, Linear};
 
@@ -88,8 +88,8 @@ pub struct Composer {
     pixel: Option<(Linear, Linear)>,
     grid: usize,
     patch: usize,
-    /// [side, grid * painted], as the decoder's (`blend_matrix`).
-    blend: Tensor,
+    /// The patch placement, as the decoder's.
+    blend: PatchBlend,
     moves_tool: bool,
     /// `ComposerConfig::motion_layers`: 0 for the keep and tool maps.
     motion_layers: usize,
@@ -122,7 +122,7 @@ impl Composer {
         let d = cfg.hidden_size;
         let (g, p) = (enc.grid_side(), enc.patch_size);
         let painted = p + 2 * dec.patch_overlap;
-        let blend = Tensor::from_vec(blend_matrix(g, p, dec.patch_overlap), (g * p, g * painted), vb.device())?;
+        let blend = PatchBlend::new(g, p, dec.patch_overlap, vb.device())?;
         let layered = cfg.motion_layers + cfg.pivot_layers > 0;
         if cfg.hard_layers && !layered {
             candle_core::bail!(

@@ -28,9 +28,8 @@ pub struct Decoder {
     to_pixels: Linear,
     grid: usize,
     patch: usize,
-    /// [side, grid * painted]: where each painted row or column lands, with its blend weight; None
-    /// for disjoint patches.
-    blend: Option<Tensor>,
+    /// Where each painted row or column lands, with its blend weight; None for disjoint patches.
+    blend: Option<PatchBlend>,
     mean: Tensor,
     std: Tensor,
 }
@@ -42,9 +41,7 @@ impl Decoder {
         let dev = vb.device().clone();
         let painted = p + 2 * cfg.patch_overlap;
         let blend = if cfg.patch_overlap > 0 {
-            let g = enc.grid_side();
-            let m = blend_matrix(g, p, cfg.patch_overlap);
-            Some(Tensor::from_vec(m, (g * p, g * painted), &dev)?)
+            Some(PatchBlend::new(enc.grid_side(), p, cfg.patch_overlap, &dev)?)
         } else {
             None
         };
@@ -102,27 +99,46 @@ impl Decoder {
     }
 }
 
+/// The placement of overlapping painted patches (`blend_matrix`) as the blend's products read it:
+/// the matrix S [side, grid * painted] and its values, made once with the decoder or composer that
+/// paints through it.
+#[derive(Debug, Clone)]
+pub(crate) struct PatchBlend {
+    matrix: Tensor,
+    /// S's values, row-major: the training op's constant (`kernels::autograd::sandwich`).
+    values: std::sync::Arc<Vec<f32>>,
+}
+
+impl PatchBlend {
+    pub(crate) fn new(grid: usize, patch: usize, overlap: usize, device: &candle_core::Device) -> Result<Self> {
+        let values = std::sync::Arc::new(blend_matrix(grid, patch, overlap));
+        let matrix = Tensor::from_slice(&values, (grid * patch, grid * (patch + 2 * overlap)), device)?;
+        Ok(Self { matrix, values })
+    }
+}
+
 /// Paints per-token patches into images: `patches` [f, grid * grid tokens, channels * L * L] (token-major,
-/// each token's channels of L x L pixels) through the placement `blend` [side, g * L]
-/// (`blend_matrix`), as image = S E S^T per channel, where E[(i, u), (j, v)] is pixel (u, v) of
+/// each token's channels of L x L pixels) through the placement `blend` (S [side, g * L],
+/// `blend_matrix`), as image = S E S^T per channel, where E[(i, u), (j, v)] is pixel (u, v) of
 /// token (i, j)'s patch. Returns [f, channels, side, side]; two batched matmuls, or in training
 /// `kernels::autograd::sandwich`, differentiable in the patches only.
-pub(crate) fn blend_patches(patches: &Tensor, grid: usize, channels: usize, blend: &Tensor) -> Result<Tensor> {
+pub(crate) fn blend_patches(patches: &Tensor, grid: usize, channels: usize, blend: &PatchBlend) -> Result<Tensor> {
     let f = patches.dim(0)?;
-    let (side, gl) = blend.dims2()?;
+    let s = &blend.matrix;
+    let (side, gl) = s.dims2()?;
     let (g, l) = (grid, gl / grid);
     let e = patches
         .reshape(vec![f, g, g, channels, l, l])?
         .permute(vec![0, 3, 1, 4, 2, 5])?
         .reshape((f * channels, g * l, g * l))?;
-    if crate::model::layers::tracked(&[&e]) && crate::model::layers::autograd_kernels(&[&e, blend]) {
+    if crate::model::layers::tracked(&[&e]) && crate::model::layers::autograd_kernels(&[&e, s]) {
         // Training: one op whose backward computes the patches' gradient alone (the blend is a
         // constant), where candle's matmul backward would also compute the blend's.
-        let mix = blend.flatten_all()?.to_vec1::<f32>()?;
-        return crate::model::kernels::autograd::sandwich(&e, &mix, side)?.reshape((f, channels, side, side));
+        return crate::model::kernels::autograd::sandwich(&e, blend.values.clone(), side)?
+            .reshape((f, channels, side, side));
     }
-    let rows = blend.broadcast_left(f * channels)?.matmul(&e)?; // [f c, side, g l]
-    rows.matmul(&blend.t()?.broadcast_left(f * channels)?)?
+    let rows = s.broadcast_left(f * channels)?.matmul(&e)?; // [f c, side, g l]
+    rows.matmul(&s.t()?.broadcast_left(f * channels)?)?
         .reshape((f, channels, side, side))
 }
 
@@ -162,6 +178,61 @@ pub(crate) fn blend_matrix(grid: usize, patch: usize, overlap: usize) -> Vec<f32
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Training paints through `kernels::autograd::sandwich`; inference and candle's composition
+    /// through two matmuls: the same image and the same gradient for the patches.
+    #[test]
+    fn the_training_blend_paints_and_differentiates_as_the_two_matmuls() {
+        let dev = candle_core::Device::Cpu;
+        let (g, p, m, ch, f) = (3, 4, 1, 2, 5);
+        let l = p + 2 * m;
+        let blend = PatchBlend::new(g, p, m, &dev).unwrap();
+        let patches =
+            candle_core::Var::from_tensor(&Tensor::randn(0f32, 1.0, (f, g * g, ch * l * l), &dev).unwrap()).unwrap();
+        let fused = blend_patches(patches.as_tensor(), g, ch, &blend).unwrap();
+        // The same placement by candle's ops, written out.
+        let e = patches
+            .reshape(vec![f, g, g, ch, l, l])
+            .unwrap()
+            .permute(vec![0, 3, 1, 4, 2, 5])
+            .unwrap()
+            .reshape((f * ch, g * l, g * l))
+            .unwrap();
+        let s = &blend.matrix;
+        let composed = s
+            .broadcast_left(f * ch)
+            .unwrap()
+            .matmul(&e)
+            .unwrap()
+            .matmul(&s.t().unwrap().broadcast_left(f * ch).unwrap())
+            .unwrap()
+            .reshape((f, ch, g * p, g * p))
+            .unwrap();
+        // Relative L2 error, as the kernels' tests measure.
+        let diff = |a: &Tensor, b: &Tensor| {
+            let d = a.sub(b).unwrap().sqr().unwrap().sum_all().unwrap().sqrt().unwrap();
+            let n = b.sqr().unwrap().sum_all().unwrap().sqrt().unwrap();
+            (d.to_scalar::<f32>().unwrap() / n.to_scalar::<f32>().unwrap().max(1e-30)) as f64
+        };
+        assert_eq!(fused.dims(), &[f, ch, g * p, g * p]);
+        assert!(diff(&fused, &composed) < 1e-5);
+        // Untracked (inference) it is the two matmuls themselves.
+        let plain = blend_patches(&patches.as_tensor().detach(), g, ch, &blend).unwrap();
+        assert!(diff(&plain, &composed) < 1e-5);
+        let w = Tensor::randn(0f32, 1.0, fused.shape(), &dev).unwrap();
+        let grad = |out: &Tensor| {
+            out.mul(&w)
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap()
+                .get(patches.as_tensor())
+                .unwrap()
+                .clone()
+        };
+        assert!(diff(&grad(&fused), &grad(&composed)) < 1e-5);
+    }
 
     #[test]
     fn blend_rows_sum_to_one_and_reduce_to_disjoint_patches_without_overlap() {

@@ -70,7 +70,8 @@ fn latent_caches(
 pub(crate) struct PredictorTask<'a> {
     model: WorldModel,
     predictor: Predictor,
-    /// The frozen one-shot predictor whose forecasts `loss.oneshot_teacher` trains towards.
+    /// The frozen one-shot predictor whose forecasts `loss.oneshot_teacher` trains towards (loaded
+    /// by the trainer's setup exactly when the weight is not 0).
     teacher: Option<Predictor>,
     train_cache: LatentCache,
     val_cache: LatentCache,
@@ -99,10 +100,6 @@ impl<'a> PredictorTask<'a> {
         let image_losses = cfg.loss.has_image_terms();
         let (train_frames, val_frames) = frame_caches(cfg, train, n_train, val, n_val, image_losses)?;
         let (train_cache, val_cache) = latent_caches(cfg, &model, train, val, device)?;
-        anyhow::ensure!(
-            teacher.is_some() == (cfg.loss.oneshot_teacher != 0.0),
-            "loss.oneshot_teacher needs the bundle's one-shot predictor, and only it does"
-        );
         Ok(Self {
             model,
             predictor,

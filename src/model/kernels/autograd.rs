@@ -95,7 +95,7 @@ pub(crate) fn swap_middle_axes(x: &Tensor, dims: [usize; 4], shape: impl Into<Sh
 /// (row-major): [f, p, p]. The decoder's patch blend (`decoder::blend_patches`), differentiable in
 /// x only. Composed from two batched matmuls with the constant broadcast, candle's backward also
 /// computes the constant's gradient (two GEMMs of the four, and their buffers) and throws it away.
-pub(crate) fn sandwich(x: &Tensor, mix: &[f32], p: usize) -> Result<Tensor> {
+pub(crate) fn sandwich(x: &Tensor, mix: std::sync::Arc<Vec<f32>>, p: usize) -> Result<Tensor> {
     let (f, q, q2) = x.dims3()?;
     if q != q2 || mix.len() != p * q {
         candle_core::bail!(
@@ -105,7 +105,7 @@ pub(crate) fn sandwich(x: &Tensor, mix: &[f32], p: usize) -> Result<Tensor> {
         );
     }
     x.contiguous()?.apply_op1(Sandwich {
-        mix: std::sync::Arc::new(mix.to_vec()),
+        mix,
         p,
         q,
         transposed: false,
@@ -794,7 +794,7 @@ fn linear_forward(
     w: &CpuStorage,
     wl: &Layout,
     bias: Option<&[f32]>,
-) -> Result<(CpuStorage, Shape)> {
+) -> Result<(Vec<f32>, Shape)> {
     let (x, w) = (contiguous_f32(x, xl, "linear x")?, weight_view(w, wl)?);
     let k = xl.shape().dims().last().copied().unwrap_or(0);
     let rows = xl.shape().elem_count() / k.max(1);
@@ -809,7 +809,7 @@ fn linear_forward(
     let out = gemm_onto(bias.map(|b| b.repeat(rows)), x, &w, rows, k, n)?;
     let mut dims = xl.shape().dims().to_vec();
     *dims.last_mut().expect("k matched the weight") = n;
-    Ok((CpuStorage::F32(out), Shape::from(dims)))
+    Ok((out, Shape::from(dims)))
 }
 
 /// The linear's (dx, dW, db) from its output gradient, each only when its input is tracked.
@@ -1071,9 +1071,6 @@ impl<A: AfterLinear> LinearThen<A> {
         bias: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
         let (linear, shape) = linear_forward(x, xl, w, wl, bias)?;
-        let CpuStorage::F32(linear) = linear else {
-            candle_core::bail!("{}: the linear's output is not f32", A::NAMES[0])
-        };
         let (out, out_shape, keep) = self.after.forward(linear, &shape)?;
         let mut kept = self
             .kept
@@ -1535,7 +1532,11 @@ mod tests {
             &[&x3, &w, &b],
         );
         // One forward, one backward: a second backward through the same graph is refused, not wrong.
-        let out = linear_gelu(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap();
+        a_second_backward_is_refused(&linear_gelu(x.as_tensor(), w.as_tensor(), Some(b.as_tensor())).unwrap());
+    }
+
+    /// An op that keeps a buffer for its backward refuses a second backward through one forward.
+    fn a_second_backward_is_refused(out: &Tensor) {
         let loss = out.sum_all().unwrap();
         loss.backward().unwrap();
         let err = loss.backward().unwrap_err().to_string();
@@ -1568,22 +1569,30 @@ mod tests {
         let x = var(&[7, 12, 12], 1.0, 41);
         let mix = var(&[9, 12], 0.5, 42);
         let m = mix.as_tensor().detach();
-        let values = m.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let fused = sandwich(x.as_tensor(), &values, 9).unwrap();
-        let composed = m
-            .broadcast_left(7)
-            .unwrap()
-            .matmul(x.as_tensor())
-            .unwrap()
-            .matmul(&m.t().unwrap().broadcast_left(7).unwrap())
-            .unwrap();
+        let values = std::sync::Arc::new(m.flatten_all().unwrap().to_vec1::<f32>().unwrap());
+        let fused = sandwich(x.as_tensor(), values.clone(), 9).unwrap();
+        // candle's composition: two batched matmuls with the mix broadcast over the frames.
+        let two_matmuls = |m: &Tensor| {
+            m.broadcast_left(7)
+                .unwrap()
+                .matmul(x.as_tensor())
+                .unwrap()
+                .matmul(&m.t().unwrap().broadcast_left(7).unwrap())
+                .unwrap()
+        };
+        let composed = two_matmuls(&m);
         assert_eq!(fused.dims(), &[7, 9, 9]);
         let w = Tensor::randn(0f32, 1.0, (7, 9, 9), &candle_core::Device::Cpu).unwrap();
         check("sandwich", &(&fused * &w).unwrap(), &(&composed * &w).unwrap(), &[&x]);
-        // The mix is a constant: no gradient reaches it.
+        // The work the op spares: candle's two matmuls, given the mix as a tensor, compute its
+        // gradient too; the op takes the mix as a constant, so its backward has none to compute.
+        let tracked_mix = two_matmuls(mix.as_tensor());
+        let g = (&tracked_mix * &w).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(mix.as_tensor()).is_some());
         let g = (&fused * &w).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(g.get(mix.as_tensor()).is_none());
-        let err = sandwich(x.as_tensor(), &values[1..], 9).unwrap_err().to_string();
+        let short = std::sync::Arc::new(values[1..].to_vec());
+        let err = sandwich(x.as_tensor(), short, 9).unwrap_err().to_string();
         assert!(err.contains("sandwich"), "{err}");
     }
 
@@ -1753,11 +1762,9 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(err.contains("not 3 x 5 heads"), "{err}");
-        let out = linear_attention(x.as_tensor(), w.as_tensor(), None, heads, scale as f32).unwrap();
-        let loss = out.sum_all().unwrap();
-        loss.backward().unwrap();
-        let err = loss.backward().unwrap_err().to_string();
-        assert!(err.contains("second backward"), "{err}");
+        a_second_backward_is_refused(
+            &linear_attention(x.as_tensor(), w.as_tensor(), None, heads, scale as f32).unwrap(),
+        );
     }
 
     #[test]
