@@ -541,7 +541,7 @@ fn pivot_candidates(count: usize, w: usize, h: usize) -> Vec<(f64, f64)> {
 /// `from` onto `to` (pixel coordinates): out(x') = img(c + (x' - c) / z), z = (to - c) / (from - c)
 /// as complex numbers with |z| clamped to `PIVOT_SCALE`; bilinear, border replicated. The layer is
 /// data (the observed frame), so it needs no gradient.
-fn pivot_turn(
+pub(super) fn pivot_turn(
     pixels: &[f32],
     (c, h, w): (usize, usize, usize),
     pivot: (f64, f64),

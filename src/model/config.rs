@@ -399,6 +399,15 @@ pub struct ComposerConfig {
     /// default) leaves the weights as trained.
     #[serde(skip_serializing_if = "is_one")]
     pub pivot_opacity: f64,
+    /// The tracked instrument drawn once, opaque, where the forecast puts its tip
+    /// (`model::instrument`): the grey region that holds the last observed tip in the last frame is
+    /// turned and scaled about its port (where it leaves the field of view) so that its tip lands on
+    /// each forecast point, and laid over the composed frame. The layers' softmax hedges between
+    /// "moved" and "stayed" and draws an uncertain instrument as a translucent ghost near its last
+    /// place; this commits to the forecast. A serving-time switch (no weights, not trained with);
+    /// false (the default) leaves the composer's frames as they are.
+    #[serde(skip_serializing_if = "std::ops::Not::not")]
+    pub tracked_instrument: bool,
 }
 
 fn is_one(v: &f64) -> bool {
@@ -427,6 +436,7 @@ impl Default for ComposerConfig {
             motion_layers_until: 0,
             single_pivot: false,
             pivot_opacity: 1.0,
+            tracked_instrument: false,
         }
     }
 }

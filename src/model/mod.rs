@@ -5,6 +5,7 @@ pub mod config;
 pub(crate) mod decoder;
 pub mod encoder;
 pub mod init;
+pub(crate) mod instrument;
 pub(crate) mod kernels;
 pub mod layers;
 pub mod neighbours;
@@ -607,8 +608,26 @@ impl WorldModel {
                         bundle::COMPOSER
                     ))
                 })?;
-                self.compose(composer, future, history, last_frame, first_step)?
-                    .clamp(0f32, 1f32)
+                let composed = self.compose(composer, future, history, last_frame, first_step)?;
+                if !self.cfg.decoder.composer.tracked_instrument {
+                    return composed.clamp(0f32, 1f32);
+                }
+                let last_point = history.points.narrow(1, history.steps()? - 1, 1)?.squeeze(1)?;
+                let (frames, placed) = instrument::draw(
+                    &composed.clamp(0f32, 1f32)?,
+                    last_frame,
+                    &last_point,
+                    &future.points,
+                )?;
+                let unfound = placed.iter().filter(|p| **p == instrument::Placement::Unfound).count();
+                if unfound > 0 {
+                    tracing::debug!(
+                        unfound,
+                        forecasts = placed.len(),
+                        "tracked_instrument: no instrument near the last point; those frames are the composer's"
+                    );
+                }
+                Ok(frames)
             }
         }
     }
