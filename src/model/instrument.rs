@@ -13,10 +13,10 @@
 //! instrument was).
 //!
 //! Where the instrument cannot be found (no grey pixel near the last tip, or a region too large to
-//! be one instrument) the composer's frame is returned unchanged and a count says so
-//! (`Placement::Unfound`), so a frame is never drawn from a guess.
+//! be one instrument) the composer's frames are kept as they are, so a frame is never drawn from a
+//! guess.
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 
 use super::composer::pivot_turn;
 
@@ -37,16 +37,6 @@ const MIN_PIXELS: usize = 4;
 /// view (0.5), as the composer's candidate pivots.
 const PORT_RADIUS: f64 = 0.7;
 
-/// What `draw` did for one forecast.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub(crate) enum Placement {
-    /// The instrument (this many pixels) was found, its port put at (x, y) pixels, and it was drawn
-    /// moved in every frame.
-    Moved { pixels: usize, port: (f64, f64) },
-    /// No instrument was found near the last tip; the composer's frames are unchanged.
-    Unfound,
-}
-
 /// The pixels of the instrument whose tip is at `tip` (pixels) in `frame` ([3, h, w] planes, in
 /// [0, 1]): the 4-connected region of grey pixels (chroma below `CHROMA`, brighter than `FLOOR`)
 /// that holds the grey pixel nearest the tip within `SEED_RADIUS`. None when there is no such
@@ -66,8 +56,14 @@ pub(crate) fn find(frame: &[f32], h: usize, w: usize, tip: (f64, f64)) -> Option
     let reach = SEED_RADIUS * w.max(h) as f64;
     let mut seed = None;
     let mut best = f64::INFINITY;
-    let (x0, x1) = ((tip.0 - reach).floor().max(0.0) as usize, ((tip.0 + reach).ceil().max(0.0) as usize).min(w - 1));
-    let (y0, y1) = ((tip.1 - reach).floor().max(0.0) as usize, ((tip.1 + reach).ceil().max(0.0) as usize).min(h - 1));
+    let (x0, x1) = (
+        (tip.0 - reach).floor().max(0.0) as usize,
+        ((tip.0 + reach).ceil().max(0.0) as usize).min(w - 1),
+    );
+    let (y0, y1) = (
+        (tip.1 - reach).floor().max(0.0) as usize,
+        ((tip.1 + reach).ceil().max(0.0) as usize).min(h - 1),
+    );
     for y in y0..=y1 {
         for x in x0..=x1 {
             let d = (x as f64 - tip.0).hypot(y as f64 - tip.1);
@@ -149,17 +145,60 @@ pub(crate) fn port(region: &[bool], h: usize, w: usize, tip: (f64, f64)) -> (f64
     (tip.0 + t * ux, tip.1 + t * uy)
 }
 
-/// The forecast frames `composed` [b, s, 3, H, W] with, per forecast, the instrument whose tip the
-/// last observed point `last_point` [b, 2] marks in `last_frame` [b, 3, H, W] laid over them turned
-/// about its port onto each forecast point `future_points` [b, s, 2] (both normalised: x / W, y / H).
-/// Returns the frames and what was done per forecast. The frames are data here (served or scored),
-/// so nothing is differentiated.
+/// The tracked instrument of one forecast, as `track` found it in the last observed frame.
+#[derive(Debug, Clone, PartialEq)]
+pub(crate) struct Tracked {
+    /// Its pixels in the last observed frame (row-major h x w).
+    region: Vec<bool>,
+    /// Where its shaft enters, in pixels (`port`).
+    port: (f64, f64),
+    /// The last observed point, in pixels: where its tip is.
+    tip: (f64, f64),
+}
+
+/// Per forecast of a batch, the instrument whose tip the last observed point `last_point` [b, 2]
+/// (normalised: x / W, y / H) marks in `last_frame` [b, 3, H, W] (`find`, `port`), or None where
+/// there is none to find.
+pub(crate) fn track(last_frame: &Tensor, last_point: &Tensor) -> Result<Vec<Option<Tracked>>> {
+    let (b, ch, h, w) = last_frame.dims4()?;
+    if ch != 3 {
+        candle_core::bail!("tracked instrument: last frame {:?} is not RGB", last_frame.dims());
+    }
+    let last = last_frame.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let lastp = last_point.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+    if lastp.len() != b || lastp.iter().any(|p| p.len() != 2) {
+        candle_core::bail!(
+            "tracked instrument: last points {:?} do not match {b} frames",
+            last_point.dims()
+        );
+    }
+    let frame_len = 3 * h * w;
+    Ok((0..b)
+        .map(|i| {
+            let image = &last[i * frame_len..(i + 1) * frame_len];
+            let tip = (lastp[i][0] as f64 * w as f64, lastp[i][1] as f64 * h as f64);
+            find(image, h, w, tip).map(|region| Tracked {
+                port: port(&region, h, w, tip),
+                region,
+                tip,
+            })
+        })
+        .collect())
+}
+
+/// The forecast frames `composed` [b, s, 3, H, W] with each forecast's tracked instrument, cut from
+/// `last_frame` [b, 3, H, W], laid over them turned and scaled about its port so that its tip lands
+/// on each forecast point `future_points` [b, s, 2] (normalised), opaque. Its old place, grown by a
+/// pixel for its blended edge, is filled from the tissue around it first (`fill`), so the composer's
+/// copy of it there does not stay behind as a ghost. A forecast
+/// without a tracked instrument, and a step whose point is not finite, keep the composer's frame.
+/// The frames are data here (served or scored), so nothing is differentiated.
 pub(crate) fn draw(
     composed: &Tensor,
     last_frame: &Tensor,
-    last_point: &Tensor,
+    tracked: &[Option<Tracked>],
     future_points: &Tensor,
-) -> Result<(Tensor, Vec<Placement>)> {
+) -> Result<Tensor> {
     let (b, s, ch, h, w) = composed.dims5()?;
     if ch != 3 || last_frame.dims4()? != (b, 3, h, w) {
         candle_core::bail!(
@@ -168,56 +207,119 @@ pub(crate) fn draw(
             last_frame.dims()
         );
     }
-    let dtype = composed.dtype();
-    let mut frames = composed.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    let last = last_frame.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
-    let lastp = last_point.to_dtype(candle_core::DType::F32)?.to_vec2::<f32>()?;
-    let fut = future_points.to_dtype(candle_core::DType::F32)?.to_vec3::<f32>()?;
-    if lastp.len() != b || fut.len() != b || fut.iter().any(|f| f.len() != s) {
+    let fut = future_points.to_dtype(DType::F32)?.to_vec3::<f32>()?;
+    if tracked.len() != b || fut.len() != b || fut.iter().any(|f| f.len() != s) {
         candle_core::bail!(
-            "tracked instrument: points {:?} and {:?} do not match {b} forecasts of {s} steps",
-            last_point.dims(),
+            "tracked instrument: {} instruments and points {:?} do not match {b} forecasts of {s} steps",
+            tracked.len(),
             future_points.dims()
         );
     }
+    if tracked.iter().all(Option::is_none) {
+        return Ok(composed.clone());
+    }
+    let dtype = composed.dtype();
+    let mut frames = composed.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+    let last = last_frame.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
     let plane = h * w;
     let frame_len = 3 * plane;
-    let mut placements = Vec::with_capacity(b);
-    for i in 0..b {
+    for (i, t) in tracked.iter().enumerate() {
+        let Some(t) = t else { continue };
+        if t.region.len() != plane {
+            candle_core::bail!(
+                "tracked instrument: a region of {} pixels for {h}x{w} frames",
+                t.region.len()
+            );
+        }
         let image = &last[i * frame_len..(i + 1) * frame_len];
-        let to_px = |p: &[f32]| (p[0] as f64 * w as f64, p[1] as f64 * h as f64);
-        let from = to_px(&lastp[i]);
-        let Some(region) = find(image, h, w, from) else {
-            placements.push(Placement::Unfound);
-            continue;
-        };
-        let pivot = port(&region, h, w, from);
-        let alpha: Vec<f32> = region.iter().map(|&on| if on { 1.0 } else { 0.0 }).collect();
+        let alpha: Vec<f32> = t.region.iter().map(|&on| if on { 1.0 } else { 0.0 }).collect();
+        let vacated = dilate(&t.region, h, w);
+        let dark: Vec<bool> = (0..plane)
+            .map(|p| image[p].max(image[plane + p]).max(image[2 * plane + p]) <= FLOOR)
+            .collect();
         for (j, q) in fut[i].iter().enumerate() {
-            let to = to_px(q);
+            let to = (q[0] as f64 * w as f64, q[1] as f64 * h as f64);
             if !(to.0.is_finite() && to.1.is_finite()) {
                 continue;
             }
-            let moved = pivot_turn(image, (3, h, w), pivot, from, to);
-            let cover = pivot_turn(&alpha, (1, h, w), pivot, from, to);
+            let moved = pivot_turn(image, (3, h, w), t.port, t.tip, to);
+            let cover = pivot_turn(&alpha, (1, h, w), t.port, t.tip, to);
             let out = &mut frames[(i * s + j) * frame_len..(i * s + j + 1) * frame_len];
+            fill(out, &vacated, (3, h, w));
             for c in 0..3 {
                 for p in 0..plane {
                     let a = cover[p];
-                    if a > 0.0 {
+                    // Not over the black outside the field of view, where the shaft is not seen.
+                    if a > 0.0 && !dark[p] {
                         let v = &mut out[c * plane + p];
                         *v += a * (moved[c * plane + p] - *v);
                     }
                 }
             }
         }
-        placements.push(Placement::Moved {
-            pixels: region.iter().filter(|&&on| on).count(),
-            port: pivot,
-        });
     }
-    let frames = Tensor::from_vec(frames, (b, s, 3, h, w), composed.device())?.to_dtype(dtype)?;
-    Ok((frames, placements))
+    Tensor::from_vec(frames, (b, s, 3, h, w), composed.device())?.to_dtype(dtype)
+}
+
+/// `region` grown by one pixel (8-connected).
+fn dilate(region: &[bool], h: usize, w: usize) -> Vec<bool> {
+    let mut out = region.to_vec();
+    for y in 0..h {
+        for x in 0..w {
+            if region[y * w + x] {
+                for ny in y.saturating_sub(1)..(y + 2).min(h) {
+                    for nx in x.saturating_sub(1)..(x + 2).min(w) {
+                        out[ny * w + nx] = true;
+                    }
+                }
+            }
+        }
+    }
+    out
+}
+
+/// `pixels` ([c, h, w]) with the pixels of `hole` filled from outside it, ring by ring inwards:
+/// each pixel of a ring takes the mean of its 8 neighbours already known. A hole with no known
+/// pixel around it (the whole frame) is left as it was.
+fn fill(pixels: &mut [f32], hole: &[bool], (c, h, w): (usize, usize, usize)) {
+    let plane = h * w;
+    let mut known: Vec<bool> = hole.iter().map(|&on| !on).collect();
+    let mut ring = Vec::new();
+    loop {
+        ring.clear();
+        for y in 0..h {
+            for x in 0..w {
+                if known[y * w + x] {
+                    continue;
+                }
+                let mut sums = [0f32; 3];
+                let mut n = 0;
+                for ny in y.saturating_sub(1)..(y + 2).min(h) {
+                    for nx in x.saturating_sub(1)..(x + 2).min(w) {
+                        let j = ny * w + nx;
+                        if known[j] {
+                            n += 1;
+                            for (ch, sum) in sums.iter_mut().enumerate().take(c) {
+                                *sum += pixels[ch * plane + j];
+                            }
+                        }
+                    }
+                }
+                if n > 0 {
+                    ring.push((y * w + x, sums.map(|v| v / n as f32)));
+                }
+            }
+        }
+        if ring.is_empty() {
+            return;
+        }
+        for &(i, mean) in &ring {
+            for (ch, v) in mean.iter().enumerate().take(c) {
+                pixels[ch * plane + i] = *v;
+            }
+            known[i] = true;
+        }
+    }
 }
 
 #[cfg(test)]
@@ -301,8 +403,9 @@ mod tests {
         let norm = |p: (f64, f64)| vec![(p.0 / w as f64) as f32, (p.1 / w as f64) as f32];
         let lp = Tensor::from_vec(norm(tip), (1, 2), &candle_core::Device::Cpu).unwrap();
         let fp = Tensor::from_vec(norm(next), (1, 1, 2), &candle_core::Device::Cpu).unwrap();
-        let (out, placed) = draw(&composed, &last_t, &lp, &fp).unwrap();
-        assert!(matches!(placed[0], Placement::Moved { .. }), "{placed:?}");
+        let tracked = track(&last_t, &lp).unwrap();
+        assert!(tracked[0].is_some(), "the shaft is tracked");
+        let out = draw(&composed, &last_t, &tracked, &fp).unwrap();
         let out = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         // The pixel at the forecast tip is the instrument's grey; at the last tip, tissue again.
         let at = |v: &[f32], p: (f64, f64)| v[p.1.round() as usize * w + p.0.round() as usize];
@@ -315,6 +418,58 @@ mod tests {
     }
 
     #[test]
+    fn the_composers_copy_at_the_last_place_is_filled_with_the_tissue_around_it() {
+        let w = 64;
+        let portp = (-6.0, -6.0);
+        let (tip, next) = ((30.0, 34.0), (44.0, 24.0));
+        let last = scene(w, portp, tip);
+        let dev = candle_core::Device::Cpu;
+        // The composer kept the last frame as it was, instrument and all.
+        let composed = Tensor::from_vec(last.clone(), (1, 1, 3, w, w), &dev).unwrap();
+        let last_t = Tensor::from_vec(last.clone(), (1, 3, w, w), &dev).unwrap();
+        let norm = |p: (f64, f64)| vec![(p.0 / w as f64) as f32, (p.1 / w as f64) as f32];
+        let lp = Tensor::from_vec(norm(tip), (1, 2), &dev).unwrap();
+        let fp = Tensor::from_vec(norm(next), (1, 1, 2), &dev).unwrap();
+        let tracked = track(&last_t, &lp).unwrap();
+        let out = draw(&composed, &last_t, &tracked, &fp).unwrap();
+        let out = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let plane = w * w;
+        let at = |v: &[f32], c: usize, p: (f64, f64)| v[c * plane + p.1.round() as usize * w + p.0.round() as usize];
+        // The last tip is the tissue's red again (R 0.75, G 0.3), the forecast tip the instrument.
+        assert!((at(&out, 0, tip) - 0.75).abs() < 0.02 && (at(&out, 1, tip) - 0.3).abs() < 0.02);
+        assert!(at(&out, 0, next) < 0.2, "forecast tip drawn {}", at(&out, 0, next));
+        // Outside the instrument's old and new places nothing changed.
+        let tissue_far = (50.0, 50.0);
+        assert_eq!(at(&out, 0, tissue_far), at(&last, 0, tissue_far));
+        // The shaft's old middle is tissue too, and the fill stays within the frame's values.
+        let shaft_mid = (12.0, 14.0);
+        assert!(at(&last, 0, shaft_mid) < 0.2 && at(&out, 0, shaft_mid) > 0.6);
+        assert!(out.iter().all(|v| (0.0..=1.0).contains(v)));
+    }
+
+    #[test]
+    fn a_hole_is_filled_from_its_border_inwards_and_a_frame_with_no_border_is_kept() {
+        let (h, w) = (5, 5);
+        // Left half 1.0, right half 0.0 (one channel), the middle 3x3 a hole holding 9.0.
+        let mut px: Vec<f32> = (0..h * w).map(|i| if i % w < 2 { 1.0 } else { 0.0 }).collect();
+        let hole: Vec<bool> = (0..h * w)
+            .map(|i| (1..4).contains(&(i % w)) && (1..4).contains(&(i / w)))
+            .collect();
+        for (v, &on) in px.iter_mut().zip(&hole) {
+            if on {
+                *v = 9.0;
+            }
+        }
+        fill(&mut px, &hole, (1, h, w));
+        assert!(px.iter().all(|v| (0.0..=1.0).contains(v)), "{px:?}");
+        // The hole's left column leans to the left border's 1, its right one to the right's 0.
+        assert!(px[2 * w + 1] > px[2 * w + 3], "{px:?}");
+        let mut all = vec![9.0f32; 4];
+        fill(&mut all, &[true; 4], (1, 2, 2));
+        assert_eq!(all, vec![9.0; 4]);
+    }
+
+    #[test]
     fn an_unfound_instrument_leaves_the_composers_frames_as_they_were() {
         let w = 32;
         let tissue = scene(w, (-100.0, -100.0), (-99.0, -99.0));
@@ -323,8 +478,17 @@ mod tests {
         let last_t = Tensor::from_vec(tissue.clone(), (1, 3, w, w), &dev).unwrap();
         let lp = Tensor::new(&[[0.5f32, 0.5]], &dev).unwrap();
         let fp = Tensor::new(&[[[0.6f32, 0.6]]], &dev).unwrap();
-        let (out, placed) = draw(&composed, &last_t, &lp, &fp).unwrap();
-        assert_eq!(placed, vec![Placement::Unfound]);
+        let tracked = track(&last_t, &lp).unwrap();
+        assert_eq!(tracked, vec![None]);
+        let out = draw(&composed, &last_t, &tracked, &fp).unwrap();
         assert_eq!(out.flatten_all().unwrap().to_vec1::<f32>().unwrap(), tissue);
+        // A point that is not a number finds nothing either, and does not panic.
+        let nan = Tensor::new(&[[f32::NAN, 0.5]], &dev).unwrap();
+        assert_eq!(track(&last_t, &nan).unwrap(), vec![None]);
+        // Counts and sizes that do not match are refused.
+        let small = Tensor::zeros((1, 3, w / 2, w / 2), candle_core::DType::F32, &dev).unwrap();
+        assert!(draw(&composed, &small, &tracked, &fp).is_err());
+        assert!(draw(&composed, &last_t, &[None, None], &fp).is_err());
+        assert!(track(&last_t, &Tensor::new(&[[0.5f32, 0.5], [0.1, 0.1]], &dev).unwrap()).is_err());
     }
 }

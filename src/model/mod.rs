@@ -608,26 +608,27 @@ impl WorldModel {
                         bundle::COMPOSER
                     ))
                 })?;
-                let composed = self.compose(composer, future, history, last_frame, first_step)?;
                 if !self.cfg.decoder.composer.tracked_instrument {
-                    return composed.clamp(0f32, 1f32);
+                    return self
+                        .compose(composer, future, history, last_frame, first_step)?
+                        .clamp(0f32, 1f32);
                 }
+                // The tracked instrument laid over the composer's frames where the forecast puts
+                // its tip (`model::instrument`).
                 let last_point = history.points.narrow(1, history.steps()? - 1, 1)?.squeeze(1)?;
-                let (frames, placed) = instrument::draw(
-                    &composed.clamp(0f32, 1f32)?,
-                    last_frame,
-                    &last_point,
-                    &future.points,
-                )?;
-                let unfound = placed.iter().filter(|p| **p == instrument::Placement::Unfound).count();
+                let tracked = instrument::track(last_frame, &last_point)?;
+                let unfound = tracked.iter().filter(|t| t.is_none()).count();
                 if unfound > 0 {
                     tracing::debug!(
                         unfound,
-                        forecasts = placed.len(),
+                        forecasts = tracked.len(),
                         "tracked_instrument: no instrument near the last point; those frames are the composer's"
                     );
                 }
-                Ok(frames)
+                let composed = self
+                    .compose(composer, future, history, last_frame, first_step)?
+                    .clamp(0f32, 1f32)?;
+                instrument::draw(&composed, last_frame, &tracked, &future.points)
             }
         }
     }
