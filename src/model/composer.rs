@@ -537,10 +537,62 @@ fn pivot_candidates(count: usize, w: usize, h: usize) -> Vec<(f64, f64)> {
         .collect()
 }
 
+/// The rotation and scaling about `pivot` that carries `from` onto `to` (pixel coordinates):
+/// x' = c + z (x - c), z = (to - c) / (from - c) as complex numbers, |z| clamped to `PIVOT_SCALE`
+/// (a `from` on the pivot itself moves nothing).
+pub(super) struct PivotMap {
+    pivot: (f64, f64),
+    /// z.
+    z: (f64, f64),
+    /// 1 / z: the map back, from where a pixel lands to where it was.
+    inv: (f64, f64),
+}
+
+impl PivotMap {
+    pub(super) fn new(pivot: (f64, f64), from: (f64, f64), to: (f64, f64)) -> Self {
+        let (ax, ay) = (from.0 - pivot.0, from.1 - pivot.1);
+        let (bx, by) = (to.0 - pivot.0, to.1 - pivot.1);
+        let norm = ax * ax + ay * ay;
+        // z = b / a.
+        let (mut zx, mut zy) = if norm > 1e-9 {
+            ((bx * ax + by * ay) / norm, (by * ax - bx * ay) / norm)
+        } else {
+            (1.0, 0.0)
+        };
+        let scale = (zx * zx + zy * zy).sqrt();
+        let clamped = scale.clamp(PIVOT_SCALE.0, PIVOT_SCALE.1);
+        if scale > 0.0 {
+            zx *= clamped / scale;
+            zy *= clamped / scale;
+        } else {
+            (zx, zy) = (clamped, 0.0);
+        }
+        let z2 = zx * zx + zy * zy;
+        Self {
+            pivot,
+            z: (zx, zy),
+            inv: (zx / z2, -zy / z2),
+        }
+    }
+
+    /// Where the pixel at `p` lands.
+    pub(super) fn forward(&self, p: (f64, f64)) -> (f64, f64) {
+        let (rx, ry) = (p.0 - self.pivot.0, p.1 - self.pivot.1);
+        let (zx, zy) = self.z;
+        (self.pivot.0 + rx * zx - ry * zy, self.pivot.1 + rx * zy + ry * zx)
+    }
+
+    /// Where the pixel that lands at `p` was.
+    pub(super) fn back(&self, p: (f64, f64)) -> (f64, f64) {
+        let (rx, ry) = (p.0 - self.pivot.0, p.1 - self.pivot.1);
+        let (ix, iy) = self.inv;
+        (self.pivot.0 + rx * ix - ry * iy, self.pivot.1 + rx * iy + ry * ix)
+    }
+}
+
 /// `pixels` ([c, h, w], row-major) moved by the rotation and scaling about `pivot` that carries
-/// `from` onto `to` (pixel coordinates): out(x') = img(c + (x' - c) / z), z = (to - c) / (from - c)
-/// as complex numbers with |z| clamped to `PIVOT_SCALE`; bilinear, border replicated. The layer is
-/// data (the observed frame), so it needs no gradient.
+/// `from` onto `to` (`PivotMap`): out(x') = img(c + (x' - c) / z); bilinear, border replicated. The
+/// layer is data (the observed frame), so it needs no gradient.
 pub(super) fn pivot_turn(
     pixels: &[f32],
     (c, h, w): (usize, usize, usize),
@@ -548,38 +600,15 @@ pub(super) fn pivot_turn(
     from: (f64, f64),
     to: (f64, f64),
 ) -> Vec<f32> {
-    let (ax, ay) = (from.0 - pivot.0, from.1 - pivot.1);
-    let (bx, by) = (to.0 - pivot.0, to.1 - pivot.1);
-    let norm = ax * ax + ay * ay;
-    // z = b / a; the map back is 1 / z = a / b. A tip on the pivot itself does not move anything.
-    let (mut zx, mut zy) = if norm > 1e-9 {
-        ((bx * ax + by * ay) / norm, (by * ax - bx * ay) / norm)
-    } else {
-        (1.0, 0.0)
-    };
-    let scale = (zx * zx + zy * zy).sqrt();
-    let clamped = scale.clamp(PIVOT_SCALE.0, PIVOT_SCALE.1);
-    if scale > 0.0 {
-        zx *= clamped / scale;
-        zy *= clamped / scale;
-    } else {
-        (zx, zy) = (clamped, 0.0);
-    }
-    let z2 = zx * zx + zy * zy;
-    let (ix, iy) = (zx / z2, -zy / z2); // 1 / z
+    let map = PivotMap::new(pivot, from, to);
     let plane = h * w;
     let mut out = vec![0f32; c * plane];
     for y in 0..h {
         for x in 0..w {
-            let (rx, ry) = (x as f64 - pivot.0, y as f64 - pivot.1);
-            let at = BilinearTap::new(pivot.0 + rx * ix - ry * iy, pivot.1 + rx * iy + ry * ix, w, h);
-            let [tl, tr, bl, br] = at.corners;
-            let (fx, fy) = ((at.x - at.x0) as f32, (at.y - at.y0) as f32);
+            let (sx, sy) = map.back((x as f64, y as f64));
+            let at = BilinearTap::new(sx, sy, w, h);
             for ch in 0..c {
-                let img = &pixels[ch * plane..(ch + 1) * plane];
-                let top = img[tl] + fx * (img[tr] - img[tl]);
-                let bottom = img[bl] + fx * (img[br] - img[bl]);
-                out[ch * plane + y * w + x] = top + fy * (bottom - top);
+                out[ch * plane + y * w + x] = at.sample(&pixels[ch * plane..(ch + 1) * plane]);
             }
         }
     }
@@ -627,7 +656,7 @@ pub(crate) fn translate(img: &Tensor, dx: f64, dy: f64) -> Result<Tensor> {
 /// Where a bilinear sample at (x, y) of a w x h plane reads, the border replicated: the flat
 /// indices of its four corners (top left, top right, bottom left, bottom right) and the sample's
 /// floor (x0, y0), so its weights are x - x0 and y - y0 (`warp` and `pivot_turn`).
-struct BilinearTap {
+pub(super) struct BilinearTap {
     corners: [usize; 4],
     x: f64,
     y: f64,
@@ -636,7 +665,16 @@ struct BilinearTap {
 }
 
 impl BilinearTap {
-    fn new(x: f64, y: f64, w: usize, h: usize) -> Self {
+    /// The bilinear sample of `img` (one plane) here.
+    pub(super) fn sample(&self, img: &[f32]) -> f32 {
+        let [tl, tr, bl, br] = self.corners;
+        let (fx, fy) = ((self.x - self.x0) as f32, (self.y - self.y0) as f32);
+        let top = img[tl] + fx * (img[tr] - img[tl]);
+        let bottom = img[bl] + fx * (img[br] - img[bl]);
+        top + fy * (bottom - top)
+    }
+
+    pub(super) fn new(x: f64, y: f64, w: usize, h: usize) -> Self {
         let (x0, y0) = (x.floor(), y.floor());
         let clamp = |v: f64, n: usize| (v.max(0.0) as usize).min(n - 1);
         let (xa, xb) = (clamp(x0, w), clamp(x0 + 1.0, w));

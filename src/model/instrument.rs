@@ -18,7 +18,7 @@
 
 use candle_core::{DType, Result, Tensor};
 
-use super::composer::pivot_turn;
+use super::composer::{BilinearTap, PivotMap};
 
 /// Largest chroma (max - min of R, G, B in [0, 1]) of an instrument pixel: instruments are grey
 /// metal, tissue is red (chroma 0.3 and above on the synthetic clips, as on real endoscopy).
@@ -237,28 +237,78 @@ pub(crate) fn draw(
         let dark: Vec<bool> = (0..plane)
             .map(|p| image[p].max(image[plane + p]).max(image[2 * plane + p]) <= FLOOR)
             .collect();
+        let bounds = Bounds::of(&t.region, h, w);
         for (j, q) in fut[i].iter().enumerate() {
             let to = (q[0] as f64 * w as f64, q[1] as f64 * h as f64);
             if !(to.0.is_finite() && to.1.is_finite()) {
                 continue;
             }
-            let moved = pivot_turn(image, (3, h, w), t.port, t.tip, to);
-            let cover = pivot_turn(&alpha, (1, h, w), t.port, t.tip, to);
+            let map = PivotMap::new(t.port, t.tip, to);
             let out = &mut frames[(i * s + j) * frame_len..(i * s + j + 1) * frame_len];
             fill(out, &vacated, (3, h, w));
-            for c in 0..3 {
-                for p in 0..plane {
-                    let a = cover[p];
+            // Only where the turned region can land is sampled (the whole frame when the region
+            // touches its border, whose replicated samples reach past it).
+            let (xs, ys) = bounds.landing(&map, h, w);
+            for y in ys {
+                for x in xs.clone() {
+                    let p = y * w + x;
                     // Not over the black outside the field of view, where the shaft is not seen.
-                    if a > 0.0 && !dark[p] {
-                        let v = &mut out[c * plane + p];
-                        *v += a * (moved[c * plane + p] - *v);
+                    if dark[p] {
+                        continue;
+                    }
+                    let (sx, sy) = map.back((x as f64, y as f64));
+                    let at = BilinearTap::new(sx, sy, w, h);
+                    let a = at.sample(&alpha);
+                    if a > 0.0 {
+                        for c in 0..3 {
+                            let v = &mut out[c * plane + p];
+                            *v += a * (at.sample(&image[c * plane..(c + 1) * plane]) - *v);
+                        }
                     }
                 }
             }
         }
     }
     Tensor::from_vec(frames, (b, s, 3, h, w), composed.device())?.to_dtype(dtype)
+}
+
+/// The bounding box of an instrument region, in pixels (inclusive).
+struct Bounds {
+    x: (usize, usize),
+    y: (usize, usize),
+    /// Whether the region touches the frame's border.
+    at_border: bool,
+}
+
+impl Bounds {
+    fn of(region: &[bool], h: usize, w: usize) -> Self {
+        let (mut x, mut y) = ((w, 0), (h, 0));
+        for (i, _) in region.iter().enumerate().filter(|(_, &on)| on) {
+            let (px, py) = (i % w, i / w);
+            x = (x.0.min(px), x.1.max(px));
+            y = (y.0.min(py), y.1.max(py));
+        }
+        let at_border = x.0 == 0 || y.0 == 0 || x.1 + 1 >= w || y.1 + 1 >= h;
+        Self { x, y, at_border }
+    }
+
+    /// The pixel columns and rows where the region, moved by `map`, can have a bilinear weight:
+    /// the image of its box grown by a pixel (the sample's reach), grown by one more for rounding.
+    fn landing(&self, map: &PivotMap, h: usize, w: usize) -> (std::ops::Range<usize>, std::ops::Range<usize>) {
+        if self.at_border || self.x.0 > self.x.1 {
+            return (0..w, 0..h);
+        }
+        let (x0, x1) = (self.x.0 as f64 - 1.0, self.x.1 as f64 + 1.0);
+        let (y0, y1) = (self.y.0 as f64 - 1.0, self.y.1 as f64 + 1.0);
+        let corners = [(x0, y0), (x1, y0), (x0, y1), (x1, y1)].map(|p| map.forward(p));
+        let lo = |v: f64| (v.floor() - 1.0).max(0.0) as usize;
+        let (mut ax, mut bx, mut ay, mut by) = (f64::INFINITY, f64::NEG_INFINITY, f64::INFINITY, f64::NEG_INFINITY);
+        for (cx, cy) in corners {
+            (ax, bx, ay, by) = (ax.min(cx), bx.max(cx), ay.min(cy), by.max(cy));
+        }
+        let hi = |v: f64, n: usize| ((v.ceil() + 2.0).max(0.0) as usize).min(n);
+        (lo(ax).min(w)..hi(bx, w), lo(ay).min(h)..hi(by, h))
+    }
 }
 
 /// `region` grown by one pixel (8-connected).
@@ -284,30 +334,28 @@ fn dilate(region: &[bool], h: usize, w: usize) -> Vec<bool> {
 fn fill(pixels: &mut [f32], hole: &[bool], (c, h, w): (usize, usize, usize)) {
     let plane = h * w;
     let mut known: Vec<bool> = hole.iter().map(|&on| !on).collect();
+    // The pixels still to fill; a ring's values are all read before any is written.
+    let mut unknown: Vec<usize> = (0..plane).filter(|&i| hole[i]).collect();
     let mut ring = Vec::new();
-    loop {
+    while !unknown.is_empty() {
         ring.clear();
-        for y in 0..h {
-            for x in 0..w {
-                if known[y * w + x] {
-                    continue;
-                }
-                let mut sums = [0f32; 3];
-                let mut n = 0;
-                for ny in y.saturating_sub(1)..(y + 2).min(h) {
-                    for nx in x.saturating_sub(1)..(x + 2).min(w) {
-                        let j = ny * w + nx;
-                        if known[j] {
-                            n += 1;
-                            for (ch, sum) in sums.iter_mut().enumerate().take(c) {
-                                *sum += pixels[ch * plane + j];
-                            }
+        for &i in &unknown {
+            let (x, y) = (i % w, i / w);
+            let mut sums = [0f32; 3];
+            let mut n = 0;
+            for ny in y.saturating_sub(1)..(y + 2).min(h) {
+                for nx in x.saturating_sub(1)..(x + 2).min(w) {
+                    let j = ny * w + nx;
+                    if known[j] {
+                        n += 1;
+                        for (ch, sum) in sums.iter_mut().enumerate().take(c) {
+                            *sum += pixels[ch * plane + j];
                         }
                     }
                 }
-                if n > 0 {
-                    ring.push((y * w + x, sums.map(|v| v / n as f32)));
-                }
+            }
+            if n > 0 {
+                ring.push((i, sums.map(|v| v / n as f32)));
             }
         }
         if ring.is_empty() {
@@ -319,6 +367,7 @@ fn fill(pixels: &mut [f32], hole: &[bool], (c, h, w): (usize, usize, usize)) {
             }
             known[i] = true;
         }
+        unknown.retain(|&i| !known[i]);
     }
 }
 
