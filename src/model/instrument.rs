@@ -233,9 +233,14 @@ pub(crate) fn draw(
         }
         let image = &last[i * frame_len..(i + 1) * frame_len];
         let alpha: Vec<f32> = t.region.iter().map(|&on| if on { 1.0 } else { 0.0 }).collect();
-        let vacated = dilate(&t.region, h, w);
         let dark: Vec<bool> = (0..plane)
             .map(|p| image[p].max(image[plane + p]).max(image[2 * plane + p]) <= FLOOR)
+            .collect();
+        // The black outside the field of view is neither filled nor filled from.
+        let vacated: Vec<bool> = dilate(&t.region, h, w)
+            .iter()
+            .zip(&dark)
+            .map(|(&hole, &black)| hole && !black)
             .collect();
         let bounds = Bounds::of(&t.region, h, w);
         for (j, q) in fut[i].iter().enumerate() {
@@ -245,7 +250,7 @@ pub(crate) fn draw(
             }
             let map = PivotMap::new(t.port, t.tip, to);
             let out = &mut frames[(i * s + j) * frame_len..(i * s + j + 1) * frame_len];
-            fill(out, &vacated, (3, h, w));
+            fill(out, &vacated, &dark, (3, h, w));
             // Only where the turned region can land is sampled (the whole frame when the region
             // touches its border, whose replicated samples reach past it).
             let (xs, ys) = bounds.landing(&map, h, w);
@@ -329,11 +334,11 @@ fn dilate(region: &[bool], h: usize, w: usize) -> Vec<bool> {
 }
 
 /// `pixels` ([c, h, w]) with the pixels of `hole` filled from outside it, ring by ring inwards:
-/// each pixel of a ring takes the mean of its 8 neighbours already known. A hole with no known
-/// pixel around it (the whole frame) is left as it was.
-fn fill(pixels: &mut [f32], hole: &[bool], (c, h, w): (usize, usize, usize)) {
+/// each pixel of a ring takes the mean of its 8 neighbours already known, a pixel of `unused` never
+/// counting as one. A hole with no known pixel around it (the whole frame) is left as it was.
+fn fill(pixels: &mut [f32], hole: &[bool], unused: &[bool], (c, h, w): (usize, usize, usize)) {
     let plane = h * w;
-    let mut known: Vec<bool> = hole.iter().map(|&on| !on).collect();
+    let mut known: Vec<bool> = hole.iter().zip(unused).map(|(&on, &off)| !on && !off).collect();
     // The pixels still to fill; a ring's values are all read before any is written.
     let mut unknown: Vec<usize> = (0..plane).filter(|&i| hole[i]).collect();
     let mut ring = Vec::new();
@@ -509,12 +514,29 @@ mod tests {
                 *v = 9.0;
             }
         }
-        fill(&mut px, &hole, (1, h, w));
+        fill(&mut px, &hole, &vec![false; h * w], (1, h, w));
         assert!(px.iter().all(|v| (0.0..=1.0).contains(v)), "{px:?}");
         // The hole's left column leans to the left border's 1, its right one to the right's 0.
         assert!(px[2 * w + 1] > px[2 * w + 3], "{px:?}");
+        // Pixels marked unused are not read: a bright column beside the hole leaves it as before.
+        let mut px2: Vec<f32> = (0..h * w).map(|i| if i % w < 2 { 1.0 } else { 0.0 }).collect();
+        let unused: Vec<bool> = (0..h * w).map(|i| i % w == 4).collect();
+        for (i, v) in px2.iter_mut().enumerate() {
+            if unused[i] {
+                *v = 100.0;
+            }
+        }
+        fill(&mut px2, &hole, &unused, (1, h, w));
+        assert!(
+            (0..h * w).filter(|&i| hole[i]).all(|i| (0.0..=1.0).contains(&px2[i])),
+            "{px2:?}"
+        );
+        assert!(
+            px2.iter().enumerate().all(|(i, &v)| !unused[i] || v == 100.0),
+            "unused pixels are not filled"
+        );
         let mut all = vec![9.0f32; 4];
-        fill(&mut all, &[true; 4], (1, 2, 2));
+        fill(&mut all, &[true; 4], &[false; 4], (1, 2, 2));
         assert_eq!(all, vec![9.0; 4]);
     }
 
