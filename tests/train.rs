@@ -512,7 +512,18 @@ fn a_second_run_on_the_same_directory_is_refused_naming_the_holder() {
         "the refused run wrote into the directory"
     );
     drop(held);
-    surgwam::train::run(&c, &args(&run, &dir.join("bundle"))).unwrap();
+    // Another test of this process may start a child process while `held` is open: the child's copy
+    // of the descriptor holds the lock until it execs, so the lock can outlive `drop` by a moment.
+    let mut tries = 0;
+    while let Err(e) = surgwam::train::run(&c, &args(&run, &dir.join("bundle"))) {
+        let msg = format!("{e:#}");
+        assert!(
+            tries < 50 && msg.contains("in use by another training process"),
+            "the run after the lock was released: {msg}"
+        );
+        tries += 1;
+        std::thread::sleep(std::time::Duration::from_millis(100));
+    }
 }
 
 #[test]
