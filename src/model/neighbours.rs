@@ -94,6 +94,34 @@ impl NeighbourBaseline {
         })
     }
 
+    /// This bank with `histories[i]` and their `futures[i]` appended (as `fit` takes them), searched
+    /// with the same k and vertical weight: a bank grown with more training clips.
+    pub fn extended(&self, histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>]) -> anyhow::Result<Self> {
+        let more = Self::fit(histories, futures, self.k)?;
+        let mut all_h = self.histories.clone();
+        all_h.extend(more.histories);
+        let mut all_f = self.futures_rel.clone();
+        all_f.extend(more.futures_rel);
+        Self::from_relative(all_h, all_f, self.k)?.with_y_scale(self.y_scale)
+    }
+
+    /// The neighbour bank of the bundle in `dir` (its `trajectory_prior.safetensors`, searched as its
+    /// config says: `traj_prior_k`, `traj_prior_y_scale`).
+    pub fn of_bundle(dir: &std::path::Path) -> anyhow::Result<Self> {
+        let cfg = super::bundle::read_config(dir)?;
+        anyhow::ensure!(
+            cfg.predictor.traj_prior == super::config::TrajPrior::Neighbour,
+            "{} has no neighbour trajectory prior",
+            dir.display()
+        );
+        let path = dir.join(super::bundle::TRAJECTORY_PRIOR);
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
+            .with_context(|| format!("cannot read the neighbour bank {}", path.display()))?;
+        Self::from_tensors(&tensors, cfg.predictor.traj_prior_k)
+            .and_then(|b| b.with_y_scale(cfg.predictor.traj_prior_y_scale))
+            .with_context(|| format!("in {}", path.display()))
+    }
+
     /// The same bank with the vertical components of every feature weighted by `y_scale`
     /// (`predictor.traj_prior_y_scale`): height / width makes a pixel of difference count the same
     /// in x and y. Must be positive and finite.

@@ -301,6 +301,10 @@ pub struct ConvertOptions<'a> {
     pub widen_traj_head: bool,
     /// Give the bundle this bank as its `neighbour` trajectory prior.
     pub prior: Option<&'a super::neighbours::NeighbourBaseline>,
+    /// Replace the bank of a bundle that already has the `neighbour` prior with this one (the old
+    /// bank grown with more training clips, `NeighbourBaseline::extended`), every weight and the
+    /// config as they are: unlike `prior`, the trajectory heads keep their training.
+    pub replace_bank: Option<&'a super::neighbours::NeighbourBaseline>,
     /// Give the visual heads the tip features, starting at zero.
     pub tip_action: bool,
     /// Tell the predictors which chunk of a rollout a forward is (`predictor.depth_embedding`),
@@ -318,6 +322,7 @@ impl Default for ConvertOptions<'_> {
             dtype: DType::F32,
             widen_traj_head: false,
             prior: None,
+            replace_bank: None,
             tip_action: false,
             depth_embedding: false,
             observed_context: false,
@@ -343,12 +348,35 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
         dtype,
         widen_traj_head,
         prior,
+        replace_bank,
         tip_action,
         depth_embedding,
         observed_context,
     } = *opts;
     // A damaged source must not be converted into a bundle whose fresh list vouches for it.
     super::bundle::verify_checksums(src).with_context(|| format!("refusing to convert {}", src.display()))?;
+    if let Some(bank) = replace_bank {
+        anyhow::ensure!(
+            prior.is_none(),
+            "a new neighbour prior and a replaced bank exclude each other"
+        );
+        let c = super::bundle::read_config(src)?;
+        anyhow::ensure!(
+            c.predictor.traj_prior == super::config::TrajPrior::Neighbour,
+            "{} has no neighbour prior whose bank could be replaced (give it one with a new prior instead)",
+            src.display()
+        );
+        anyhow::ensure!(
+            bank.steps() >= c.rollout.horizon && bank.k() == c.predictor.traj_prior_k,
+            "the replacing bank ({} steps, k {}) does not fit {} (horizon {}, traj_prior_k {})",
+            bank.steps(),
+            bank.k(),
+            src.display(),
+            c.rollout.horizon,
+            c.predictor.traj_prior_k
+        );
+    }
+    let new_bank = prior.or(replace_bank);
     let cfg = if widen_traj_head || prior.is_some() || tip_action || depth_embedding || observed_context {
         let mut c = super::bundle::read_config(src)?;
         if widen_traj_head && c.predictor.traj_head_features != super::config::PointFeatures::Scaled {
@@ -415,7 +443,7 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
     for name in names {
         let (from, to) = (src.join(&name), dst.join(&name));
         if name == super::bundle::TRAJECTORY_PRIOR {
-            if prior.is_none() {
+            if new_bank.is_none() {
                 std::fs::copy(&from, &to)?;
                 written.push(to);
             }
@@ -486,7 +514,7 @@ pub fn convert_bundle(src: &Path, dst: &Path, opts: &ConvertOptions) -> anyhow::
         }
         written.push(to);
     }
-    if let Some(bank) = prior {
+    if let Some(bank) = new_bank {
         let to = dst.join(super::bundle::TRAJECTORY_PRIOR);
         candle_core::safetensors::save(&bank.to_tensors()?, &to)?;
         written.push(to);

@@ -132,6 +132,11 @@ enum Command {
         /// Neighbours the prior averages (with --neighbour-prior).
         #[arg(long, default_value_t = 8, requires = "neighbour_prior")]
         prior_k: usize,
+        /// Grow the bundle's neighbour trajectory prior with the train split of each dataset named
+        /// (repeat the flag for several), keeping every weight, k and the rest of the config: the
+        /// trained heads stay as they are, unlike with --neighbour-prior.
+        #[arg(long, value_name = "DATA", conflicts_with = "neighbour_prior")]
+        extend_prior: Vec<PathBuf>,
         /// Tell the predictors' visual heads where the forecast tip is (`visual_head_action = "tip"`, an
         /// option beyond the paper), through a layer that starts at zero, to train on from there.
         #[arg(long)]
@@ -238,6 +243,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             widen_traj_head,
             neighbour_prior,
             prior_k,
+            extend_prior,
             tip_action,
             depth_embedding,
             observed_context,
@@ -262,10 +268,28 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                     &hist, &fut, prior_k,
                 )?)
             };
+            let grown = if extend_prior.is_empty() {
+                None
+            } else {
+                let image_size = surgwam::model::bundle::read_config(&weights)?.encoder.image_size;
+                let mut grown = surgwam::model::neighbours::NeighbourBaseline::of_bundle(&weights)?;
+                for root in &extend_prior {
+                    let (h, f) = surgwam::eval::run::train_trajectories(root, image_size)?;
+                    eprintln!(
+                        "trajectory prior: {} + {} train clips of {}",
+                        grown.len(),
+                        h.len(),
+                        root.display()
+                    );
+                    grown = grown.extended(&h, &f)?;
+                }
+                Some(grown)
+            };
             let opts = surgwam::model::weights::ConvertOptions {
                 dtype,
                 widen_traj_head,
                 prior: bank.as_ref(),
+                replace_bank: grown.as_ref(),
                 tip_action,
                 depth_embedding,
                 observed_context,
