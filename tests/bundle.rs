@@ -221,6 +221,88 @@ fn a_bundle_converted_to_the_neighbour_prior_forecasts_its_bank_until_trained() 
 }
 
 #[test]
+fn a_grown_bank_replaces_the_old_one_and_keeps_every_weight() {
+    // A bundle with the neighbour prior (the heads zeroed by the conversion, then trained: here,
+    // random weights written over them stand for the training).
+    let dir = random_bundle("bundle-grow-src");
+    let with_prior = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-grow-prior");
+    std::fs::remove_dir_all(&with_prior).ok();
+    let bank = bank();
+    let opts = ConvertOptions {
+        prior: Some(&bank),
+        ..ConvertOptions::default()
+    };
+    surgwam::model::weights::convert_bundle(&dir, &with_prior, &opts).unwrap();
+    let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 5, &Device::Cpu).unwrap();
+    vars.chunked
+        .save(with_prior.join("predictor_chunked.safetensors"))
+        .unwrap();
+    surgwam::model::bundle::write_checksums(&with_prior).unwrap();
+
+    let loaded = surgwam::model::neighbours::NeighbourBaseline::of_bundle(&with_prior).unwrap();
+    assert_eq!(loaded.len(), bank.len());
+    // Ten more clips on a steeper path, so some queries find them.
+    let (mut h, mut f) = (Vec::new(), Vec::new());
+    for c in 0..10 {
+        let p = |t: f64| [0.3 + 0.002 * c as f64 + 0.01 * t, 0.4 + 0.006 * t];
+        h.push((0..5).map(|t| p(t as f64)).collect::<Vec<_>>());
+        f.push((5..20).map(|t| p(t as f64)).collect::<Vec<_>>());
+    }
+    let grown = loaded.extended(&h, &f).unwrap();
+    assert_eq!(grown.len(), bank.len() + 10);
+    let query = &h[3];
+    assert_ne!(grown.predict(query).unwrap(), bank.predict(query).unwrap());
+
+    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-grow-dst");
+    std::fs::remove_dir_all(&dst).ok();
+    let opts = ConvertOptions {
+        replace_bank: Some(&grown),
+        ..ConvertOptions::default()
+    };
+    surgwam::model::weights::convert_bundle(&with_prior, &dst, &opts).unwrap();
+    // Every weights file and the config are the source's, the bank is the grown one.
+    for name in ["predictor_chunked.safetensors", bundle::ENCODER, bundle::CONFIG] {
+        assert_eq!(
+            std::fs::read(with_prior.join(name)).unwrap(),
+            std::fs::read(dst.join(name)).unwrap(),
+            "{name} changed"
+        );
+    }
+    let reloaded = surgwam::model::neighbours::NeighbourBaseline::of_bundle(&dst).unwrap();
+    assert_eq!(reloaded.len(), grown.len());
+    // The file holds f32: the same forecast to f32's precision.
+    for (a, b) in reloaded
+        .predict(query)
+        .unwrap()
+        .iter()
+        .zip(grown.predict(query).unwrap())
+    {
+        assert!(
+            (a[0] - b[0]).abs() < 1e-6 && (a[1] - b[1]).abs() < 1e-6,
+            "{a:?} vs {b:?}"
+        );
+    }
+    load(&dst).unwrap();
+
+    // A bundle without the neighbour prior has no bank to replace; a bank of another k does not fit.
+    let err = format!(
+        "{:#}",
+        surgwam::model::weights::convert_bundle(&dir, &dst.with_extension("x"), &opts).unwrap_err()
+    );
+    assert!(err.contains("no neighbour prior"), "{err}");
+    let other_k = surgwam::model::neighbours::NeighbourBaseline::fit(&h, &f, 2).unwrap();
+    let opts = ConvertOptions {
+        replace_bank: Some(&other_k),
+        ..ConvertOptions::default()
+    };
+    let err = format!(
+        "{:#}",
+        surgwam::model::weights::convert_bundle(&with_prior, &dst.with_extension("y"), &opts).unwrap_err()
+    );
+    assert!(err.contains("does not fit"), "{err}");
+}
+
+#[test]
 fn a_bundle_converted_to_read_the_tip_forecasts_the_same_until_trained() {
     let dir = random_bundle("bundle-tip-src");
     let opts = ConvertOptions {
