@@ -21,7 +21,7 @@ use candle_core::{DType, Result, Tensor};
 use super::composer::{BilinearTap, PivotMap};
 
 /// Largest chroma (max - min of R, G, B in [0, 1]) of an instrument pixel: instruments are grey
-/// metal, tissue is red (chroma 0.3 and above on the synthetic clips, as on real endoscopy).
+/// metal, tissue is red (chroma 0.3 and above on the synthetic clips; not tried on real footage).
 const CHROMA: f32 = 0.12;
 /// Smallest brightness (max of R, G, B) of an instrument pixel: darker is the black outside the
 /// endoscope's circular field of view, which the region must not run into.
@@ -41,7 +41,7 @@ const PORT_RADIUS: f64 = 0.7;
 /// [0, 1]): the 4-connected region of grey pixels (chroma below `CHROMA`, brighter than `FLOOR`)
 /// that holds the grey pixel nearest the tip within `SEED_RADIUS`. None when there is no such
 /// pixel, or the region is smaller than `MIN_PIXELS` or larger than `MAX_SHARE` of the frame.
-pub(crate) fn find(frame: &[f32], h: usize, w: usize, tip: (f64, f64)) -> Option<Vec<bool>> {
+fn find(frame: &[f32], h: usize, w: usize, tip: (f64, f64)) -> Option<Vec<bool>> {
     let plane = h * w;
     if frame.len() != 3 * plane || plane == 0 {
         return None;
@@ -110,7 +110,7 @@ pub(crate) fn find(frame: &[f32], h: usize, w: usize, tip: (f64, f64)) -> Option
 /// The port of the instrument `region` whose tip is at `tip`: along the line from the tip to the
 /// region's pixel farthest from it (where the shaft leaves the field of view), at `PORT_RADIUS`
 /// about the centre; the far pixel itself when that line misses the circle.
-pub(crate) fn port(region: &[bool], h: usize, w: usize, tip: (f64, f64)) -> (f64, f64) {
+fn port(region: &[bool], h: usize, w: usize, tip: (f64, f64)) -> (f64, f64) {
     let mut far = tip;
     let mut best = -1.0;
     for (i, _) in region.iter().enumerate().filter(|(_, &on)| on) {
