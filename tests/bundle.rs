@@ -225,14 +225,12 @@ fn a_grown_bank_replaces_the_old_one_and_keeps_every_weight() {
     // A bundle with the neighbour prior (the heads zeroed by the conversion, then trained: here,
     // random weights written over them stand for the training).
     let dir = random_bundle("bundle-grow-src");
-    let with_prior = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-grow-prior");
-    std::fs::remove_dir_all(&with_prior).ok();
     let bank = bank();
     let opts = ConvertOptions {
         prior: Some(&bank),
         ..ConvertOptions::default()
     };
-    surgwam::model::weights::convert_bundle(&dir, &with_prior, &opts).unwrap();
+    let with_prior = converted(&dir, "bundle-grow-prior", &opts);
     let (_, vars) = WorldModel::random_seeded(&ModelConfig::tiny(), 5, &Device::Cpu).unwrap();
     vars.chunked
         .save(with_prior.join("predictor_chunked.safetensors"))
@@ -253,13 +251,11 @@ fn a_grown_bank_replaces_the_old_one_and_keeps_every_weight() {
     let query = &h[3];
     assert_ne!(grown.predict(query).unwrap(), bank.predict(query).unwrap());
 
-    let dst = Path::new(env!("CARGO_TARGET_TMPDIR")).join("bundle-grow-dst");
-    std::fs::remove_dir_all(&dst).ok();
     let opts = ConvertOptions {
         replace_bank: Some(&grown),
         ..ConvertOptions::default()
     };
-    surgwam::model::weights::convert_bundle(&with_prior, &dst, &opts).unwrap();
+    let dst = converted(&with_prior, "bundle-grow-dst", &opts);
     // Every weights file and the config are the source's, the bank is the grown one.
     for name in ["predictor_chunked.safetensors", bundle::ENCODER, bundle::CONFIG] {
         assert_eq!(

@@ -136,3 +136,108 @@ fn regenerate_the_stored_trajectory() {
     )
     .unwrap();
 }
+
+/// The shipped bundle draws the tracked instrument (`[decoder.composer] tracked_instrument`): the
+/// same forecast as the bundle without the switch, and frames that differ from that bundle's only in
+/// part of each frame, with the instrument's grey at the forecast tip.
+#[test]
+fn the_shipped_bundle_draws_the_tracked_instrument_where_the_forecast_puts_its_tip() {
+    let dev = candle_core::Device::Cpu;
+    let weights = root().join("weights");
+    let config = std::fs::read_to_string(weights.join("config.toml")).unwrap();
+    assert!(
+        config.contains("tracked_instrument = true"),
+        "the shipped config turns the switch on"
+    );
+    // The same bundle with the switch off.
+    let off = Path::new(env!("CARGO_TARGET_TMPDIR")).join("shipped-without-tracked-instrument");
+    std::fs::remove_dir_all(&off).ok();
+    std::fs::create_dir_all(&off).unwrap();
+    for entry in std::fs::read_dir(&weights).unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, off.join(path.file_name().unwrap())).unwrap();
+    }
+    std::fs::write(
+        off.join("config.toml"),
+        config.replace("tracked_instrument = true\n", ""),
+    )
+    .unwrap();
+    surgwam::model::bundle::write_checksums(&off).unwrap();
+
+    // examples/ at model resolution, and its points normalised.
+    let side = 128u32;
+    let mut pixels = Vec::new();
+    for i in 1..=5 {
+        let img = image::open(root().join(format!("examples/frame_{i}.png")))
+            .unwrap()
+            .to_rgb8();
+        let small = image::imageops::resize(&img, side, side, image::imageops::FilterType::Triangle);
+        for c in 0..3 {
+            pixels.extend(small.pixels().map(|p| p[c] as f32 / 255.0));
+        }
+    }
+    let s = side as usize;
+    let frames = candle_core::Tensor::from_vec(pixels, (1, 5, 3, s, s), &dev).unwrap();
+    let px: Vec<[f32; 2]> =
+        serde_json::from_str(&std::fs::read_to_string(root().join("examples/points.json")).unwrap()).unwrap();
+    let norm: Vec<f32> = px.iter().flat_map(|p| [p[0] / 480.0, p[1] / 270.0]).collect();
+    let points = candle_core::Tensor::from_vec(norm, (1, 5, 2), &dev).unwrap();
+
+    let forecast = |dir: &Path| {
+        let model = WorldModel::load(dir, None, &dev).unwrap();
+        let f = model
+            .forecast(&frames, &points, surgwam::model::RolloutMode::Chunked, 15, true)
+            .unwrap();
+        let pts = f.points().squeeze(0).unwrap().to_vec2::<f32>().unwrap();
+        let rgb = f
+            .frames
+            .unwrap()
+            .squeeze(0)
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        (pts, rgb)
+    };
+    let (pts_on, rgb_on) = forecast(&weights);
+    let (pts_off, rgb_off) = forecast(&off);
+    assert_eq!(pts_on, pts_off, "the switch draws; it does not forecast");
+    let (plane, frame) = (s * s, 3 * s * s);
+    for step in [2, 8, 14] {
+        let (on, off) = (
+            &rgb_on[step * frame..(step + 1) * frame],
+            &rgb_off[step * frame..(step + 1) * frame],
+        );
+        let changed = (0..plane)
+            .filter(|&p| (0..3).any(|c| (on[c * plane + p] - off[c * plane + p]).abs() > 1e-3))
+            .count();
+        assert!(
+            changed > 0 && changed < plane / 4,
+            "t+{}: {changed} of {plane} pixels changed",
+            step + 1
+        );
+        // A grey pixel (the instrument's) within 3 px (of 128) of the forecast tip: the instrument
+        // is turned so that its pixel at the last observed point lands there, and the annotated point
+        // lies a little off its jaws.
+        let (tx, ty) = (
+            (pts_on[step][0] * s as f32) as usize,
+            (pts_on[step][1] * s as f32) as usize,
+        );
+        let grey = (ty.saturating_sub(3)..(ty + 4).min(s)).any(|y| {
+            (tx.saturating_sub(3)..(tx + 4).min(s)).any(|x| {
+                let v: Vec<f32> = (0..3).map(|c| on[c * plane + y * s + x]).collect();
+                let (hi, lo) = (
+                    v.iter().cloned().fold(0.0, f32::max),
+                    v.iter().cloned().fold(1.0, f32::min),
+                );
+                hi - lo < 0.12
+            })
+        });
+        assert!(
+            grey,
+            "t+{}: no instrument pixel at the forecast tip ({tx}, {ty})",
+            step + 1
+        );
+    }
+}

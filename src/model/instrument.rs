@@ -405,6 +405,26 @@ mod tests {
         f
     }
 
+    /// One forecast of one step: the instrument tracked from `tip` in the w x w frame `last` and
+    /// drawn at `next` (pixels) over the composer's frame `composed`; what was tracked and the frame.
+    fn drawn(
+        composed: &[f32],
+        last: &[f32],
+        w: usize,
+        tip: (f64, f64),
+        next: (f64, f64),
+    ) -> (Vec<Option<Tracked>>, Vec<f32>) {
+        let dev = candle_core::Device::Cpu;
+        let composed = Tensor::from_vec(composed.to_vec(), (1, 1, 3, w, w), &dev).unwrap();
+        let last = Tensor::from_vec(last.to_vec(), (1, 3, w, w), &dev).unwrap();
+        let norm = |p: (f64, f64)| vec![(p.0 / w as f64) as f32, (p.1 / w as f64) as f32];
+        let lp = Tensor::from_vec(norm(tip), (1, 2), &dev).unwrap();
+        let fp = Tensor::from_vec(norm(next), (1, 1, 2), &dev).unwrap();
+        let tracked = track(&last, &lp).unwrap();
+        let out = draw(&composed, &last, &tracked, &fp).unwrap();
+        (tracked, out.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+    }
+
     #[test]
     fn the_instrument_is_found_from_its_tip_and_its_port_lies_past_the_view() {
         let w = 64;
@@ -452,15 +472,8 @@ mod tests {
         let truth = scene(w, portp, next);
         // The composer's frame: the tissue with no instrument at all.
         let tissue = scene(w, (-100.0, -100.0), (-99.0, -99.0));
-        let composed = Tensor::from_vec(tissue.clone(), (1, 1, 3, w, w), &candle_core::Device::Cpu).unwrap();
-        let last_t = Tensor::from_vec(last, (1, 3, w, w), &candle_core::Device::Cpu).unwrap();
-        let norm = |p: (f64, f64)| vec![(p.0 / w as f64) as f32, (p.1 / w as f64) as f32];
-        let lp = Tensor::from_vec(norm(tip), (1, 2), &candle_core::Device::Cpu).unwrap();
-        let fp = Tensor::from_vec(norm(next), (1, 1, 2), &candle_core::Device::Cpu).unwrap();
-        let tracked = track(&last_t, &lp).unwrap();
+        let (tracked, out) = drawn(&tissue, &last, w, tip, next);
         assert!(tracked[0].is_some(), "the shaft is tracked");
-        let out = draw(&composed, &last_t, &tracked, &fp).unwrap();
-        let out = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
         // The pixel at the forecast tip is the instrument's grey; at the last tip, tissue again.
         let at = |v: &[f32], p: (f64, f64)| v[p.1.round() as usize * w + p.0.round() as usize];
         assert!(at(&out, next) < 0.2, "forecast tip drawn {}", at(&out, next));
@@ -477,16 +490,8 @@ mod tests {
         let portp = (-6.0, -6.0);
         let (tip, next) = ((30.0, 34.0), (44.0, 24.0));
         let last = scene(w, portp, tip);
-        let dev = candle_core::Device::Cpu;
         // The composer kept the last frame as it was, instrument and all.
-        let composed = Tensor::from_vec(last.clone(), (1, 1, 3, w, w), &dev).unwrap();
-        let last_t = Tensor::from_vec(last.clone(), (1, 3, w, w), &dev).unwrap();
-        let norm = |p: (f64, f64)| vec![(p.0 / w as f64) as f32, (p.1 / w as f64) as f32];
-        let lp = Tensor::from_vec(norm(tip), (1, 2), &dev).unwrap();
-        let fp = Tensor::from_vec(norm(next), (1, 1, 2), &dev).unwrap();
-        let tracked = track(&last_t, &lp).unwrap();
-        let out = draw(&composed, &last_t, &tracked, &fp).unwrap();
-        let out = out.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let (_, out) = drawn(&last, &last, w, tip, next);
         let plane = w * w;
         let at = |v: &[f32], c: usize, p: (f64, f64)| v[c * plane + p.1.round() as usize * w + p.0.round() as usize];
         // The last tip is the tissue's red again (R 0.75, G 0.3), the forecast tip the instrument.

@@ -382,23 +382,8 @@ impl WorldModel {
         let trajectory_prior = match cfg.predictor.traj_prior {
             config::TrajPrior::ConstantVelocity => None,
             config::TrajPrior::Neighbour => {
+                let bank = neighbours::NeighbourBaseline::of_bundle_file(dir, &cfg)?;
                 let path = dir.join(bundle::TRAJECTORY_PRIOR);
-                let tensors = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| {
-                    format!(
-                        "the config asks for the neighbour trajectory prior; cannot read its bank {}",
-                        path.display()
-                    )
-                })?;
-                let bank = neighbours::NeighbourBaseline::from_tensors(&tensors, cfg.predictor.traj_prior_k)
-                    .and_then(|b| b.with_y_scale(cfg.predictor.traj_prior_y_scale))
-                    .with_context(|| format!("in {}", path.display()))?;
-                anyhow::ensure!(
-                    bank.steps() >= cfg.rollout.horizon,
-                    "{} holds {}-step futures; the rollout's horizon is {}",
-                    path.display(),
-                    bank.steps(),
-                    cfg.rollout.horizon
-                );
                 weights_sha256.push((
                     bundle::TRAJECTORY_PRIOR.to_string(),
                     loaded_sha256(dir, &path, verified.as_ref())?,
@@ -608,10 +593,11 @@ impl WorldModel {
                         bundle::COMPOSER
                     ))
                 })?;
+                let composed = self
+                    .compose(composer, future, history, last_frame, first_step)?
+                    .clamp(0f32, 1f32)?;
                 if !self.cfg.decoder.composer.tracked_instrument {
-                    return self
-                        .compose(composer, future, history, last_frame, first_step)?
-                        .clamp(0f32, 1f32);
+                    return Ok(composed);
                 }
                 // The tracked instrument laid over the composer's frames where the forecast puts
                 // its tip (`model::instrument`).
@@ -625,9 +611,6 @@ impl WorldModel {
                         "tracked_instrument: no instrument near the last point; those frames are the composer's"
                     );
                 }
-                let composed = self
-                    .compose(composer, future, history, last_frame, first_step)?
-                    .clamp(0f32, 1f32)?;
                 instrument::draw(&composed, last_frame, &tracked, &future.points)
             }
         }

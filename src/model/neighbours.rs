@@ -45,21 +45,7 @@ impl NeighbourBaseline {
     /// Fits on `histories[i]` (n points each) and their `futures[i]` (the same number of points each).
     /// `k` is clamped to the number of training clips when it asks for more.
     pub fn fit(histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>], k: usize) -> anyhow::Result<Self> {
-        anyhow::ensure!(
-            histories.len() == futures.len(),
-            "{} histories but {} futures",
-            histories.len(),
-            futures.len()
-        );
-        let futures_rel = histories
-            .iter()
-            .zip(futures)
-            .map(|(h, f)| {
-                let last = h.last().copied().unwrap_or_default();
-                f.iter().map(|p| [p[0] - last[0], p[1] - last[1]]).collect()
-            })
-            .collect();
-        Self::from_relative(histories.to_vec(), futures_rel, k)
+        Self::from_relative(histories.to_vec(), relative_futures(histories, futures)?, k)
     }
 
     /// The bank from histories and futures already relative to each history's last point (what
@@ -97,16 +83,14 @@ impl NeighbourBaseline {
     /// This bank with `histories[i]` and their `futures[i]` appended (as `fit` takes them), searched
     /// with the same k and vertical weight: a bank grown with more training clips.
     pub fn extended(&self, histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>]) -> anyhow::Result<Self> {
-        let more = Self::fit(histories, futures, self.k)?;
-        let mut all_h = self.histories.clone();
-        all_h.extend(more.histories);
-        let mut all_f = self.futures_rel.clone();
-        all_f.extend(more.futures_rel);
+        let more = relative_futures(histories, futures)?;
+        let all_h = self.histories.iter().chain(histories).cloned().collect();
+        let all_f = self.futures_rel.iter().cloned().chain(more).collect();
         Self::from_relative(all_h, all_f, self.k)?.with_y_scale(self.y_scale)
     }
 
     /// The neighbour bank of the bundle in `dir` (its `trajectory_prior.safetensors`, searched as its
-    /// config says: `traj_prior_k`, `traj_prior_y_scale`).
+    /// config says), as the bundle's loader reads it.
     pub fn of_bundle(dir: &std::path::Path) -> anyhow::Result<Self> {
         let cfg = super::bundle::read_config(dir)?;
         anyhow::ensure!(
@@ -114,12 +98,30 @@ impl NeighbourBaseline {
             "{} has no neighbour trajectory prior",
             dir.display()
         );
+        Self::of_bundle_file(dir, &cfg)
+    }
+
+    /// The bank file of the bundle in `dir`, searched with `cfg`'s `traj_prior_k` and
+    /// `traj_prior_y_scale`, its futures at least the rollout's horizon long.
+    pub(crate) fn of_bundle_file(dir: &std::path::Path, cfg: &super::config::ModelConfig) -> anyhow::Result<Self> {
         let path = dir.join(super::bundle::TRAJECTORY_PRIOR);
-        let tensors = candle_core::safetensors::load(&path, &Device::Cpu)
-            .with_context(|| format!("cannot read the neighbour bank {}", path.display()))?;
-        Self::from_tensors(&tensors, cfg.predictor.traj_prior_k)
+        let tensors = candle_core::safetensors::load(&path, &Device::Cpu).with_context(|| {
+            format!(
+                "the config asks for the neighbour trajectory prior; cannot read its bank {}",
+                path.display()
+            )
+        })?;
+        let bank = Self::from_tensors(&tensors, cfg.predictor.traj_prior_k)
             .and_then(|b| b.with_y_scale(cfg.predictor.traj_prior_y_scale))
-            .with_context(|| format!("in {}", path.display()))
+            .with_context(|| format!("in {}", path.display()))?;
+        anyhow::ensure!(
+            bank.steps() >= cfg.rollout.horizon,
+            "{} holds {}-step futures; the rollout's horizon is {}",
+            path.display(),
+            bank.steps(),
+            cfg.rollout.horizon
+        );
+        Ok(bank)
     }
 
     /// The same bank with the vertical components of every feature weighted by `y_scale`
@@ -278,6 +280,24 @@ impl NeighbourBaseline {
         };
         Self::from_relative(get("histories")?, get("futures_rel")?, k)
     }
+}
+
+/// Each of `futures` relative to the last point of its history in `histories`.
+fn relative_futures(histories: &[Vec<[f64; 2]>], futures: &[Vec<[f64; 2]>]) -> anyhow::Result<Vec<Vec<[f64; 2]>>> {
+    anyhow::ensure!(
+        histories.len() == futures.len(),
+        "{} histories but {} futures",
+        histories.len(),
+        futures.len()
+    );
+    Ok(histories
+        .iter()
+        .zip(futures)
+        .map(|(h, f)| {
+            let last = h.last().copied().unwrap_or_default();
+            f.iter().map(|p| [p[0] - last[0], p[1] - last[1]]).collect()
+        })
+        .collect())
 }
 
 #[cfg(test)]
