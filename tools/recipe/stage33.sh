@@ -14,25 +14,9 @@ recipe_start stage33 runs/stage33
 echo "== $(date -u +%FT%TZ) stage 33 start" | tee -a "$log"
 [[ -d runs/cache-s44 ]] || { echo "stage 33 needs stage 19's seed-44 data and caches (tools/recipe/stage19.sh)" >&2; exit 1; }
 [[ -d "$OUT/b-frozen" ]] || step convert-f32 "$BIN/surgwam" convert --weights weights --out "$OUT/b-frozen" --dtype f32
-train_or_resume() { # train_or_resume CONFIG RUN BUNDLE: a fresh run from a copy of b-frozen, or a resume
-  if [[ -f "$2/done" ]]; then
-    return 0
-  elif [[ -f "$2/latest.ckpt.safetensors" ]]; then
-    RAYON_NUM_THREADS=1 step "train-$(basename "$2")" "$BIN/surgwam-train" --config "$1" --out "$2" --bundle "$3" --resume --no-progress
-  else
-    rm -rf "$2" "$3"
-    cp -r "$OUT/b-frozen" "$3"
-    RAYON_NUM_THREADS=1 step "train-$(basename "$2")" "$BIN/surgwam-train" --config "$1" --out "$2" --bundle "$3" --no-progress
-  fi
-  touch "$2/done"
-}
-train_or_resume configs/tiny-predictor-scratch-longer-chunked.toml runs/scratch-longer-chunked "$OUT/b-frozen-c" &
-pid=$!
-train_or_resume configs/tiny-predictor-scratch-longer-oneshot.toml runs/scratch-longer-oneshot "$OUT/b-frozen-o"
-wait "$pid"
-rm -rf "$OUT/b-longer"
-cp -r "$OUT/b-frozen-c" "$OUT/b-longer"
-cp "$OUT/b-frozen-o/predictor_oneshot.safetensors" "$OUT/b-longer/"
-(cd "$OUT/b-longer" && sha256sum -- config.toml *.safetensors > SHA256SUMS)
+# train_pair trains both side by side (resuming a stopped trainer, skipping a finished one:
+# common.sh's train_or_resume) and merges them into b-longer.
+train_pair "$OUT/b-frozen" configs/tiny-predictor-scratch-longer-chunked.toml runs/scratch-longer-chunked \
+  configs/tiny-predictor-scratch-longer-oneshot.toml runs/scratch-longer-oneshot "$OUT/b-longer"
 to_f16 "$OUT/b-longer"
 echo "== $(date -u +%FT%TZ) stage 33 done: $OUT/b-longer, $OUT/b-longer-16" | tee -a "$log"
