@@ -800,9 +800,21 @@ fn the_chunked_stage_trains_towards_the_bundles_oneshot_forecast_and_keeps_its_t
             .expect("a teacher the bundle lacks must be refused")
     );
     assert!(msg.contains("predictor_oneshot.safetensors"), "{msg}");
-    let mut oneshot = config(Stage::Predictor, &dir, 1);
+    // Two epochs, so the config's ramp (0 to 1 over epochs 0-2) would be 0.5 in the second: a
+    // one-shot run feeds nothing back, and its log says so.
+    let mut oneshot = config(Stage::Predictor, &dir, 2);
     oneshot.mode = surgwam::model::RolloutMode::Oneshot;
     surgwam::train::run(&oneshot, &args(&dir.join("oneshot"), &bundle)).unwrap();
+    let rhos: Vec<f64> = std::fs::read_to_string(dir.join("oneshot").join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            serde_json::from_str::<serde_json::Value>(l).unwrap()["sampling_probability"]
+                .as_f64()
+                .unwrap()
+        })
+        .collect();
+    assert_eq!(rhos, [0.0, 0.0], "a one-shot run logs no scheduled sampling");
 
     let run = dir.join("run");
     let mut first = args(&run, &bundle);

@@ -528,7 +528,13 @@ pub fn run(cfg: &TrainConfig, args: &RunArgs) -> anyhow::Result<Outcome> {
         let mut rng = Rng::from_state(state.rng_state);
         let mut order: Vec<usize> = (0..n_train).collect();
         rng.shuffle(&mut order);
-        let rho = schedule::sampling_probability(epoch as f64, &cfg.sampling);
+        // Scheduled sampling exists only where predictions are fed back, in the chunked predictor
+        // stage; elsewhere nothing reads it, and the log says 0 rather than an unused schedule's value.
+        let rho = if cfg.stage == Stage::Predictor && cfg.mode == RolloutMode::Chunked {
+            schedule::sampling_probability(epoch as f64, &cfg.sampling)
+        } else {
+            0.0
+        };
         let bar = progress_bar(args.progress, steps_per_epoch, epoch, cfg.schedule.max_epochs);
         let mut sum = LossTerms::default();
         let mut lr = 0.0;
